@@ -576,12 +576,16 @@ def rir_length(im: ImageSet, fs: float, c: float = C_SOUND) -> int:
 
 
 def transfer_functions_torch(
-    room: Room, src, mic, freqs, order: int, c: float = C_SOUND, device: str = "cpu"
+    room: Room, src, mic, freqs, order: int, c: float = C_SOUND, device: str | None = None
 ):
     """Differentiable `transfer_functions`: src (S, 3), mic (M, 3) float tensors ->
     complex tensor (S, M, F) with gradients w.r.t. src and mic (the set of valid images is
-    held fixed: it is piecewise constant in the positions)."""
+    held fixed: it is piecewise constant in the positions). device: the Warp device of the
+    kernels; None = that of `src` (a CUDA tensor runs them on its GPU)."""
     import torch
+
+    if device is None:
+        device = f"cuda:{src.device.index or 0}" if src.device.type == "cuda" else "cpu"
 
     class _TF(torch.autograd.Function):
         @staticmethod

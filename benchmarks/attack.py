@@ -7,11 +7,10 @@ for the fixed location, in the same process. Prints a markdown table.
 
 Each configuration runs in a fresh subprocess so peak memory is its own (CUDA:
 torch.cuda.max_memory_allocated; CPU: peak RSS growth). What is measured is stated in the
-table header: the localizer (attacks.localizer.Localizer with the paper config if present,
-else a paper-shaped stand-in: learned linear subsampling 12 288 -> 1 200 per channel, a 3-layer
-transformer encoder of width 1024 over the 8 microphone tokens + yaw), the speaker transfer
-(acoustics.ism.transfer_functions_torch if present, else the free-field path), and clean
-windows (random P-periodic data: their content does not change the cost).
+table header: the localizer (attacks.localizer.Localizer, paper config), the speaker
+transfer (the image-source model of `room` at order 3, acoustics.ism.transfer_functions_torch;
+for the optimized location it is recomputed with its position gradient every batch), and
+clean windows (random P-periodic data: their content does not change the cost).
 """
 
 from __future__ import annotations
@@ -28,7 +27,8 @@ import time
 import numpy as np
 import torch
 
-from attacks.perturbation import basis_freqs, budget_scale, free_field_transfer
+from acoustics.rooms import load_room
+from attacks.perturbation import basis_freqs, budget_scale, speaker_transfer
 from attacks.pgd import PGDConfig, universal_pgd
 from dronesim.constants import FLIGHT_HEIGHT, MIC_RADIUS, NMIC, WINDOW, P
 
@@ -36,53 +36,22 @@ RIR_SECONDS = 0.5
 """Baseline RIR length [s] (a reverberant room's RIR is a few tenths of a second)."""
 
 
-class StandInLocalizer(torch.nn.Module):
-    """Paper-shaped localizer stand-in (used only when attacks.localizer is absent)."""
+def make_model(device: str):
+    from attacks.localizer import Localizer, LocalizerConfig
 
-    def __init__(self, n: int = WINDOW, width: int = 1024, layers: int = 3):
-        super().__init__()
-        self.sub = torch.nn.Linear(n, 1200, bias=False)
-        self.inp = torch.nn.Linear(1200, width)
-        self.yaw = torch.nn.Linear(2, width)
-        layer = torch.nn.TransformerEncoderLayer(width, 8, 2 * width, batch_first=True)
-        self.enc = torch.nn.TransformerEncoder(layer, layers, enable_nested_tensor=False)
-        self.head = torch.nn.Linear(width, 2)
-
-    def forward(self, mic, yaw):
-        tok = self.inp(self.sub(mic))  # (b, 8, width)
-        y = self.yaw(torch.stack([torch.cos(yaw), torch.sin(yaw)], -1))[:, None]
-        h = self.enc(torch.cat([tok, y], 1))
-        return torch.sigmoid(self.head(h.mean(1)))
-
-
-def make_model(n: int, device: str):
-    try:
-        from attacks.localizer import Localizer, LocalizerConfig
-
-        cfg = LocalizerConfig.paper() if callable(LocalizerConfig.paper) else LocalizerConfig.paper
-        model, name = Localizer(cfg), "attacks.localizer paper"
-    except ImportError:
-        model, name = StandInLocalizer(n), "paper-shaped stand-in"
-    model = model.to(device).eval()
+    model = Localizer(LocalizerConfig.paper()).to(device).eval()
     for q in model.parameters():
         q.requires_grad_(False)
-    return model, name
+    return model, "attacks.localizer paper (41.2 M parameters)"
 
 
 def make_transfer():
-    try:
-        from acoustics.ism import transfer_functions_torch  # noqa: F401
-        from acoustics.rooms import load_room
-        from attacks.perturbation import speaker_transfer
+    room = load_room("room")
 
-        room = load_room("room")
+    def tf(pos, mics):
+        return speaker_transfer(room, pos.double(), mics.double(), 3).to(torch.complex64)
 
-        def tf(pos, mics):
-            return speaker_transfer(room, pos.double(), mics.double(), 3).to(torch.complex64)
-
-        return tf, "ISM order 3 (transfer_functions_torch)"
-    except ImportError:
-        return (lambda pos, mics: free_field_transfer(pos, mics)), "free field (no ISM yet)"
+    return tf, "ISM order 3 of `room` (acoustics.ism.transfer_functions_torch, Warp)"
 
 
 def child(args) -> dict:
@@ -90,7 +59,7 @@ def child(args) -> dict:
     torch.manual_seed(0)
     n, N = args.window, args.n
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    model, mname = make_model(n, dev)
+    model, mname = make_model(dev)
     period = torch.randn(N, NMIC, P, device=dev)
     clean = period.repeat(1, 1, math.ceil(n / P))[..., :n].contiguous()
     rng = np.random.default_rng(0)
@@ -220,6 +189,7 @@ def main():
             n = args.baseline_n if (mode == "baseline" and args.baseline_n) else args.n
             cmd = [
                 sys.executable,
+                "-P",  # benchmarks/acoustics.py must not shadow the acoustics package
                 __file__,
                 "--child-mode",
                 mode,
