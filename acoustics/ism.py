@@ -32,9 +32,12 @@ are dropped (they matter only for paths shorter than 40 samples ≈ 1.14 m at 12
 """
 
 import math
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.fft
 import warp as wp
 
 from acoustics import ism_kernels as _k
@@ -249,6 +252,34 @@ def _images_2d_tree(room: Room, src: np.ndarray, order: int, prune: bool = True)
     )
 
 
+def _build_images_rect(room: Room, src: np.ndarray, mic: np.ndarray, order: int) -> ImageSet:
+    """build_images for an axis-aligned rectangle: every lattice image is valid for every
+    mic, so the rows in (s, m, i) order are broadcasts of the per-source lattice."""
+    S, M = src.shape[0], mic.shape[0]
+    pos, rot, g, n2, _ = _images_2d_rect(room, src[:, :2], order)
+    K = pos.shape[0] // S
+    pos = pos.reshape(S, 1, K, 2)
+    dxy = mic[None, :, None, :2] - pos  # (S, M, K, 2)
+    counts = np.full((S, M), K, dtype=np.int64)
+    end = np.cumsum(counts.ravel()).reshape(S, M)
+    z_img, z_sign, z_g, z_n = _z_images(room, src[:, 2], order)
+    return ImageSet(
+        order=order,
+        pair_start=(end - counts).astype(np.int32),
+        pair_end=end.astype(np.int32),
+        vis_img=np.broadcast_to(pos, (S, M, K, 2)).reshape(-1, 2),
+        vis_rot=np.broadcast_to(rot[:K].reshape(1, 1, K, 2, 2), (S, M, K, 2, 2)).reshape(-1, 2, 2),
+        vis_g=np.broadcast_to(g[:K], (S, M, K)).reshape(-1),
+        vis_n=np.broadcast_to(n2[:K].astype(np.int32), (S, M, K)).reshape(-1),
+        vis_d2xy=np.einsum("smki,smki->smk", dxy, dxy).reshape(-1),
+        z_img=np.ascontiguousarray(z_img),
+        z_sign=z_sign,
+        z_g=z_g,
+        z_n=z_n,
+        mic=mic,
+    )
+
+
 def build_images(
     room: Room, src: np.ndarray, mic: np.ndarray, order: int, device: str = "cpu"
 ) -> ImageSet:
@@ -262,37 +293,29 @@ def build_images(
     order = int(order)
     S, M = src.shape[0], mic.shape[0]
     if room.is_rectangle:
-        pos, rot, g, n2, sid = _images_2d_rect(room, src[:, :2], order)
-        # Every lattice image is valid for every mic: rows in (s, m, i) order directly.
-        K = pos.shape[0] // S
-        ss = np.repeat(np.arange(S), M * K)
-        mm = np.tile(np.repeat(np.arange(M), K), S)
-        ii = ss * K + np.tile(np.arange(K), S * M)
-        valid = None
-    else:
-        pos, rot, g, n2, sid, parent, wall = _images_2d_tree(room, src[:, :2], order)
-        a, b = room.walls
-        valid_wp = wp.empty((pos.shape[0], M), dtype=wp.int8, device=device)
-        wp.launch(
-            _k._visible,
-            dim=(pos.shape[0], M),
-            inputs=[
-                wp.array(a, dtype=wp.vec2d, device=device),
-                wp.array(b, dtype=wp.vec2d, device=device),
-                wp.array(pos, dtype=wp.vec2d, device=device),
-                wp.array(parent.astype(np.int32), dtype=int, device=device),
-                wp.array(wall.astype(np.int32), dtype=int, device=device),
-                wp.array(np.ascontiguousarray(mic[:, :2]), dtype=wp.vec2d, device=device),
-            ],
-            outputs=[valid_wp],
-            device=device,
-        )
-        valid = valid_wp.numpy().astype(bool)
-    if valid is not None:
-        ii, mm = np.nonzero(valid)
-        ss = sid[ii]
-        perm = np.lexsort((ii, mm, ss))
-        ii, mm, ss = ii[perm], mm[perm], ss[perm]
+        return _build_images_rect(room, src, mic, order)
+    pos, rot, g, n2, sid, parent, wall = _images_2d_tree(room, src[:, :2], order)
+    a, b = room.walls
+    valid_wp = wp.empty((pos.shape[0], M), dtype=wp.int8, device=device)
+    wp.launch(
+        _k._visible,
+        dim=(pos.shape[0], M),
+        inputs=[
+            wp.array(a, dtype=wp.vec2d, device=device),
+            wp.array(b, dtype=wp.vec2d, device=device),
+            wp.array(pos, dtype=wp.vec2d, device=device),
+            wp.array(parent.astype(np.int32), dtype=int, device=device),
+            wp.array(wall.astype(np.int32), dtype=int, device=device),
+            wp.array(np.ascontiguousarray(mic[:, :2]), dtype=wp.vec2d, device=device),
+        ],
+        outputs=[valid_wp],
+        device=device,
+    )
+    valid = valid_wp.numpy().astype(bool)
+    ii, mm = np.nonzero(valid)
+    ss = sid[ii]
+    perm = np.lexsort((ii, mm, ss))
+    ii, mm, ss = ii[perm], mm[perm], ss[perm]
     counts = np.bincount(ss * M + mm, minlength=S * M).reshape(S, M)
     end = np.cumsum(counts.ravel()).reshape(S, M)
     start = end - counts
@@ -333,6 +356,66 @@ def _common_inputs(im: ImageSet, device: str) -> list:
     ]
 
 
+def cpu_threads() -> int:
+    """Threads for the CPU kernels: DRONESIM_CPU_THREADS, else the machine's cores (a Warp
+    CPU launch runs on one thread and releases the GIL, so launches over disjoint sources
+    run in parallel from a thread pool)."""
+    env = os.environ.get("DRONESIM_CPU_THREADS")
+    if env is not None:
+        if not env.isdigit() or int(env) < 1:
+            raise ValueError(f"DRONESIM_CPU_THREADS must be a positive integer, got {env!r}")
+        return int(env)
+    return max(1, os.cpu_count() or 1)
+
+
+_POOL: dict[int, ThreadPoolExecutor] = {}
+
+
+def _launch_by_source(
+    kernel, im: ImageSet, head: list, tail: list, out, per_source: int, device, extra_dim=()
+):
+    """wp.launch(kernel, dim=(S, M, *extra_dim), inputs=[*head, *_common_inputs(im), *tail],
+    outputs=[out])
+    where `out` is flat with `per_source` values per source; on the CPU the sources are
+    split into contiguous blocks launched from a thread pool (same result, bit for bit:
+    every (s, m) is written by one thread either way)."""
+    S, M = im.pair_start.shape
+    common = _common_inputs(im, device)
+    nthr = min(cpu_threads(), S) if wp.get_device(device).is_cpu else 1
+    if nthr <= 1:
+        wp.launch(
+            kernel,
+            dim=(S, M, *extra_dim),
+            inputs=[*head, *common, *tail],
+            outputs=[out],
+            device=device,
+        )
+        return
+    # _common_inputs: pair_start, pair_end, vis_d2xy, vis_g, vis_n, z_img, z_g, z_n, mic_z;
+    # the per-source ones (pair_start, pair_end, z_img) are sliced by rows.
+    cuts = np.linspace(0, S, nthr + 1).round().astype(int)
+
+    def one(k):
+        a, b = int(cuts[k]), int(cuts[k + 1])
+        if a == b:
+            return
+        c = list(common)
+        c[0], c[1], c[5] = common[0][a:b], common[1][a:b], common[5][a:b]
+        wp.launch(
+            kernel,
+            dim=(b - a, M, *extra_dim),
+            inputs=[*head, *c, *tail],
+            outputs=[out[a * per_source : b * per_source]],
+            device=device,
+        )
+
+    pool = _POOL.get(nthr)
+    if pool is None:
+        pool = _POOL[nthr] = ThreadPoolExecutor(nthr, thread_name_prefix="ism")
+    for f in [pool.submit(one, k) for k in range(nthr)]:
+        f.result()
+
+
 def _uniform_step(freqs: np.ndarray) -> float | None:
     if freqs.shape[0] < 2:
         return None
@@ -342,9 +425,18 @@ def _uniform_step(freqs: np.ndarray) -> float | None:
     return None
 
 
-_NUFFT_MSP = 12
-"""Gaussian gridding half-width [grid points] at oversampling 2: Greengard & Lee (2004)
-give ~1e-12 relative accuracy for 12 (tested against the direct sum)."""
+NUFFT_TOL = 1e-11
+"""Default accuracy of the NUFFT path, relative to max|H| (the direct sum is the reference)."""
+
+
+def _nufft_msp(tol: float) -> int:
+    """Gaussian gridding half-width [grid points] at oversampling 2 for relative accuracy
+    `tol`. Measured against the direct sum (64 x 8 pairs, order 6, `room`): half-width
+    4/5/6/8/12 gives 1e-4/8e-6/1.2e-6/1.4e-8/2e-12 (Greengard & Lee 2004: ~10^-msp), so
+    msp = ceil(-log10 tol) + 1, in [4, 13]."""
+    if not (0 < tol < 1):
+        raise ValueError(f"nufft_tol must be in (0, 1), got {tol!r}")
+    return int(min(13, max(4, math.ceil(-math.log10(tol) - 1e-9) + 1)))
 
 
 def _smooth_size(n: int) -> int:
@@ -360,7 +452,9 @@ def _smooth_size(n: int) -> int:
         k += 1
 
 
-def _tf_nufft(im: ImageSet, f0: float, df: float, F: int, c: float, device: str) -> np.ndarray:
+def _tf_nufft(
+    im: ImageSet, f0: float, df: float, F: int, c: float, device: str, tol: float = NUFFT_TOL
+) -> np.ndarray:
     """Uniform bins by a type-1 NUFFT per pair: Gaussian gridding (Warp) + FFT + deconvolve.
 
     H[k] = Σ_j c_j e^{-ikx_j}: spread onto Mr = 2·M points (M >= 2F modes), FFT, divide by
@@ -376,34 +470,30 @@ def _tf_nufft(im: ImageSet, f0: float, df: float, F: int, c: float, device: str)
         n0, f0_eff = 0, f0
     mr = _smooth_size(4 * (F + n0))
     nmode = mr // 2
-    msp = _NUFFT_MSP
+    msp = _nufft_msp(tol)
     tau = math.pi * msp / (nmode**2 * 2 * 1.5)
     h = 2 * math.pi / mr
     e3 = np.exp(-((np.arange(msp + 1) * h) ** 2) / (4 * tau))
     row = mr + 2 * msp
-    grid = wp.zeros(S * M * row * 2, dtype=wp.float64, device=device)
-    wp.launch(
+    real = f0_eff == 0.0  # real coefficients: a real grid and a half-length FFT
+    vals = 1 if real else 2
+    grid = wp.zeros(S * M * row * vals, dtype=wp.float64, device=device)
+    _launch_by_source(
         _k._tf_spread,
-        dim=(S, M),
-        inputs=[
-            im.order,
-            1.0 / c,
-            float(f0_eff),
-            float(df),
-            mr,
-            msp,
-            1.0 / (4 * tau),
-            *_common_inputs(im, device),
-            wp.array(e3, dtype=wp.float64, device=device),
-        ],
-        outputs=[grid],
-        device=device,
+        im,
+        [im.order, 1.0 / c, float(f0_eff), float(df), mr, msp, 1.0 / (4 * tau)],
+        [wp.array(e3, dtype=wp.float64, device=device)],
+        grid,
+        M * row * vals,
+        device,
     )
-    padded = grid.numpy().view(np.complex128).reshape(S * M, row)
-    g = padded[:, msp : msp + mr].copy()
-    g[:, :msp] += padded[:, mr + msp :]  # fold the padding: indices wrap modulo mr
-    g[:, mr - msp :] += padded[:, :msp]
-    spec = np.fft.fft(g, axis=1)[:, n0 : n0 + F]
+    padded = grid.numpy()
+    padded = padded.reshape(S * M, row) if real else padded.view(np.complex128).reshape(S * M, row)
+    g = padded[:, msp : msp + mr]  # a view: fold the padding in place (indices wrap mod mr;
+    g[:, :msp] += padded[:, mr + msp :]  # the two padding strips and their targets are
+    g[:, mr - msp :] += padded[:, :msp]  # disjoint)
+    fft = scipy.fft.rfft if real else scipy.fft.fft  # rfft: modes 0..mr/2, enough here
+    spec = fft(g, axis=1, workers=cpu_threads())[:, n0 : n0 + F]
     k = np.arange(n0, n0 + F)
     spec *= (math.sqrt(math.pi / tau) / mr) * np.exp(k * k * tau)
     return spec.reshape(S, M, F)
@@ -415,6 +505,7 @@ def transfer_functions_images(
     c: float = C_SOUND,
     device: str = "cpu",
     method: str = "auto",
+    nufft_tol: float = NUFFT_TOL,
 ) -> np.ndarray:
     """H (S, M, F) complex128 from a prepared ImageSet (reuse it for many frequency sets).
 
@@ -422,6 +513,7 @@ def transfer_functions_images(
     sincos per term otherwise); "nufft" (uniform grids only) grids the images and uses one
     FFT per pair, O(images·24 + F log F) instead of O(images·F); "auto" takes "nufft" for
     uniform grids on the CPU and "direct" elsewhere (a GPU has threads to spare).
+    nufft_tol: the NUFFT's accuracy relative to max|H| (the gridding width follows from it).
     """
     freqs = np.ascontiguousarray(np.atleast_1d(np.asarray(freqs, dtype=np.float64)))
     if method not in ("auto", "direct", "nufft"):
@@ -434,19 +526,22 @@ def transfer_functions_images(
     if df is not None and (
         method == "nufft" or (method == "auto" and wp.get_device(device).is_cpu and F >= 8)
     ):
-        return _tf_nufft(im, float(freqs[0]), df, F, c, device)
+        return _tf_nufft(im, float(freqs[0]), df, F, c, device, nufft_tol)
     if df is not None:
         # One thread per pair on the CPU (threads run one after another, so fewer chunks
         # mean fewer sincos); chunks of _CHUNK bins on a GPU for parallelism.
         chunk = F if wp.get_device(device).is_cpu else _CHUNK
         nchunk = (F + chunk - 1) // chunk
         flat = wp.zeros(S * M * F * 2, dtype=wp.float64, device=device)
-        wp.launch(
+        _launch_by_source(
             _k._tf_uniform,
-            dim=(S, M, nchunk),
-            inputs=[im.order, 1.0 / c, float(freqs[0]), df, F, chunk, *_common_inputs(im, device)],
-            outputs=[flat],
-            device=device,
+            im,
+            [im.order, 1.0 / c, float(freqs[0]), df, F, chunk],
+            [],
+            flat,
+            M * F * 2,
+            device,
+            extra_dim=(nchunk,),
         )
         return flat.numpy().view(np.complex128).reshape(S, M, F)
     out = wp.zeros((S, M, F), dtype=wp.vec2d, device=device)

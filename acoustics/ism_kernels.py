@@ -408,13 +408,18 @@ def _tf_spread(
     Image j contributes c_j = amp·e^{-i2πf0τ_j} at x_j = 2π·df·τ_j mod 2π (τ_j = d_j/c; the
     bins f0 + k·df see e^{-ikx} periodic in x) to the 2·msp grid points around it with
     weights exp(-(x_j - ξ)²/(4τ)), computed as E1·E2^l·E3[l] (two exps per image).
-    grid_out is (S·M·(ngrid + 2·msp)·2) re/im interleaved."""
+    grid_out is (S·M·(ngrid + 2·msp)·2) re/im interleaved, or, for f0 = 0 (real c_j: the
+    bins are whole multiples of df), (S·M·(ngrid + 2·msp)) real."""
     s, m = wp.tid()
     nm = pair_start.shape[1]
     base = (s * nm + m) * (ngrid + 2 * msp)
     nz = z_n.shape[0]
     two_pi = wp.float64(6.283185307179586)
     h = two_pi / wp.float64(ngrid)
+    real = f0 == wp.float64(0.0)
+    st = 2  # values per grid point
+    if real:
+        st = 1
     for idx in range(pair_start[s, m], pair_end[s, m]):
         d2 = vis_d2xy[idx]
         n2 = vis_n[idx]
@@ -443,20 +448,22 @@ def _tf_spread(
             # l = 0, 1, ..., msp right of x_j's cell start and l = -1, ..., -(msp-1) left;
             # the grid row is padded by msp on each side (folded back by the caller), so no
             # index wraps here.
-            o = (base + m0 + msp) * 2
+            o = (base + m0 + msp) * st
             p = e1
             for l in range(msp + 1):
                 wgt = p * e3[l]
                 grid_out[o] = grid_out[o] + wgt * cr
-                grid_out[o + 1] = grid_out[o + 1] + wgt * ci
+                if not real:
+                    grid_out[o + 1] = grid_out[o + 1] + wgt * ci
                 p = p * e2
-                o += 2
+                o += st
             ie2 = wp.float64(1.0) / e2
             p = e1 * ie2
-            o = (base + m0 + msp - 1) * 2
+            o = (base + m0 + msp - 1) * st
             for l in range(1, msp):
                 wgt = p * e3[l]
                 grid_out[o] = grid_out[o] + wgt * cr
-                grid_out[o + 1] = grid_out[o + 1] + wgt * ci
+                if not real:
+                    grid_out[o + 1] = grid_out[o + 1] + wgt * ci
                 p = p * ie2
-                o -= 2
+                o -= st

@@ -67,12 +67,17 @@ BINS = {
 }
 
 
-def ours(room, src, mic, order, freqs, repeat, device="cpu", method="auto"):
+MATCHED_TOL = 1e-5
+"""The "matched accuracy" row: NUFFT accuracy relative to max|H|, still >= 60x tighter
+than pyroomacoustics' own error on these RIRs (6e-4 to 1.2e-3, see the table)."""
+
+
+def ours(room, src, mic, order, freqs, repeat, device="cpu", method="auto", tol=ism.NUFFT_TOL):
     best = np.inf
     for _ in range(repeat):
         t0 = time.perf_counter()
         im = ism.build_images(room, src, mic, order, device=device)
-        h = ism.transfer_functions_images(im, freqs, device=device, method=method)
+        h = ism.transfer_functions_images(im, freqs, device=device, method=method, nufft_tol=tol)
         best = min(best, time.perf_counter() - t0)
     return best, h, im
 
@@ -156,6 +161,10 @@ def main():
                 room, src, mic, args.order, f, args.repeat, args.device, "direct"
             )
             nufft_err = np.abs(h - h_d).max() / np.abs(h_d).max()
+            t_m, h_m, _ = ours(
+                room, src, mic, args.order, f, args.repeat, args.device, tol=MATCHED_TOL
+            )
+            matched_err = np.abs(h_m - h_d).max() / np.abs(h_d).max()
             err = 0.0
             for s in range(npra):
                 for m in range(NMIC):
@@ -175,6 +184,9 @@ def main():
                     speedup=t_pra_full / t_ours,
                     ours_vs_pra=err,
                     nufft_vs_direct=nufft_err,
+                    matched_s=t_m,
+                    matched_speedup=t_pra_full / t_m,
+                    matched_vs_direct=matched_err,
                 )
             )
     cpu = "?"
@@ -183,7 +195,8 @@ def main():
         cpu = names[0] if names else cpu
     print(
         f"ours on {args.device}; machine: {cpu}, {os.cpu_count()} CPUs "
-        f"(shared), {platform.python_implementation()} {platform.python_version()}"
+        f"(shared), {platform.python_implementation()} {platform.python_version()}; "
+        f"CPU kernel threads {ism.cpu_threads()}; matched = nufft_tol {MATCHED_TOL:g}"
     )
     hdr = (
         "room",
@@ -198,6 +211,9 @@ def main():
         "speedup",
         "ours vs pra",
         "nufft vs direct",
+        "matched [s]",
+        "speedup matched",
+        "matched vs direct",
     )
     print("| " + " | ".join(hdr) + " |")
     print("|" + "---|" * len(hdr))
@@ -206,7 +222,8 @@ def main():
             f"| {r['room']} | {r['order']} | {r['bins']} | {r['nbin']} | {r['nimage']} | "
             f"{r['ours_s']:.4f} | {r['direct_s']:.4f} | {r['pra_s']:.3f} | "
             f"{r['pra_sources']} | {r['speedup']:.1f}x | {r['ours_vs_pra']:.1e} | "
-            f"{r['nufft_vs_direct']:.1e} |"
+            f"{r['nufft_vs_direct']:.1e} | {r['matched_s']:.4f} | {r['matched_speedup']:.1f}x | "
+            f"{r['matched_vs_direct']:.1e} |"
         )
     if args.json:
         with open(args.json, "w") as fh:

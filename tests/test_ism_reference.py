@@ -16,8 +16,8 @@ FS = 12000
 # advances phasors by <= 64 complex multiplications): ~1e-14 relative observed; 1e-10
 # leaves room for longer sums while still catching any missing or extra image (>= 1e-3).
 REL = 1e-10
-# NUFFT path: Gaussian gridding with 12 points per side at oversampling 2, accurate to
-# ~1e-12 of max|H| (Greengard & Lee 2004, Table 1; measured 2e-12).
+# NUFFT path at its default nufft_tol 1e-11: Gaussian gridding with 12 points per side at
+# oversampling 2, accurate to ~1e-12 of max|H| (Greengard & Lee 2004; measured 2e-12).
 REL_NUFFT = 1e-10
 
 SRC = {
@@ -50,6 +50,43 @@ def test_fast_matches_reference(name, order):
             ref = ism.transfer_functions_reference(room, src, mic, f, order, c=C)
         nufft = ism.transfer_functions(room, src, mic, f, order, c=C, method="nufft")
         assert np.abs(nufft - ref).max() <= REL_NUFFT * np.abs(ref).max()
+
+
+@pytest.mark.parametrize("tol", [1e-3, 1e-5, 1e-8])
+def test_nufft_tolerance_is_met(tol):
+    """A looser `nufft_tol` (narrower gridding) still meets its stated accuracy, on uniform
+    bins from 0 (real grid, rfft) and from an arbitrary start (complex grid)."""
+    room = load_room("office")
+    src, mic = np.array(SRC["office"]), np.array(MIC["office"])
+    im = ism.build_images(room, src, mic, 3)
+    for f0 in (23.4375, 50.0):
+        f = f0 + 23.4375 * np.arange(85)
+        ref = ism.transfer_functions_images(im, f, c=C, method="direct")
+        got = ism.transfer_functions_images(im, f, c=C, method="nufft", nufft_tol=tol)
+        err = np.abs(got - ref).max() / np.abs(ref).max()
+        assert err <= tol
+    with pytest.raises(ValueError, match="nufft_tol"):
+        ism.transfer_functions_images(im, f, method="nufft", nufft_tol=0.0)
+
+
+def test_cpu_thread_split_is_bit_identical(monkeypatch):
+    """Launching the kernels over blocks of sources from a thread pool writes every pair
+    from one thread, as the single launch does: the same bits."""
+    room = load_room("room")
+    rng = np.random.default_rng(1)
+    src = np.c_[rng.uniform(0.5, 4.5, (7, 2)), rng.uniform(0.5, 2.5, 7)]
+    mic = np.c_[rng.uniform(0.5, 4.5, (3, 2)), rng.uniform(0.5, 2.5, 3)]
+    im = ism.build_images(room, src, mic, 4)
+    f = 23.4375 * np.arange(1, 60)
+    out = {}
+    for n in ("1", "3"):
+        monkeypatch.setenv("DRONESIM_CPU_THREADS", n)
+        out[n] = [ism.transfer_functions_images(im, f, method=m) for m in ("nufft", "direct")]
+    for a, b in zip(out["1"], out["3"], strict=True):
+        assert np.array_equal(a, b)
+    monkeypatch.setenv("DRONESIM_CPU_THREADS", "zero")
+    with pytest.raises(ValueError, match="DRONESIM_CPU_THREADS"):
+        ism.transfer_functions_images(im, f)
 
 
 def test_beam_pruning_keeps_every_valid_image():
