@@ -10,6 +10,7 @@ room) the source and microphone positions. Tensors are shared with Warp zero-cop
 
 import contextlib
 import math
+import os
 from collections import OrderedDict
 
 import numpy as np
@@ -290,7 +291,23 @@ def periodic_propagate_torch(
 
 
 DEFAULT_CACHE_BYTES = 2 << 30
-"""Default cap of MicSynth's per-pose transfer cache [bytes] (2 GiB)."""
+"""Default cap of MicSynth's per-pose transfer cache [bytes] (2 GiB); the environment
+variable DRONESIM_SYNTH_CACHE_GB overrides it (a training grid whose transfers fit in
+memory then computes them once instead of every epoch)."""
+
+
+def default_cache_bytes() -> int:
+    """DRONESIM_SYNTH_CACHE_GB [GiB] if set, else DEFAULT_CACHE_BYTES."""
+    env = os.environ.get("DRONESIM_SYNTH_CACHE_GB")
+    if env is None:
+        return DEFAULT_CACHE_BYTES
+    try:
+        gb = float(env)
+    except ValueError:
+        gb = -1.0
+    if not (gb >= 0 and math.isfinite(gb)):
+        raise ValueError(f"DRONESIM_SYNTH_CACHE_GB must be a size in GiB >= 0, got {env!r}")
+    return int(gb * (1 << 30))
 
 
 class MicSynth(torch.nn.Module):
@@ -319,7 +336,7 @@ class MicSynth(torch.nn.Module):
         seed: int = 0,
         energy_fraction: float = propagate.DEFAULT_ENERGY_FRACTION,
         bins: np.ndarray | None = None,
-        cache_bytes: int = DEFAULT_CACHE_BYTES,
+        cache_bytes: int | None = None,
     ):
         super().__init__()
         synthesis.validate_source_model(source_model)
@@ -352,7 +369,7 @@ class MicSynth(torch.nn.Module):
         # Per-pose transfer bins, least recently used first. Bounded: at full bandwidth one
         # pose holds 64 x 8 x 2049 complex128 = 17 MB, so a training grid of a few thousand
         # poses would exhaust memory (an unbounded cache was OOM-killed at 23 GB).
-        self.cache_bytes = int(cache_bytes)
+        self.cache_bytes = default_cache_bytes() if cache_bytes is None else int(cache_bytes)
         self._cache: OrderedDict[tuple, tuple[np.ndarray, torch.Tensor]] = OrderedDict()
         self._cache_used = 0
 

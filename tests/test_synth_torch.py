@@ -199,3 +199,16 @@ def test_micsynth_transfer_cache_is_bounded_and_exact_after_eviction():
     assert small._cache_used <= small.cache_bytes
     torch.testing.assert_close(y[:3], ref, rtol=0, atol=0)
     torch.testing.assert_close(y[3], ref[0], rtol=0, atol=0)
+
+
+def test_cache_cap_from_environment(monkeypatch):
+    """DRONESIM_SYNTH_CACHE_GB sets the default cap; nonsense is refused by name."""
+    model = _model(np.random.default_rng(3))
+    monkeypatch.setenv("DRONESIM_SYNTH_CACHE_GB", "0.5")
+    assert st.MicSynth(None, model, 0).cache_bytes == 1 << 29
+    assert st.MicSynth(None, model, 0, cache_bytes=7).cache_bytes == 7
+    monkeypatch.setenv("DRONESIM_SYNTH_CACHE_GB", "lots")
+    with pytest.raises(ValueError, match="DRONESIM_SYNTH_CACHE_GB"):
+        st.MicSynth(None, model, 0)
+    monkeypatch.delenv("DRONESIM_SYNTH_CACHE_GB")
+    assert st.MicSynth(None, model, 0).cache_bytes == st.DEFAULT_CACHE_BYTES
