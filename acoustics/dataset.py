@@ -62,16 +62,6 @@ def split_indices(n: int, seed: int, fractions=(0.8, 0.1, 0.1)) -> dict[str, np.
     return dict(zip(SPLITS, np.split(perm, cuts)))
 
 
-def _is_shoebox(room) -> bool:
-    if room is None:
-        return True
-    try:
-        propagate._rect_bounds(room)
-    except ValueError:
-        return False
-    return True
-
-
 class PoseDataset:
     """Iterable of batches over one split of a room's poses.
 
@@ -146,7 +136,7 @@ class PoseDataset:
         self._offsets = torch.tensor(np.asarray(source_model.offsets), **tdev)
         self.nsrc_total = NROTOR * source_model.offsets.shape[0]
         self._shoebox = None
-        if _is_shoebox(room):
+        if propagate.is_shoebox(room):
             wpdt = np.float32 if dtype == torch.float32 else np.float64
             self._shoebox = propagate.ShoeboxTransfer(
                 room, config.order, dtype=wpdt, device=str(wp.device_from_torch(self.device))

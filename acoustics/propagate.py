@@ -245,6 +245,18 @@ def linear_mic_signals(x: np.ndarray, rir: np.ndarray, device: str = "cpu") -> n
     return y.numpy()
 
 
+def is_shoebox(room) -> bool:
+    """Whether the room is an axis-aligned rectangle (or None, the free field): the rooms
+    that `ShoeboxTransfer` handles."""
+    if room is None:
+        return True
+    try:
+        _rect_bounds(room)
+    except ValueError:
+        return False
+    return True
+
+
 def _rect_bounds(room) -> tuple[float, float, float, float]:
     floor = np.asarray(room.floor, dtype=np.float64)
     x0, y0 = floor.min(axis=0)

@@ -337,8 +337,13 @@ class MicSynth(torch.nn.Module):
         energy_fraction: float = propagate.DEFAULT_ENERGY_FRACTION,
         bins: np.ndarray | None = None,
         cache_bytes: int | None = None,
+        transfer_path: str = "auto",
     ):
         super().__init__()
+        if transfer_path not in ("auto", "ism", "shoebox"):
+            raise ValueError(
+                f"transfer_path must be 'auto', 'ism' or 'shoebox', got {transfer_path!r}"
+            )
         synthesis.validate_source_model(source_model)
         if noise < 0:
             raise ValueError(f"noise σ must be ≥ 0, got {noise}")
@@ -349,6 +354,14 @@ class MicSynth(torch.nn.Module):
         self.order = order
         self.window = window
         self.device = normalize_device(device)
+        self._wp_device = str(wp.device_from_torch(self.device))
+        shoebox = room is None or propagate.is_shoebox(room)
+        if transfer_path == "shoebox" and not shoebox:
+            raise ValueError(f"transfer_path 'shoebox' needs a rectangular room, not {room.name!r}")
+        if transfer_path == "auto":
+            transfer_path = "shoebox" if shoebox and self.device.type == "cuda" else "ism"
+        self.transfer_path = transfer_path
+        self._shoebox = None
         self.height = height
         self.noise = noise
         self.energy_fraction = energy_fraction
@@ -410,13 +423,26 @@ class MicSynth(torch.nn.Module):
         mic = mic_positions_torch(poses.to(torch.float64), self.height)
         if poses.requires_grad:
             return self._transfer_diff(src, mic, freqs)
-        out = []
-        for b in range(poses.shape[0]):
-            key = tuple(np.round(poses[b].detach().cpu().numpy().astype(np.float64), 12))
+        keys = [tuple(np.round(p.astype(np.float64), 12)) for p in poses.detach().cpu().numpy()]
+        entries: list = [None] * len(keys)
+        missing = []
+        for b, key in enumerate(keys):
             cached = self._cache.get(key)
             if cached is not None:
                 self._cache.move_to_end(key)
-            if cached is None or not np.all(np.isin(bins, cached[0])):
+                if np.all(np.isin(bins, cached[0])):
+                    entries[b] = cached
+                    continue
+            missing.append(b)
+        if missing and self.transfer_path == "shoebox":
+            # One batched kernel launch on this device for every pose not cached.
+            H = self._shoebox_transfer(src[missing].detach(), mic[missing].detach(), bins)
+            for j, b in enumerate(missing):
+                entries[b] = (bins, H[j])
+                self._remember(keys[b], entries[b])
+        elif missing:
+            for b in missing:
+                cached = self._cache.get(keys[b])
                 need = bins if cached is None else np.union1d(bins, cached[0])
                 H = propagate.room_transfer(
                     self.room,
@@ -424,12 +450,38 @@ class MicSynth(torch.nn.Module):
                     mic[b].detach().cpu().numpy(),
                     propagate.bin_freqs(need),
                     self.order,
+                    device=self._wp_device if self.room is not None else "cpu",
                 )
-                cached = (need, torch.as_tensor(H, dtype=torch.complex128, device=self.device))
-                self._remember(key, cached)
-            cols = torch.as_tensor(np.searchsorted(cached[0], bins), device=self.device)
-            out.append(cached[1][..., cols])
+                entries[b] = (need, torch.as_tensor(H, dtype=torch.complex128, device=self.device))
+                self._remember(keys[b], entries[b])
+        out = []
+        for need, H in entries:
+            cols = torch.as_tensor(np.searchsorted(need, bins), device=self.device)
+            out.append(H[..., cols])
         return torch.stack(out)
+
+    def _shoebox_transfer(self, src: torch.Tensor, mic: torch.Tensor, bins: np.ndarray):
+        """H complex128 (n, S, NMIC, Kb) of a shoebox (or the free field) for src (n, S, 3)
+        and mic (n, NMIC, 3) [m] by `propagate.ShoeboxTransfer` on this device."""
+        if self._shoebox is None:
+            self._shoebox = propagate.ShoeboxTransfer(
+                self.room, self.order, dtype=np.float64, device=self._wp_device
+            )
+            self._shoebox_origin = torch.tensor(
+                self._shoebox.origin, dtype=torch.float64, device=self.device
+            )
+        shape = (src.shape[0], src.shape[1], mic.shape[1], bins.size)
+        h_re = torch.zeros(shape, dtype=torch.float64, device=self.device)
+        h_im = torch.zeros_like(h_re)
+        with torch_stream(self.device):
+            self._shoebox.launch(
+                _wp((src - self._shoebox_origin).contiguous()),
+                _wp((mic - self._shoebox_origin).contiguous()),
+                self._shoebox.runs(bins),
+                _wp(h_re),
+                _wp(h_im),
+            )
+        return torch.complex(h_re, h_im)
 
     def _remember(self, key: tuple, entry: tuple[np.ndarray, torch.Tensor]) -> None:
         """Cache `entry` for pose `key`, evicting least recently used poses past the cap."""

@@ -49,3 +49,25 @@ def test_micsynth_cuda_forward_and_gradient_equal_cpu():
         out[dev] = (y.detach().cpu(), a.grad.cpu())
     torch.testing.assert_close(out["cuda"][0], out["cpu"][0], rtol=1e-9, atol=1e-12)
     torch.testing.assert_close(out["cuda"][1], out["cpu"][1], rtol=1e-8, atol=1e-10)
+
+
+@pytest.mark.parametrize("room_name", ["room", "office"])
+def test_micsynth_in_a_room_cuda_equals_cpu(room_name):
+    """On CUDA a shoebox takes the batched shoebox kernel and a polygon room the image-source
+    kernels on the GPU; both equal the CPU's per-pose image-source path."""
+    from acoustics.rooms import load_room
+
+    rng, model, _, _ = _setup()
+    room = load_room(room_name)
+    poses = np.array([[2.5, 2.5, 0.3], [2.0, 3.2, -1.2], [3.1, 2.0, 2.2]])
+    amp0 = rng.normal(size=(4, 10)) * 0.02
+    out = {}
+    for dev in ("cpu", "cuda"):
+        syn = st.MicSynth(room, model, 2, window=P, device=dev)
+        a = torch.tensor(amp0, dtype=torch.float64, device=dev, requires_grad=True)
+        y = syn(torch.tensor(poses, dtype=torch.float64, device=dev), a)
+        (y**2).sum().backward()
+        out[dev] = (y.detach().cpu(), a.grad.cpu())
+    scale = out["cpu"][0].abs().max().item()
+    torch.testing.assert_close(out["cuda"][0], out["cpu"][0], rtol=0, atol=1e-9 * scale)
+    torch.testing.assert_close(out["cuda"][1], out["cpu"][1], rtol=1e-7, atol=1e-10)

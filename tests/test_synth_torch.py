@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 import torch
-from _fixtures import random_source_model
+from _fixtures import box_room, random_source_model
 
 from acoustics import propagate as pr
 from acoustics import synth_torch as st
@@ -212,3 +212,27 @@ def test_cache_cap_from_environment(monkeypatch):
         st.MicSynth(None, model, 0)
     monkeypatch.delenv("DRONESIM_SYNTH_CACHE_GB")
     assert st.MicSynth(None, model, 0).cache_bytes == st.DEFAULT_CACHE_BYTES
+
+
+def test_micsynth_batched_shoebox_path_equals_per_pose_ism():
+    """The batched shoebox kernel (the CUDA default) and the per-pose image-source path
+    (the CPU default) give the same transfers and signals (both sum the same images in
+    float64; ~1e-13 relative observed), with a cache hit in the batch; a polygon room is
+    refused by the shoebox path by name."""
+    from acoustics.rooms import load_room
+
+    rng = np.random.default_rng(4)
+    m = random_source_model(rng)
+    amp = _f64(rng.normal(size=(4, 10)) * 0.02)
+    poses = _f64([[2.5, 2.4, 0.3], [1.9, 3.0, -1.0], [2.5, 2.4, 0.3], [3.1, 2.2, 2.0]])
+    ys = {}
+    for path in ("ism", "shoebox"):
+        syn = st.MicSynth(box_room(), m, 2, window=P, transfer_path=path)
+        syn(poses[:1], amp)  # one pose already cached when the batch comes
+        ys[path] = syn(poses, amp)
+    ref = ys["ism"]
+    torch.testing.assert_close(ys["shoebox"], ref, rtol=0, atol=1e-10 * ref.abs().max().item())
+    with pytest.raises(ValueError, match="rectangular"):
+        st.MicSynth(load_room("office"), m, 1, transfer_path="shoebox")
+    with pytest.raises(ValueError, match="transfer_path"):
+        st.MicSynth(box_room(), m, 1, transfer_path="fast")
