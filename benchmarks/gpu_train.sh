@@ -10,7 +10,8 @@ export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 OUT=${OUT:-out/gpu-train}
 RUNS=${RUNS:-/tmp/runs}
 BUDGET=${BUDGET:-420}        # seconds of training per run (each stops after the epoch past it)
-SPACING=${SPACING:-0.1}      # pose grid [m]
+SPACING=${SPACING:-0.1}      # pose grid [m] of `room` (the shoebox: batched GPU kernel)
+SPACING_POLY=${SPACING_POLY:-0.2}  # of office and apartment (per-pose image trees on the CPU)
 NORIENT=${NORIENT:-16}
 ORDER=${ORDER:-2}
 DEVICE=${DEVICE:-cuda}
@@ -18,11 +19,13 @@ SMALL_EPOCHS=${SMALL_EPOCHS:-60}
 PAPER_EPOCHS=${PAPER_EPOCHS:-80}
 ROOMS=${ROOMS:-"room office apartment"}
 mkdir -p "$OUT" "$RUNS"
-grid=(--spacing "$SPACING" --norient "$NORIENT" --order "$ORDER" --device "$DEVICE")
+export DRONESIM_SYNTH_CACHE_GB=${DRONESIM_SYNTH_CACHE_GB:-4}
 
 one() {  # one NAME ROOM TRAIN-ARGS...: train, then evaluate on the test split
   local name=$1 room=$2; shift 2
-  local d="$RUNS/$name" resume=()
+  local d="$RUNS/$name" resume=() sp=$SPACING
+  [ "$room" != room ] && sp=$SPACING_POLY
+  local grid=(--spacing "$sp" --norient "$NORIENT" --order "$ORDER" --device "$DEVICE")
   [ -f "$d/checkpoint.pt" ] && resume=(--resume)
   {
     echo "=== $name: dronesim train --room $room $* ${grid[*]} --time-budget $BUDGET"
