@@ -197,10 +197,13 @@ def load_inputs(args) -> AttackInputs:
     model, meta, amps, tc = _load_model(args.model, room.name, args.device)
     window = int(meta.window)
     poses = attack_poses(room, args, meta, tc)
-    synth = MicSynth(room, load_default_source_model(), args.order, window=window, device="cpu")
-    pt = torch.as_tensor(poses, dtype=torch.float32)
+    synth = MicSynth(
+        room, load_default_source_model(), args.order, window=window, device=args.device
+    )
+    pt = torch.as_tensor(poses, dtype=torch.float32, device=synth.device)
+    a = torch.as_tensor(amps, device=synth.device)
     with torch.no_grad():
-        clean = torch.cat([synth(pt[i : i + 64], amps) for i in range(0, len(pt), 64)])
+        clean = torch.cat([synth(pt[i : i + 64], a).cpu() for i in range(0, len(pt), 64)])
     clean = clean.to(torch.float32)
     floor = np.asarray(room.floor)
     bbox = (tuple(floor.min(0)), tuple(floor.max(0)))
