@@ -32,8 +32,6 @@ are dropped (they matter only for paths shorter than 40 samples ≈ 1.14 m at 12
 """
 
 import math
-import os
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -41,6 +39,7 @@ import scipy.fft
 import warp as wp
 
 from acoustics import ism_kernels as _k
+from acoustics.parallel import cpu_threads, launch_blocks
 from acoustics.rooms import Room
 from dronesim.constants import C_SOUND, FS
 
@@ -356,21 +355,6 @@ def _common_inputs(im: ImageSet, device: str) -> list:
     ]
 
 
-def cpu_threads() -> int:
-    """Threads for the CPU kernels: DRONESIM_CPU_THREADS, else the machine's cores (a Warp
-    CPU launch runs on one thread and releases the GIL, so launches over disjoint sources
-    run in parallel from a thread pool)."""
-    env = os.environ.get("DRONESIM_CPU_THREADS")
-    if env is not None:
-        if not env.isdigit() or int(env) < 1:
-            raise ValueError(f"DRONESIM_CPU_THREADS must be a positive integer, got {env!r}")
-        return int(env)
-    return max(1, os.cpu_count() or 1)
-
-
-_POOL: dict[int, ThreadPoolExecutor] = {}
-
-
 def _launch_by_source(
     kernel, im: ImageSet, head: list, tail: list, out, per_source: int, device, extra_dim=()
 ):
@@ -381,26 +365,13 @@ def _launch_by_source(
     every (s, m) is written by one thread either way)."""
     S, M = im.pair_start.shape
     common = _common_inputs(im, device)
-    nthr = min(cpu_threads(), S) if wp.get_device(device).is_cpu else 1
-    if nthr <= 1:
-        wp.launch(
-            kernel,
-            dim=(S, M, *extra_dim),
-            inputs=[*head, *common, *tail],
-            outputs=[out],
-            device=device,
-        )
-        return
+
     # _common_inputs: pair_start, pair_end, vis_d2xy, vis_g, vis_n, z_img, z_g, z_n, mic_z;
     # the per-source ones (pair_start, pair_end, z_img) are sliced by rows.
-    cuts = np.linspace(0, S, nthr + 1).round().astype(int)
-
-    def one(k):
-        a, b = int(cuts[k]), int(cuts[k + 1])
-        if a == b:
-            return
+    def one(a, b):
         c = list(common)
-        c[0], c[1], c[5] = common[0][a:b], common[1][a:b], common[5][a:b]
+        if (a, b) != (0, S):
+            c[0], c[1], c[5] = common[0][a:b], common[1][a:b], common[5][a:b]
         wp.launch(
             kernel,
             dim=(b - a, M, *extra_dim),
@@ -409,11 +380,7 @@ def _launch_by_source(
             device=device,
         )
 
-    pool = _POOL.get(nthr)
-    if pool is None:
-        pool = _POOL[nthr] = ThreadPoolExecutor(nthr, thread_name_prefix="ism")
-    for f in [pool.submit(one, k) for k in range(nthr)]:
-        f.result()
+    launch_blocks(S, device, one)
 
 
 def _uniform_step(freqs: np.ndarray) -> float | None:

@@ -43,6 +43,64 @@ def _bin_mix(
 
 
 @wp.kernel
+def _bin_mix_grad_x(
+    # In:
+    h_re: wp.array4d(dtype=Any),
+    h_im: wp.array4d(dtype=Any),
+    gy_re: wp.array3d(dtype=Any),
+    gy_im: wp.array3d(dtype=Any),
+    x_batched: int,
+    # Out:
+    gx_re_out: wp.array3d(dtype=Any),
+    gx_im_out: wp.array3d(dtype=Any),
+):
+    """Adjoint of `_bin_mix` w.r.t. X: gX[bx,s,k] = Σ_{b,m} conj(H[b,s,m,k])·gY[b,m,k]
+    (b = bx only when x_batched, else every b), split in re/im; one thread per output, so
+    no atomics. Thread grid (Bx, S, Kb)."""
+    bx, s, k = wp.tid()
+    b0 = bx
+    b1 = bx + 1
+    if x_batched == 0:
+        b0 = 0
+        b1 = h_re.shape[0]
+    ar = gx_re_out.dtype(0.0)
+    ai = gx_re_out.dtype(0.0)
+    for b in range(b0, b1):
+        for m in range(h_re.shape[2]):
+            hr = h_re[b, s, m, k]
+            hi = h_im[b, s, m, k]
+            gr = gy_re[b, m, k]
+            gi = gy_im[b, m, k]
+            ar += hr * gr + hi * gi
+            ai += hr * gi - hi * gr
+    gx_re_out[bx, s, k] = ar
+    gx_im_out[bx, s, k] = ai
+
+
+@wp.kernel
+def _bin_mix_grad_h(
+    # In:
+    x_re: wp.array3d(dtype=Any),
+    x_im: wp.array3d(dtype=Any),
+    gy_re: wp.array3d(dtype=Any),
+    gy_im: wp.array3d(dtype=Any),
+    x_batched: int,
+    # Out:
+    gh_re_out: wp.array4d(dtype=Any),
+    gh_im_out: wp.array4d(dtype=Any),
+):
+    """Adjoint of `_bin_mix` w.r.t. H: gH[b,s,m,k] = conj(X[bx,s,k])·gY[b,m,k] (re/im)."""
+    b, s, m, k = wp.tid()
+    bx = b * x_batched
+    xr = x_re[bx, s, k]
+    xi = x_im[bx, s, k]
+    gr = gy_re[b, m, k]
+    gi = gy_im[b, m, k]
+    gh_re_out[b, s, m, k] = xr * gr + xi * gi
+    gh_im_out[b, s, m, k] = xr * gi - xi * gr
+
+
+@wp.kernel
 def _linear_conv(
     # In:
     rir: wp.array3d(dtype=Any),

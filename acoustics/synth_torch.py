@@ -19,6 +19,8 @@ import warp as wp
 
 from acoustics import propagate, synthesis
 from acoustics import propagate_kernels as _pk
+from acoustics import synthesis_kernels as _sk
+from acoustics.parallel import launch_blocks
 from acoustics.sources import RotorSourceModel
 from dronesim.constants import (
     C_SOUND,
@@ -78,14 +80,22 @@ class SourceSignalsFn(torch.autograd.Function):
             "amps": _wp(amps),
             "phases": _wp(phases),
         }
+        nsrc = amps.shape[0]
+
+        def block(a, b):  # rotors [a, b): rows a*nsrc .. b*nsrc of x
+            sub = dict(arrs, spin=_wp(spin[a:b]))
+            synthesis.launch_source_signals(sub, _wp(theta[a:b]), _wp(x[a * nsrc : b * nsrc]))
+
         with torch_stream(theta.device):
-            synthesis.launch_source_signals(arrs, _wp(theta), _wp(x))
+            launch_blocks(NROTOR, _wp(x).device, block)
         ctx.save_for_backward(theta, amps, phases, spin, harmonics)
         return x
 
     @staticmethod
     def backward(ctx, gx):
         theta, amps, phases, spin, harmonics = ctx.saved_tensors
+        if not (ctx.needs_input_grad[1] or ctx.needs_input_grad[2]):
+            return SourceSignalsFn._grad_theta_only(theta, amps, phases, spin, harmonics, gx)
         g_theta = torch.zeros_like(theta)
         g_amps = torch.zeros_like(amps)
         g_phases = torch.zeros_like(phases)
@@ -107,6 +117,27 @@ class SourceSignalsFn(torch.autograd.Function):
             tape.backward()
         return g_theta, g_amps, g_phases, None, None
 
+    @staticmethod
+    def _grad_theta_only(theta, amps, phases, spin, harmonics, gx):
+        """The adjoint for θ alone (frozen source model): one thread per (rotor, sample)."""
+        g_theta = torch.empty_like(theta)
+        gx = gx.contiguous()
+        nsrc = amps.shape[0]
+        ins = [_wp(harmonics), _wp(amps), _wp(phases)]
+
+        def block(a, b):
+            wp.launch(
+                _sk._source_signals_grad_theta,
+                dim=(b - a, theta.shape[1]),
+                inputs=[_wp(spin[a:b]), *ins, _wp(theta[a:b]), _wp(gx[a * nsrc : b * nsrc])],
+                outputs=[_wp(g_theta[a:b])],
+                device=str(wp.device_from_torch(theta.device)),
+            )
+
+        with torch_stream(theta.device):
+            launch_blocks(NROTOR, str(wp.device_from_torch(theta.device)), block)
+        return g_theta, None, None, None, None
+
 
 class BinMixFn(torch.autograd.Function):
     """(Y_re, Y_im) (B, M, Kb) of Y = Σ_s H[b,s,m,k] X[bx,s,k] (Warp `_bin_mix`).
@@ -120,28 +151,65 @@ class BinMixFn(torch.autograd.Function):
         B, S, M, Kb = h_re.shape
         y_re = torch.zeros((B, M, Kb), dtype=h_re.dtype, device=h_re.device)
         y_im = torch.zeros_like(y_re)
-        _launch_mix(
-            [_wp(h_re), _wp(h_im), _wp(x_re), _wp(x_im)], x_re.shape[0] > 1, _wp(y_re), _wp(y_im)
-        )
+        batched = x_re.shape[0] > 1
+
+        def block(a, b):
+            xs = slice(a, b) if batched else slice(None)
+            arrs = [_wp(h_re[a:b]), _wp(h_im[a:b]), _wp(x_re[xs]), _wp(x_im[xs])]
+            _launch_mix(arrs, batched, _wp(y_re[a:b]), _wp(y_im[a:b]))
+
+        with torch_stream(h_re.device):
+            launch_blocks(B, _wp(y_re).device, block)
         ctx.save_for_backward(h_re, h_im, x_re, x_im)
         return y_re, y_im
 
     @staticmethod
     def backward(ctx, g_yre, g_yim):
-        ins = ctx.saved_tensors
-        grads = [torch.zeros_like(t) for t in ins]
-        arrs = [_wp(t, g) for t, g in zip(ins, grads)]
-        B, S, M, Kb = ins[0].shape
-        y_re = torch.zeros((B, M, Kb), dtype=ins[0].dtype, device=ins[0].device)
-        y_im = torch.zeros_like(y_re)
-        gre = torch.zeros_like(y_re) if g_yre is None else g_yre.contiguous().clone()
-        gim = torch.zeros_like(y_re) if g_yim is None else g_yim.contiguous().clone()
-        with torch_stream(y_re.device):
-            tape = wp.Tape()
-            with tape:
-                _launch_mix(arrs, ins[2].shape[0] > 1, _wp(y_re, gre), _wp(y_im, gim))
-            tape.backward()
-        return tuple(grads)
+        """Dedicated adjoint kernels (one thread per output element, no atomics); the grad
+        w.r.t. H only when asked for (the cached transfers of training need none)."""
+        h_re, h_im, x_re, x_im = ctx.saved_tensors
+        zeros = torch.zeros(h_re.shape[0], h_re.shape[2], h_re.shape[3], dtype=h_re.dtype)
+        gyr = (zeros.to(h_re.device) if g_yre is None else g_yre).contiguous()
+        gyi = (zeros.to(h_re.device) if g_yim is None else g_yim).contiguous()
+        batched = int(x_re.shape[0] > 1)
+        dev = _wp(h_re).device
+        g_hre = g_him = g_xre = g_xim = None
+        with torch_stream(h_re.device):
+            if ctx.needs_input_grad[2] or ctx.needs_input_grad[3]:
+                g_xre, g_xim = torch.empty_like(x_re), torch.empty_like(x_im)
+
+                def xblock(a, b):
+                    bs = slice(a, b) if batched else slice(None)
+                    wp.launch(
+                        _pk._bin_mix_grad_x,
+                        dim=(b - a, *x_re.shape[1:]),
+                        inputs=[_wp(h_re[bs]), _wp(h_im[bs]), _wp(gyr[bs]), _wp(gyi[bs]), batched],
+                        outputs=[_wp(g_xre[a:b]), _wp(g_xim[a:b])],
+                        device=dev,
+                    )
+
+                launch_blocks(x_re.shape[0], dev, xblock)
+            if ctx.needs_input_grad[0] or ctx.needs_input_grad[1]:
+                g_hre, g_him = torch.empty_like(h_re), torch.empty_like(h_im)
+
+                def hblock(a, b):
+                    xs = slice(a, b) if batched else slice(None)
+                    wp.launch(
+                        _pk._bin_mix_grad_h,
+                        dim=(b - a, *h_re.shape[1:]),
+                        inputs=[
+                            _wp(x_re[xs]),
+                            _wp(x_im[xs]),
+                            _wp(gyr[a:b]),
+                            _wp(gyi[a:b]),
+                            batched,
+                        ],
+                        outputs=[_wp(g_hre[a:b]), _wp(g_him[a:b])],
+                        device=dev,
+                    )
+
+                launch_blocks(h_re.shape[0], dev, hblock)
+        return g_hre, g_him, g_xre, g_xim
 
 
 def _launch_mix(arrs, x_batched: bool, y_re: wp.array, y_im: wp.array) -> None:

@@ -33,3 +33,31 @@ def _source_signals(
     psi = spin[r] * theta[r, t]
     for h in range(harmonics.shape[0]):
         x_out[j, t] += amps[q, h] * wp.cos(harmonics[h] * psi + phases[q, h])
+
+
+@wp.kernel
+def _source_signals_grad_theta(
+    # Model:
+    spin: wp.array(dtype=wp.float64),
+    harmonics: wp.array(dtype=wp.float64),
+    amps: wp.array2d(dtype=wp.float64),
+    phases: wp.array2d(dtype=wp.float64),
+    # In:
+    theta: wp.array2d(dtype=wp.float64),
+    gx: wp.array2d(dtype=wp.float64),
+    # Out:
+    g_theta_out: wp.array2d(dtype=wp.float64),
+):
+    """Adjoint of `_source_signals` w.r.t. θ alone (the model's amplitudes and phases
+    frozen): g_θ[r,t] = -Σ_q gx[r*nsrc+q, t] Σ_h amps[q,h]·h·s_r·sin(h·s_r·θ_r(t) +
+    phases[q,h]). One thread per (r, t), no atomics."""
+    r, t = wp.tid()
+    nsrc = amps.shape[0]
+    sr = spin[r]
+    psi = sr * theta[r, t]
+    acc = wp.float64(0.0)
+    for q in range(nsrc):
+        g = gx[r * nsrc + q, t]
+        for h in range(harmonics.shape[0]):
+            acc -= g * amps[q, h] * harmonics[h] * wp.sin(harmonics[h] * psi + phases[q, h])
+    g_theta_out[r, t] = acc * sr

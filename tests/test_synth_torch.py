@@ -35,6 +35,11 @@ def test_source_signals_fn_gradcheck():
     assert torch.autograd.gradcheck(
         lambda t, a, p: st.SourceSignalsFn.apply(t, a, p, spin, harm), (theta, amps, phases)
     )
+    # frozen source model (training): the dedicated θ-only adjoint kernel
+    a0, p0 = amps.detach(), phases.detach()
+    assert torch.autograd.gradcheck(
+        lambda t: st.SourceSignalsFn.apply(t, a0, p0, spin, harm), theta
+    )
 
 
 def test_bin_mix_fn_gradcheck():
@@ -46,6 +51,30 @@ def test_bin_mix_fn_gradcheck():
     X = xr.detach().numpy() + 1j * xi.detach().numpy()
     np.testing.assert_allclose(yr.detach().numpy() + 1j * yi.detach().numpy(), pr.mix_bins(H, X))
     assert torch.autograd.gradcheck(st.BinMixFn.apply, (hr, hi, xr, xi))
+
+
+@pytest.mark.parametrize("batched", [False, True])
+@pytest.mark.parametrize("wrt", ["all", "x", "h"])
+def test_bin_mix_fn_adjoint_kernels(batched, wrt, monkeypatch):
+    """The dedicated adjoint kernels (X shared or per pose; grads only where asked), with
+    the CPU block split over 3 threads for B = 5 poses."""
+    monkeypatch.setenv("DRONESIM_CPU_THREADS", "3")
+    rng = np.random.default_rng(2)
+    hr, hi = (_f64(rng.normal(size=(5, 3, 2, 4)), wrt in ("all", "h")) for _ in range(2))
+    xr, xi = (_f64(rng.normal(size=(5 if batched else 1, 3, 4)), wrt != "h") for _ in range(2))
+    yr, yi = st.BinMixFn.apply(hr, hi, xr, xi)
+    X = xr.detach().numpy() + 1j * xi.detach().numpy()
+    H = hr.detach().numpy() + 1j * hi.detach().numpy()
+    ref = np.einsum("bsmk,bsk->bmk", H, np.broadcast_to(X, (5, *X.shape[1:])))
+    np.testing.assert_allclose(yr.detach().numpy() + 1j * yi.detach().numpy(), ref)
+    args = [t for t in (hr, hi, xr, xi) if t.requires_grad]
+
+    def f(*a):
+        it = iter(a)
+        full = [next(it) if t.requires_grad else t for t in (hr, hi, xr, xi)]
+        return st.BinMixFn.apply(*full)
+
+    assert torch.autograd.gradcheck(f, tuple(args))
 
 
 def test_free_field_transfer_fn_gradcheck():
