@@ -64,6 +64,12 @@ def normalize_device(device) -> torch.device:
     return dev
 
 
+TAPE_ADJOINTS = False
+"""True: SourceSignalsFn and BinMixFn take Warp's generated adjoints on a wp.Tape (the
+reference, and the baseline of benchmarks/localizer_step.py) instead of the dedicated
+adjoint kernels (one thread per output, gradients only where asked)."""
+
+
 class SourceSignalsFn(torch.autograd.Function):
     """x (NROTOR*nsrc, n) = source_signals(theta (4, n), amps, phases); float64.
 
@@ -94,7 +100,7 @@ class SourceSignalsFn(torch.autograd.Function):
     @staticmethod
     def backward(ctx, gx):
         theta, amps, phases, spin, harmonics = ctx.saved_tensors
-        if not (ctx.needs_input_grad[1] or ctx.needs_input_grad[2]):
+        if not (ctx.needs_input_grad[1] or ctx.needs_input_grad[2] or TAPE_ADJOINTS):
             return SourceSignalsFn._grad_theta_only(theta, amps, phases, spin, harmonics, gx)
         g_theta = torch.zeros_like(theta)
         g_amps = torch.zeros_like(amps)
@@ -167,6 +173,8 @@ class BinMixFn(torch.autograd.Function):
     def backward(ctx, g_yre, g_yim):
         """Dedicated adjoint kernels (one thread per output element, no atomics); the grad
         w.r.t. H only when asked for (the cached transfers of training need none)."""
+        if TAPE_ADJOINTS:
+            return BinMixFn._tape_backward(ctx, g_yre, g_yim)
         h_re, h_im, x_re, x_im = ctx.saved_tensors
         zeros = torch.zeros(h_re.shape[0], h_re.shape[2], h_re.shape[3], dtype=h_re.dtype)
         gyr = (zeros.to(h_re.device) if g_yre is None else g_yre).contiguous()
@@ -210,6 +218,24 @@ class BinMixFn(torch.autograd.Function):
 
                 launch_blocks(h_re.shape[0], dev, hblock)
         return g_hre, g_him, g_xre, g_xim
+
+    @staticmethod
+    def _tape_backward(ctx, g_yre, g_yim):
+        """The reference adjoint: Warp's generated adjoint of `_bin_mix`, replayed on a Tape
+        (every input's gradient, accumulated with atomics)."""
+        ins = ctx.saved_tensors
+        grads = [torch.zeros_like(t) for t in ins]
+        arrs = [_wp(t, g) for t, g in zip(ins, grads, strict=True)]
+        y_re = torch.zeros_like(g_yre if g_yre is not None else g_yim)
+        y_im = torch.zeros_like(y_re)
+        gre = torch.zeros_like(y_re) if g_yre is None else g_yre.contiguous().clone()
+        gim = torch.zeros_like(y_re) if g_yim is None else g_yim.contiguous().clone()
+        with torch_stream(y_re.device):
+            tape = wp.Tape()
+            with tape:
+                _launch_mix(arrs, ins[2].shape[0] > 1, _wp(y_re, gre), _wp(y_im, gim))
+            tape.backward()
+        return tuple(grads)
 
 
 def _launch_mix(arrs, x_batched: bool, y_re: wp.array, y_im: wp.array) -> None:

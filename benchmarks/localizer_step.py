@@ -48,14 +48,19 @@ def _time_steps(cfg: LocalizerConfig, device: str, batch: int, steps: int) -> fl
     return (time.perf_counter() - t0) / steps
 
 
-def _time_joint_steps(room_name: str, order: int, batch: int, steps: int) -> tuple[float, float]:
+def _time_joint_steps(
+    room_name: str, order: int, batch: int, steps: int, tape: bool = False
+) -> tuple[float, float]:
     """(first-visit, warm-cache) seconds per joint step with acoustics.synth_torch.MicSynth:
-    synthesize with the current amplitudes, small localizer, backward into both, Adam."""
+    synthesize with the current amplitudes, small localizer, backward into both, Adam.
+    tape: Warp's generated adjoints on a Tape (the baseline) instead of the dedicated ones."""
+    from acoustics import synth_torch
     from acoustics.rooms import load_room, pose_grid
     from acoustics.sources import load_default_source_model
     from acoustics.synth_torch import MicSynth
     from attacks.evaluate import forward_poses
 
+    synth_torch.TAPE_ADJOINTS = tape
     room = load_room(room_name)
     synth = MicSynth(room, load_default_source_model(), order, window=WINDOW)
     poses = torch.as_tensor(pose_grid(room, spacing=0.25, norient=4)[:batch])
@@ -79,6 +84,7 @@ def _time_joint_steps(room_name: str, order: int, batch: int, steps: int) -> tup
     t0 = time.perf_counter()
     for _ in range(steps):
         step()
+    synth_torch.TAPE_ADJOINTS = False
     return first, (time.perf_counter() - t0) / steps
 
 
@@ -109,15 +115,17 @@ def main() -> None:
         print(f"| {size} | {n / 1e6:.1f} M | {dev} | {ms:.1f} | {ps:.0f} | {m:.1f} |")
     if args.micsynth:
         b = args.micsynth_batch
-        first, warm = _time_joint_steps(args.micsynth, args.order, b, args.cpu_steps)
         print()
         print(
-            f"joint step on MicSynth ({args.micsynth}, order {args.order}, batch {b}, small, cpu)"
+            f"joint step on MicSynth ({args.micsynth}, order {args.order}, batch {b}, small, cpu, "
+            f"{torch.get_num_threads()} torch threads); adjoints: dedicated kernels (ours) vs "
+            "Warp's generated adjoints on a wp.Tape (baseline), same process"
         )
-        print("| phase | s/step | poses/s |")
-        print("|---|---|---|")
-        print(f"| first visit of the poses | {first:.2f} | {b / first:.1f} |")
-        print(f"| transfers cached | {warm:.2f} | {b / warm:.1f} |")
+        print("| adjoints | first visit s/step | cached s/step | cached poses/s |")
+        print("|---|---|---|---|")
+        for label, tape in (("Warp Tape (baseline)", True), ("dedicated (ours)", False)):
+            first, warm = _time_joint_steps(args.micsynth, args.order, b, args.cpu_steps, tape)
+            print(f"| {label} | {first:.2f} | {warm:.2f} | {b / warm:.1f} |")
 
 
 if __name__ == "__main__":

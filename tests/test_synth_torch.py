@@ -265,3 +265,21 @@ def test_micsynth_batched_shoebox_path_equals_per_pose_ism():
         st.MicSynth(load_room("office"), m, 1, transfer_path="shoebox")
     with pytest.raises(ValueError, match="transfer_path"):
         st.MicSynth(box_room(), m, 1, transfer_path="fast")
+
+
+def test_dedicated_adjoints_equal_warp_tape_adjoints(monkeypatch):
+    """A joint step's gradients (modulation amplitudes and poses' upstream signals) through
+    the dedicated adjoint kernels equal Warp's generated adjoints on a Tape."""
+    rng = np.random.default_rng(5)
+    m = random_source_model(rng)
+    poses = _f64([[2.5, 2.4, 0.3], [1.9, 3.0, -1.0], [3.1, 2.2, 2.0]])
+    proj = torch.randn(3, NMIC, P, dtype=torch.float64, generator=torch.Generator().manual_seed(2))
+    grads = {}
+    for tape in (False, True):
+        monkeypatch.setattr(st, "TAPE_ADJOINTS", tape)
+        syn = st.MicSynth(box_room(), m, 1, window=P)
+        amp = _f64(rng.normal(size=(4, 10)) * 0.02 if not grads else grads["amp0"], True)
+        grads.setdefault("amp0", amp.detach().clone())
+        (syn(poses, amp) * proj).sum().backward()
+        grads[tape] = amp.grad.clone()
+    torch.testing.assert_close(grads[False], grads[True], rtol=1e-10, atol=1e-12)
