@@ -536,17 +536,28 @@ class MicSynth(torch.nn.Module):
                 self._remember(keys[b], entries[b])
         elif missing:
             for b in missing:
+                # Only the bins not cached yet (the modulation's bins move a little with
+                # every step of A), merged into the pose's entry in bin order.
                 cached = self._cache.get(keys[b])
-                need = bins if cached is None else np.union1d(bins, cached[0])
-                H = propagate.room_transfer(
-                    self.room,
-                    src[b].detach().cpu().numpy(),
-                    mic[b].detach().cpu().numpy(),
-                    propagate.bin_freqs(need),
-                    self.order,
-                    device=self._wp_device if self.room is not None else "cpu",
+                new = bins if cached is None else np.setdiff1d(bins, cached[0])
+                H = torch.as_tensor(
+                    propagate.room_transfer(
+                        self.room,
+                        src[b].detach().cpu().numpy(),
+                        mic[b].detach().cpu().numpy(),
+                        propagate.bin_freqs(new),
+                        self.order,
+                        device=self._wp_device if self.room is not None else "cpu",
+                    ),
+                    dtype=torch.complex128,
+                    device=self.device,
                 )
-                entries[b] = (need, torch.as_tensor(H, dtype=torch.complex128, device=self.device))
+                if cached is not None:
+                    allb = np.concatenate([cached[0], new])
+                    order = np.argsort(allb, kind="stable")
+                    idx = torch.as_tensor(order, device=self.device)
+                    new, H = allb[order], torch.cat([cached[1], H], dim=-1)[..., idx]
+                entries[b] = (new, H)
                 self._remember(keys[b], entries[b])
         out = []
         for need, H in entries:

@@ -283,3 +283,20 @@ def test_dedicated_adjoints_equal_warp_tape_adjoints(monkeypatch):
         (syn(poses, amp) * proj).sum().backward()
         grads[tape] = amp.grad.clone()
     torch.testing.assert_close(grads[False], grads[True], rtol=1e-10, atol=1e-12)
+
+
+def test_transfer_cache_merges_new_bins_exactly():
+    """When the modulation's bins move, only the new bins are computed and merged into the
+    cached pose (in bin order): the transfers equal a fresh computation."""
+    rng = np.random.default_rng(6)
+    m = random_source_model(rng)
+    poses = _f64([[2.5, 2.4, 0.3], [1.9, 3.0, -1.0]])
+    b1 = np.array([8, 16, 24, 40, 41, 42])
+    b2 = np.array([7, 16, 25, 40, 42, 100])
+    syn = st.MicSynth(box_room(), m, 1, window=P)
+    syn.transfer(poses, b1)
+    got = syn.transfer(poses, b2)
+    fresh = st.MicSynth(box_room(), m, 1, window=P).transfer(poses, b2)
+    torch.testing.assert_close(got, fresh, rtol=0, atol=0)
+    key = next(iter(syn._cache))
+    assert np.array_equal(syn._cache[key][0], np.union1d(b1, b2))
