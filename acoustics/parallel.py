@@ -26,10 +26,14 @@ def cpu_threads() -> int:
     return max(1, os.cpu_count() or 1)
 
 
-def launch_blocks(n: int, device, launch: Callable[[int, int], None]) -> None:
+def launch_blocks(
+    n: int, device, launch: Callable[[int, int], None], threads: int | None = None
+) -> None:
     """launch(a, b) for blocks [a, b) covering range(n): one call on a GPU (or with one
-    thread), else one block per CPU thread, run concurrently."""
-    nthr = min(cpu_threads(), n) if wp.get_device(device).is_cpu else 1
+    thread), else one block per CPU thread (`threads`, default `cpu_threads()`), run
+    concurrently."""
+    nthr = cpu_threads() if threads is None else max(1, int(threads))
+    nthr = min(nthr, n) if wp.get_device(device).is_cpu else 1
     if nthr <= 1:
         launch(0, n)
         return

@@ -17,6 +17,7 @@ import numpy as np
 import warp as wp
 
 from acoustics import propagate_kernels as _k
+from acoustics.parallel import launch_blocks
 from dronesim.constants import C_SOUND, FS, WINDOW, P
 
 wp.init()
@@ -359,46 +360,39 @@ class ShoeboxTransfer:
         """Launch `_shoebox_transfer` (src and mics already shifted by -origin).
 
         On the CPU a Warp launch runs on one core; `threads` > 1 splits the batch into
-        that many launches on Python threads (ctypes releases the GIL during a launch).
+        that many launches on a thread pool (`acoustics.parallel.launch_blocks`).
         """
-        B = src.shape[0]
-        if threads <= 1 or B < 2 or self.device != "cpu":
+
+        def block(a, b):
+            sl = slice(a, b)
+            s_, m_, hr, hi = src[sl], mics[sl], h_re[sl], h_im[sl]
             if self.table:
-                S, M = src.shape[1], mics.shape[1]
-                tab = wp.empty((B, S, M, 4 * self.nimage), dtype=self.wt, device=self.device)
+                S, M = s_.shape[1], m_.shape[1]
+                tab = wp.empty((b - a, S, M, 4 * self.nimage), dtype=self.wt, device=self.device)
                 wp.launch(
                     _k._image_table,
-                    dim=(B, S, M, self.nimage),
-                    inputs=[self.nimg, self.gains, self.box, src, mics],
+                    dim=(b - a, S, M, self.nimage),
+                    inputs=[self.nimg, self.gains, self.box, s_, m_],
                     outputs=[tab],
                     device=self.device,
                 )
                 wp.launch(
                     _k._table_transfer,
-                    dim=(B, S, M, runs[0].shape[0]),
+                    dim=(b - a, S, M, runs[0].shape[0]),
                     inputs=[tab, *runs],
-                    outputs=[h_re, h_im],
+                    outputs=[hr, hi],
                     device=self.device,
                 )
                 return
             wp.launch(
                 _k._shoebox_transfer,
-                dim=(B, src.shape[1], mics.shape[1], runs[0].shape[0]),
-                inputs=[self.nimg, self.gains, self.box, src, mics, *runs],
-                outputs=[h_re, h_im],
+                dim=(b - a, s_.shape[1], m_.shape[1], runs[0].shape[0]),
+                inputs=[self.nimg, self.gains, self.box, s_, m_, *runs],
+                outputs=[hr, hi],
                 device=self.device,
             )
-            return
-        from concurrent.futures import ThreadPoolExecutor
 
-        cuts = np.linspace(0, B, min(threads, B) + 1).astype(int)
-        parts = [slice(a, b) for a, b in zip(cuts[:-1], cuts[1:])]
-        with ThreadPoolExecutor(len(parts)) as ex:
-            futures = [
-                ex.submit(self.launch, src[sl], mics[sl], runs, h_re[sl], h_im[sl]) for sl in parts
-            ]
-            for f in futures:
-                f.result()
+        launch_blocks(src.shape[0], self.device, block, threads)
 
     def __call__(self, src: np.ndarray, mics: np.ndarray, bins: np.ndarray) -> np.ndarray:
         """H complex (B, S, M, Kb) for src (B, S, 3) and mics (B, M, 3) [m] (NumPy in/out)."""
