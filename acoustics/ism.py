@@ -380,7 +380,7 @@ def _launch_by_source(
             device=device,
         )
 
-    launch_blocks(S, device, one)
+    launch_blocks(S, device, one, key=kernel)
 
 
 def _uniform_step(freqs: np.ndarray) -> float | None:

@@ -7,6 +7,7 @@ across blocks), which is what the callers guarantee.
 """
 
 import os
+import threading
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 
@@ -14,6 +15,11 @@ import numpy as np
 import warp as wp
 
 _POOLS: dict[int, ThreadPoolExecutor] = {}
+_WARM: set = set()
+"""Call sites (launch's code object, caller's key) that have run once: Warp builds a
+kernel's overload and (re)loads its module on first use, which is not thread-safe, so the
+first call of each site runs its blocks one after another."""
+_WARM_LOCK = threading.Lock()
 
 
 def cpu_threads() -> int:
@@ -27,17 +33,27 @@ def cpu_threads() -> int:
 
 
 def launch_blocks(
-    n: int, device, launch: Callable[[int, int], None], threads: int | None = None
+    n: int, device, launch: Callable[[int, int], None], threads: int | None = None, key=None
 ) -> None:
     """launch(a, b) for blocks [a, b) covering range(n): one call on a GPU (or with one
     thread), else one block per CPU thread (`threads`, default `cpu_threads()`), run
-    concurrently."""
+    concurrently. `key` distinguishes calls of one site that may instantiate different
+    kernel overloads (a dtype): each (site, key) runs its first call's blocks in turn."""
     nthr = cpu_threads() if threads is None else max(1, int(threads))
     nthr = min(nthr, n) if wp.get_device(device).is_cpu else 1
     if nthr <= 1:
         launch(0, n)
         return
     cuts = np.linspace(0, n, nthr + 1).round().astype(int)
+    site = (launch.__code__, key)
+    if site not in _WARM:
+        with _WARM_LOCK:
+            if site not in _WARM:
+                for a, b in zip(cuts[:-1], cuts[1:], strict=True):
+                    if b > a:
+                        launch(int(a), int(b))
+                _WARM.add(site)
+                return
     pool = _POOLS.get(nthr)
     if pool is None:
         pool = _POOLS[nthr] = ThreadPoolExecutor(nthr, thread_name_prefix="warp-cpu")

@@ -392,7 +392,7 @@ class ShoeboxTransfer:
                 device=self.device,
             )
 
-        launch_blocks(src.shape[0], self.device, block, threads)
+        launch_blocks(src.shape[0], self.device, block, threads, key=(self.wt, self.table))
 
     def __call__(self, src: np.ndarray, mics: np.ndarray, bins: np.ndarray) -> np.ndarray:
         """H complex (B, S, M, Kb) for src (B, S, 3) and mics (B, M, 3) [m] (NumPy in/out)."""

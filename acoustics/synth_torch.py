@@ -165,7 +165,7 @@ class BinMixFn(torch.autograd.Function):
             _launch_mix(arrs, batched, _wp(y_re[a:b]), _wp(y_im[a:b]))
 
         with torch_stream(h_re.device):
-            launch_blocks(B, _wp(y_re).device, block)
+            launch_blocks(B, _wp(y_re).device, block, key=h_re.dtype)
         ctx.save_for_backward(h_re, h_im, x_re, x_im)
         return y_re, y_im
 
@@ -196,7 +196,7 @@ class BinMixFn(torch.autograd.Function):
                         device=dev,
                     )
 
-                launch_blocks(x_re.shape[0], dev, xblock)
+                launch_blocks(x_re.shape[0], dev, xblock, key=h_re.dtype)
             if ctx.needs_input_grad[0] or ctx.needs_input_grad[1]:
                 g_hre, g_him = torch.empty_like(h_re), torch.empty_like(h_im)
 
@@ -216,7 +216,7 @@ class BinMixFn(torch.autograd.Function):
                         device=dev,
                     )
 
-                launch_blocks(h_re.shape[0], dev, hblock)
+                launch_blocks(h_re.shape[0], dev, hblock, key=h_re.dtype)
         return g_hre, g_him, g_xre, g_xim
 
     @staticmethod

@@ -102,3 +102,33 @@ def test_dataset_rejects_bad_arguments():
         PoseDataset(room, model, "dev", poses=poses)
     with pytest.raises(ValueError, match="poses"):
         PoseDataset(room, model, "train", poses=poses[:, :2])
+
+
+def test_threaded_first_launch_in_a_fresh_process():
+    """The threaded CPU launches on first use in a fresh process: the table and the fused
+    shoebox kernels, each first launched through launch_blocks with 2 threads, agree. (The
+    first launch of a generic kernel from two threads at once once raced in Warp's overload
+    build, a KeyError in the module's kernel hashes, intermittently; launch_blocks now runs
+    each call site's first call block by block.)"""
+    import subprocess
+    import sys
+
+    code = (
+        "import numpy as np, torch\n"
+        "from acoustics.dataset import DatasetConfig, PoseDataset\n"
+        "from acoustics.rooms import load_room, pose_grid\n"
+        "from acoustics.sources import load_default_source_model\n"
+        "room = load_room('room')\n"
+        "poses = np.asarray(pose_grid(room, spacing=0.5, norient=4))\n"
+        "ds = PoseDataset(room, load_default_source_model(), 'train',\n"
+        "    DatasetConfig(order=1, batch_size=4, shuffle=False), poses=poses,\n"
+        "    dtype=torch.float32, cpu_threads=2)\n"
+        "a = next(iter(ds))[1]\n"
+        "ds._shoebox.table = False  # a second kernel, first used from the threads\n"
+        "b = next(iter(ds))[1]\n"
+        "print(a.shape, float((a - b).abs().max() / a.abs().max()) < 1e-4)\n"
+    )
+    env = dict(__import__("os").environ, DRONESIM_CPU_THREADS="2")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert "torch.Size([4, 8, 12288]) True" in p.stdout
