@@ -13,10 +13,10 @@ run() {  # run NAME SECONDS CMD...: one benchmark, its output in $OUT/NAME.txt
   echo "=== $name: $*" | tee "$OUT/$name.txt"
   timeout "$secs" "$@" 2>&1 | grep -v "^Module \|took .* ms" | tee -a "$OUT/$name.txt"
 }
-run tests 120 python3 -m pytest -q -p no:cacheprovider tests/test_synth_cuda.py \
+run tests 100 python3 -m pytest -q -p no:cacheprovider tests/test_synth_cuda.py \
   tests/test_localizer_train.py -k "cuda or CUDA"
-run acoustics 90 python3 -P benchmarks/acoustics.py --device cuda --batch 512 --nbatch 5 --no-pra \
+run acoustics 75 python3 -P benchmarks/acoustics.py --device cuda --batch 512 --nbatch 5 --no-pra \
   --out "$OUT/acoustics.json"
-run attack 150 python3 -P benchmarks/attack.py --device cuda --n 12575 --batch 1024,4096 \
+run attack 140 python3 -P benchmarks/attack.py --device cuda --n 12575 --batch 1024,4096 \
   --modes fixed,optimized --reps 2
-run localizer 45 python3 -P benchmarks/localizer_step.py --steps 20 --cpu-steps 1
+run localizer 40 python3 -P benchmarks/localizer_step.py --steps 20 --cpu-steps 1
