@@ -338,9 +338,12 @@ def run_attack(
     write_media: bool = True,
     defense=None,
     recover=None,
+    warm_start: Path | None = None,
 ) -> dict:
     """Run universal PGD on `inputs`, write the attack directory, return the summary.
 
+    warm_start: an attack directory (of a smaller budget) whose amplitudes and speaker
+    position PGD starts from instead of its seeded random start.
     defense: a defense the attacker knows (PGD optimizes through it; evaluated too);
     recover: a defense applied only after the attack is found (the paper's recovered
     table: the attacker does not know it). Its errors are reported as `defended_*`."""
@@ -348,6 +351,12 @@ def run_attack(
     out.mkdir(parents=True, exist_ok=True)
     N = inputs.clean.shape[0]
     scale = budget_scale(inputs.clean)
+    init, speaker0 = None, inputs.speaker
+    if warm_start is not None:
+        amps = json.loads((Path(warm_start) / "amplitudes.json").read_text())
+        init = (np.asarray(amps["a"]), None if amps["b"] is None else np.asarray(amps["b"]))
+        if cfg.optimize_location:
+            speaker0 = json.loads((Path(warm_start) / "summary.json").read_text())["speaker"]
     t0 = time.perf_counter()
     if cfg.optimize_location:
         if inputs.sdf is None:
@@ -364,10 +373,11 @@ def run_attack(
         transfer,
         scale,
         cfg,
-        inputs.speaker,
+        np.asarray(speaker0, dtype=np.float64),
         sdf=inputs.sdf,
         defense=defense,
         device=device,
+        init=init,
     )
     seconds = time.perf_counter() - t0
     H = transfer_on_grid(inputs.transfer, N, torch.tensor(res.speaker, dtype=torch.float64))
@@ -391,6 +401,7 @@ def run_attack(
         device=device,
     )
     summary = {
+        "warm_start": None if warm_start is None else Path(warm_start).name,
         "room": inputs.room,
         "source": inputs.source,
         "n_samples": N,

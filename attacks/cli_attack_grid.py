@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
@@ -65,6 +66,28 @@ def grid_cells(betas, gammas, locations, noise_table: bool, base_noise: float = 
     if noise_table:
         cells += [("fixed", b, g, s) for (b, g) in NOISE_CELLS for s in NOISE_SIGMAS]
     return cells
+
+
+def warm_start_for(cell: tuple, out: Path, targeted: bool = False) -> Path | None:
+    """The finished cell to start `cell`'s PGD from: same speaker mode, a budget inside this
+    one (β' ≤ β, γ' ≤ γ, not this cell), the same noise or none, the strongest such attack
+    (largest attacked RMS; smallest target RMS when targeted). Its solution is feasible
+    here, so starting from it keeps the grid monotone in the budget (a random start at a
+    large budget can stall below what a smaller budget reached). None: a random start."""
+    loc, beta, gamma, noise = cell
+    best, best_score = None, -math.inf
+    for path in sorted((Path(out) / "cells").glob("*.json")):
+        r = json.loads(path.read_text())
+        c_loc, c_b, c_g, c_s = r["cell"]
+        if c_loc != loc or c_b > beta or c_g > gamma or c_s not in (noise, 0.0):
+            continue
+        if (c_b, c_g, c_s) == (beta, gamma, noise):
+            continue
+        score = -r["target_rms"] if targeted else r["attacked_rms"]
+        run = Path(out) / "runs" / r["key"]
+        if score > best_score and (run / "amplitudes.json").exists():
+            best, best_score = run, score
+    return best
 
 
 def run_cells(
@@ -229,7 +252,12 @@ def run(args) -> int:
         loc, b, g, s = cell
         cfg = config_from_args(args, b, g, inputs, noise=s, optimize_location=loc == "optimized")
         return run_attack(
-            inputs, cfg, out / "runs" / cell_key(*cell), device=args.device, recover=recover
+            inputs,
+            cfg,
+            out / "runs" / cell_key(*cell),
+            device=args.device,
+            recover=recover,
+            warm_start=warm_start_for(cell, out, targeted=args.target is not None),
         )
 
     cells = grid_cells(args.betas, args.gammas, locations, args.noise_table, args.noise)

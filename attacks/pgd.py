@@ -241,6 +241,7 @@ def universal_pgd(
     *,
     data_gradient: Callable[..., float] | None = None,
     n_total: int | None = None,
+    init: tuple | None = None,
 ) -> AttackResult:
     """Universal PGD over the split (paper eq. 2). Returns the best iterate.
 
@@ -256,6 +257,10 @@ def universal_pgd(
     the leaves' .grad to d/d(·) of sign·Σ_n term_n / (2 n_total) over the whole split (the
     data-parallel attack passes one all-reduce here; `attacks.distributed`). The penalty,
     step rule and early stopping are the same either way.
+
+    init: (a, b) amplitudes [Pa] (nslot, K) (b None for 'sine') to start from instead of the
+    seeded random start, e.g. the solution of a smaller budget (feasible here, so the best
+    iterate is at least as good: a budget sweep stays monotone).
     """
     N, M, n = clean.shape
     N_split = N if n_total is None else int(n_total)
@@ -276,6 +281,14 @@ def universal_pgd(
     if cfg.basis == "sincos":
         v = (0.01 * torch.randn(cfg.nslot, K, generator=gen, dtype=torch.float64)).to(dtype)
         v = v.to(device).requires_grad_(True)
+    if init is not None:
+        a0, b0 = init
+        A0 = scale.amplitude
+        a0 = torch.as_tensor(np.asarray(a0, dtype=np.float64)).reshape(cfg.nslot, K) / A0
+        u = a0.to(dtype).to(device).requires_grad_(True)
+        if v is not None and b0 is not None:
+            b0 = torch.as_tensor(np.asarray(b0, dtype=np.float64)).reshape(cfg.nslot, K) / A0
+            v = b0.to(dtype).to(device).requires_grad_(True)
     with torch.no_grad():
         # Scale the random start to INIT_BUDGET_FRACTION of the budget: a fixed-size start
         # (peak ≈ 0.18 β-units for 83 harmonics) sits 18x over β = 0.01, and the soft penalty
@@ -289,6 +302,8 @@ def universal_pgd(
             INIT_BUDGET_FRACTION * cfg.beta / float(amp_u),
             math.sqrt(INIT_BUDGET_FRACTION * cfg.gamma / float(pow_u)),
         )
+        if init is not None:
+            shrink = 1.0
         for p in (u, v):
             if p is not None:
                 p.mul_(shrink)

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from attacks.cli_attack import AttackInputs, parse_xy, run_attack, scale_xy
-from attacks.cli_attack_grid import cell_key, grid_cells, run_cells, write_tables
+from attacks.cli_attack_grid import cell_key, grid_cells, run_cells, warm_start_for, write_tables
 from attacks.cli_defend import defend
 from attacks.perturbation import free_field_transfer
 from attacks.pgd import PGDConfig
@@ -143,3 +143,29 @@ def test_recover_defense_does_not_change_the_attack(inputs, tmp_path):
     res = {cell_key("fixed", 1.0, 2.0, 0.0): rec | {"cell": ["fixed", 1.0, 2.0, 0.0]}}
     write_tables(res, tmp_path, (1.0,), (2.0,), ("fixed",))
     assert f"{rec['defended_rms']:.4f}" in (tmp_path / "grid.md").read_text()
+
+
+def test_warm_start_picks_the_strongest_cell_inside_the_budget(tmp_path):
+    """warm_start_for: same speaker mode, β' ≤ β and γ' ≤ γ (not the cell itself), noise
+    equal or none, the largest attacked RMS (smallest target RMS when targeted)."""
+    cells = {
+        ("fixed", 0.1, 0.5, 0.0): dict(attacked_rms=0.20, target_rms=0.5),
+        ("fixed", 0.5, 0.5, 0.0): dict(attacked_rms=0.30, target_rms=0.6),
+        ("fixed", 0.5, 2.0, 0.0): dict(attacked_rms=0.90, target_rms=0.1),  # γ too large
+        ("optimized", 0.1, 0.5, 0.0): dict(attacked_rms=0.95, target_rms=0.1),  # other mode
+        ("fixed", 0.1, 0.25, 0.05): dict(attacked_rms=0.99, target_rms=0.05),  # other noise
+    }
+    (tmp_path / "cells").mkdir()
+    for cell, r in cells.items():
+        key = cell_key(*cell)
+        (tmp_path / "cells" / f"{key}.json").write_text(json.dumps(r | {"cell": cell, "key": key}))
+        (tmp_path / "runs" / key).mkdir(parents=True)
+        (tmp_path / "runs" / key / "amplitudes.json").write_text("{}")
+    got = warm_start_for(("fixed", 1.0, 1.0, 0.0), tmp_path)
+    assert got == tmp_path / "runs" / cell_key("fixed", 0.5, 0.5, 0.0)
+    got = warm_start_for(("fixed", 1.0, 1.0, 0.0), tmp_path, targeted=True)
+    assert got == tmp_path / "runs" / cell_key("fixed", 0.1, 0.5, 0.0)
+    assert warm_start_for(("fixed", 0.1, 0.5, 0.0), tmp_path) is None  # only itself fits
+    assert warm_start_for(("fixed", 0.5, 0.5, 0.1), tmp_path) == tmp_path / "runs" / cell_key(
+        "fixed", 0.5, 0.5, 0.0
+    )

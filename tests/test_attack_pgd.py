@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from attacks.perturbation import basis_freqs, budget_scale, free_field_transfer
-from attacks.pgd import PGDConfig, attack_loss, evaluate, universal_pgd
+from attacks.pgd import PGDConfig, attack_loss, evaluate, penalty, universal_pgd
 from tests.test_attack_doubles import ROOM, TinyLocalizer, box_sdf, fit_tiny, scenario
 
 SOFT_BUDGET_SLACK = 0.25
@@ -37,10 +37,29 @@ def test_untargeted_pgd_increases_error_within_soft_budget(setup):
     assert ev["attacked_rms"] > 1.5 * ev["clean_rms"]
     assert ev["peak_beta_units"][0] <= cfg.beta * (1 + SOFT_BUDGET_SLACK)
     assert ev["power_gamma_units"][0] <= cfg.gamma * (1 + SOFT_BUDGET_SLACK)
-    # history objective is monotone at the kept iterate: best is the max
-    assert max(h["objective"] for h in res.history) == pytest.approx(
-        max(h["objective"] for h in res.history)
+    # the returned iterate is the best one: its objective (MSE minus the penalty, the
+    # attacker's side) is the largest in the history
+    pen = penalty(a.double(), None, scale, cfg)[0].item()
+    assert ev["attacked_rms"] ** 2 - pen == pytest.approx(
+        max(h["objective"] for h in res.history), rel=1e-4
     )
+
+
+def test_warm_start_from_a_smaller_budget_is_never_worse(setup):
+    """Started from a smaller budget's solution (feasible at the larger one), PGD at the
+    larger budget ends at least as strong, even when it stops at once."""
+    model, clean, yaw, truth, mics, scale, spk, H = setup
+    small = PGDConfig(beta=0.1, gamma=0.25, iterations=30, batch_size=8, patience=30)
+    r0 = universal_pgd(model, clean, yaw, truth, H, scale, small, spk)
+    big = PGDConfig(beta=1.0, gamma=2.0, iterations=2, batch_size=8, patience=1)
+    r1 = universal_pgd(model, clean, yaw, truth, H, scale, big, spk, init=(r0.a, None))
+    ev = {
+        k: evaluate(model, clean, yaw, truth, H, torch.tensor(r.a, dtype=clean.dtype), None, scale)
+        for k, r in (("small", r0), ("big", r1))
+    }
+    assert ev["big"]["attacked_rms"] >= ev["small"]["attacked_rms"] * (1 - 1e-6)
+    # its first iterate is the start itself: the same MSE, no penalty at the larger budget
+    assert r1.history[0]["mse"] == pytest.approx(ev["small"]["attacked_rms"] ** 2, rel=1e-4)
 
 
 def test_budget_binds_small_beta(setup):
