@@ -27,8 +27,7 @@ import time
 import numpy as np
 import torch
 
-from acoustics.rooms import load_room
-from attacks.perturbation import basis_freqs, budget_scale, speaker_transfer
+from attacks.perturbation import basis_freqs, budget_scale, free_field_transfer, speaker_transfer
 from attacks.pgd import PGDConfig, universal_pgd
 from dronesim.constants import FLIGHT_HEIGHT, MIC_RADIUS, NMIC, WINDOW, P
 
@@ -45,7 +44,17 @@ def make_model(device: str):
     return model, "attacks.localizer paper (41.2 M parameters)"
 
 
-def make_transfer():
+def load_room(name):
+    from acoustics.rooms import load_room as _load  # lazy: the free-field path needs no Warp
+
+    return _load(name)
+
+
+def make_transfer(kind: str = "ism"):
+    if kind == "free-field":
+        # For `fixed` the transfer is computed once, outside the timed iteration, so its
+        # values do not change the cost; for `optimized` this is NOT the room's cost.
+        return free_field_transfer, "free field (torch only; for `optimized` not the ISM cost)"
     room = load_room("room")
 
     def tf(pos, mics):
@@ -81,7 +90,7 @@ def child(args) -> dict:
     truth = torch.rand(N, 2, device=dev)
     scale = budget_scale(clean[:64].cpu())
     spk = np.array([2.5, 2.5, 0.3])
-    tf, tname = make_transfer()
+    tf, tname = make_transfer(args.transfer)
     cfg = PGDConfig(
         beta=1.0,
         gamma=2.0,
@@ -177,6 +186,12 @@ def main():
     ap.add_argument("--window", type=int, default=WINDOW)
     ap.add_argument("--reps", type=int, default=2)
     ap.add_argument("--baseline-n", type=int, default=0, help="N for the baseline (0 = --n)")
+    ap.add_argument(
+        "--transfer",
+        choices=("ism", "free-field"),
+        default="ism",
+        help="speaker transfer (free-field: torch only, no Warp; exact cost for `fixed`)",
+    )
     ap.add_argument("--child-mode", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child_mode:
@@ -203,6 +218,8 @@ def main():
                 str(args.window),
                 "--reps",
                 str(args.reps),
+                "--transfer",
+                args.transfer,
             ]
             env = dict(os.environ, PYTHONPATH=os.environ.get("PYTHONPATH", "."))
             p = subprocess.run(cmd, capture_output=True, text=True, env=env)
