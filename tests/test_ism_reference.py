@@ -69,13 +69,15 @@ def test_nufft_tolerance_is_met(tol):
         ism.transfer_functions_images(im, f, method="nufft", nufft_tol=0.0)
 
 
-def test_cpu_thread_split_is_bit_identical(monkeypatch):
+@pytest.mark.parametrize("name", ["room", "office"])
+def test_cpu_thread_split_is_bit_identical(name, monkeypatch):
     """Launching the kernels over blocks of sources from a thread pool writes every pair
-    from one thread, as the single launch does: the same bits."""
-    room = load_room("room")
+    from one thread, as the single launch does: the same bits (a shoebox lattice and a
+    polygon room's visibility-checked images)."""
+    room = load_room(name)
     rng = np.random.default_rng(1)
-    src = np.c_[rng.uniform(0.5, 4.5, (7, 2)), rng.uniform(0.5, 2.5, 7)]
-    mic = np.c_[rng.uniform(0.5, 4.5, (3, 2)), rng.uniform(0.5, 2.5, 3)]
+    src = np.c_[rng.uniform(2.2, 4.5, (7, 2)), rng.uniform(0.5, 2.5, 7)]
+    mic = np.c_[rng.uniform(2.2, 4.5, (3, 2)), rng.uniform(0.5, 2.5, 3)]
     im = ism.build_images(room, src, mic, 4)
     f = 23.4375 * np.arange(1, 60)
     out = {}
