@@ -131,6 +131,12 @@ def add_arguments(p) -> None:
     p.add_argument("--beta", type=float, required=True, help="amplitude bound (β units)")
     p.add_argument("--gamma", type=float, required=True, help="power bound (γ units)")
     add_attack_arguments(p)
+    p.add_argument(
+        "--warm-start",
+        default=None,
+        metavar="DIR",
+        help="start PGD from this attack directory's amplitudes (e.g. a smaller budget's)",
+    )
     p.add_argument("--out", required=True, help="output directory")
 
 
@@ -485,9 +491,21 @@ def run_attack(
 
 
 def run(args) -> int:
+    warm = None
+    if getattr(args, "warm_start", None):
+        warm = Path(args.warm_start)
+        for f in ("amplitudes.json", "summary.json"):
+            if not (warm / f).exists():
+                raise ValueError(f"--warm-start {warm}: {f} missing (not an attack directory)")
+        got = json.loads((warm / "amplitudes.json").read_text())
+        if (got.get("b") is not None) != (args.basis == "sincos"):
+            raise ValueError(
+                f"--warm-start {warm} holds a {'sincos' if got.get('b') else 'sine'} attack, "
+                f"this one is --basis {args.basis}"
+            )
     inputs = load_inputs(args)
     cfg = config_from_args(args, args.beta, args.gamma, inputs)
-    summary = run_attack(inputs, cfg, Path(args.out), device=args.device)
+    summary = run_attack(inputs, cfg, Path(args.out), device=args.device, warm_start=warm)
     meta = {
         "model": str(Path(args.model).resolve()),
         "room": args.room,

@@ -11,6 +11,7 @@ from attacks.cli_attack_grid import cell_key, grid_cells, run_cells, warm_start_
 from attacks.cli_defend import defend
 from attacks.perturbation import free_field_transfer
 from attacks.pgd import PGDConfig
+from dronesim.cli import main
 from tests.test_attack_doubles import ROOM, TinyLocalizer, box_sdf, fit_tiny, scenario
 
 N_WIN = 1536
@@ -169,3 +170,19 @@ def test_warm_start_picks_the_strongest_cell_inside_the_budget(tmp_path):
     assert warm_start_for(("fixed", 0.5, 0.5, 0.1), tmp_path) == tmp_path / "runs" / cell_key(
         "fixed", 0.5, 0.5, 0.0
     )
+
+
+def test_warm_started_attack_is_at_least_its_start(inputs, tmp_path):
+    """run_attack(warm_start=DIR) starts from DIR's amplitudes (a smaller budget): the larger
+    budget ends at least as strong and names its start; the CLI refuses a directory that is
+    not an attack, or of the other basis, by name."""
+    small = PGDConfig(beta=0.1, gamma=0.25, iterations=8, patience=8, batch_size=12, lr=0.05)
+    s0 = run_attack(inputs, small, tmp_path / "small", write_media=False)
+    big = PGDConfig(beta=1.0, gamma=2.0, iterations=2, patience=1, batch_size=12, lr=0.05)
+    s1 = run_attack(inputs, big, tmp_path / "big", write_media=False, warm_start=tmp_path / "small")
+    assert s1["warm_start"] == "small"
+    assert s1["attacked_rms"] >= s0["attacked_rms"] * (1 - 1e-6)
+    base = ["attack", "--model", "m.pt", "--room", "room", "--beta", "1", "--gamma", "2"]
+    assert main([*base, "--warm-start", str(tmp_path), "--out", str(tmp_path / "x")]) == 2
+    sincos = [*base, "--basis", "sincos", "--warm-start", str(tmp_path / "small")]
+    assert main([*sincos, "--out", str(tmp_path / "y")]) == 2
