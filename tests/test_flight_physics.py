@@ -209,3 +209,36 @@ def test_closed_loop_hover_keeps_a_momentum_neutral_shift(quad):
     realized = sch.delta / ONE_SAMPLE + log.schedule_deviation_samples()[-1]
     assert np.all(np.abs(realized - j) < 0.1 * abs(j))
     assert np.abs(log.pos - log.pos[0]).max() < 0.01
+
+
+def test_rotor_differential_modulation_pulls_phases_apart_collective_does_not(quad):
+    """Why a learned modulation's rotor phases leave the schedule in hover (docs/flight.md):
+    per-rotor modulation torques the body (rotor-acceleration reaction in yaw, thrust ripple
+    in roll and pitch), the attitude loop answers with differential speed corrections, and
+    their integral moves the rotors apart, by an amount linear in A. The same modulation on
+    every rotor exerts no torque: the rotors stay together and only drift collectively, at
+    the first-order mean-thrust rate <φ'²>/(2Ω) (a time shift of the whole drone sound)."""
+    from dronesim.constants import SAMPLES_PER_REV, P
+    from dronesim.schedule import SineSchedule
+
+    rng = np.random.default_rng(3)
+    A = rng.uniform(-0.3, 0.3, size=(4, 10))
+    T = 2.0
+
+    def deviation(a):
+        log = run_episode(SineSchedule(a), duration=T, quad=quad)
+        return log.schedule_deviation_samples()[-1]
+
+    d1, d_half = deviation(A), deviation(0.5 * A)
+    spread = d1.max() - d1.min()
+    assert spread > 50.0  # samples apart after 2 s (measured ~300 for the shipped model's A)
+    assert (d_half.max() - d_half.min()) == pytest.approx(0.5 * spread, rel=0.2)  # linear in A
+    row = A.mean(axis=0)
+    dc = deviation(np.tile(row, (4, 1)))
+    assert dc.max() - dc.min() < 1e-6 * spread
+    w = 2 * np.pi * FS / P
+    mean_sq = w**2 / 2 * np.sum(row**2)  # <φ'²> of the sine basis
+    predicted = -mean_sq / (2 * OMEGA) * T * SAMPLES_PER_REV / (2 * np.pi)
+    # first order in A (measured -7.1 vs -5.8 samples here: the controller's own higher-order
+    # response adds to it), so a loose relative tolerance
+    assert dc.mean() == pytest.approx(predicted, rel=0.3)
