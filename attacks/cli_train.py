@@ -42,6 +42,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lr-localizer", type=float, help="default: 1e-5 paper, 1e-3 small")
     p.add_argument("--lr-modulation", type=float, default=0.05)
     p.add_argument("--freeze-modulation", action="store_true", help="keep A = 0 (baseline)")
+    p.add_argument(
+        "--collective-modulation",
+        action="store_true",
+        help="one modulation shared by all rotors (no body torque: phases hold in flight)",
+    )
     p.add_argument("--rate-limit", type=float, default=DEFAULT_RATE_LIMIT, help="peak φ' [rad/s]")
     p.add_argument(
         "--accel-limit", type=float, default=DEFAULT_ACCEL_LIMIT, help="peak φ'' [rad/s²]"
@@ -65,6 +70,7 @@ def training_setup(args: argparse.Namespace, device: str):
         "split_seed": args.split_seed,
         "lr_modulation": args.lr_modulation,
         "train_modulation": not args.freeze_modulation,
+        "collective_modulation": getattr(args, "collective_modulation", False),
         "rate_limit": getattr(args, "rate_limit", DEFAULT_RATE_LIMIT),
         "accel_limit": getattr(args, "accel_limit", DEFAULT_ACCEL_LIMIT),
     }

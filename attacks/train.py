@@ -87,6 +87,10 @@ class TrainConfig:
     """accel_limit: peak |φ''| allowed before the soft penalty acts [rad/s²]."""
     penalty_weight: float = 1.0
     """penalty_weight: weight of the kinematic penalty against the MSE."""
+    collective_modulation: bool = False
+    """collective_modulation: one modulation row shared by the 4 rotors (projected after
+    every step). It exerts no torque on the body, so in hover the rotors keep their
+    relative phases (docs/flight.md); per-rotor modulation is the paper's."""
     seed: int = 0
     """seed: seeds model init, A init, batch order (torch, numpy and python RNGs)."""
     split_seed: int = 0
@@ -411,6 +415,8 @@ def train(
     model = Localizer(loc_cfg).to(device=device, dtype=dtype)
     if cfg.train_modulation:
         init = cfg.init_amplitude_std * torch.randn(NROTOR, NMOD, dtype=torch.float64)
+        if cfg.collective_modulation:
+            init = init.mean(0, keepdim=True).expand(NROTOR, NMOD) * math.sqrt(NROTOR)
     else:
         init = torch.zeros(NROTOR, NMOD, dtype=torch.float64)
     amplitudes = torch.nn.Parameter(init.to(device=device, dtype=dtype))
@@ -479,6 +485,9 @@ def train(
             opt_loc.step()
             if cfg.train_modulation:
                 opt_mod.step()
+                if cfg.collective_modulation:  # project onto equal rows
+                    with torch.no_grad():
+                        amplitudes.copy_(amplitudes.mean(0, keepdim=True).expand_as(amplitudes))
             sum_mse += mse.item() * idx.numel()
             sum_pen += pen.item() * idx.numel()
             if log and (step + 1) % max(1, steps // 10) == 0 and steps > 1:

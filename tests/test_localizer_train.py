@@ -282,6 +282,17 @@ def test_resume_equals_uninterrupted(tmp_path):
         _train(tmp_path / "cut", 3, resume=True, seed=9)
 
 
+def test_collective_modulation_keeps_one_row_and_still_learns_it(tmp_path):
+    """--collective-modulation: the 4 rotors share one modulation row from the start to the
+    end of training (projected after each step), and that row is trained."""
+    res = _train(tmp_path / "coll", 2, collective_modulation=True)
+    A = res.amplitudes
+    assert torch.equal(A, A[:1].expand_as(A))
+    seeded = _train(tmp_path / "coll0", 0, collective_modulation=True).amplitudes
+    assert torch.equal(seeded, seeded[:1].expand_as(seeded))
+    assert (A - seeded).abs().max() > 1e-4
+
+
 def test_time_budget_stops_on_a_checkpoint_and_resume_finishes(tmp_path):
     poses = _poses()
     args = (BoxRoomFixtureSynth(), poses, _meta(poses), _tiny_cfg())
