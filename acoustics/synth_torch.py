@@ -130,6 +130,7 @@ class SourceSignalsFn(torch.autograd.Function):
         gx = gx.contiguous()
         nsrc = amps.shape[0]
         ins = [_wp(harmonics), _wp(amps), _wp(phases)]
+        dev = _wp(theta).device
 
         def block(a, b):
             wp.launch(
@@ -137,11 +138,11 @@ class SourceSignalsFn(torch.autograd.Function):
                 dim=(b - a, theta.shape[1]),
                 inputs=[_wp(spin[a:b]), *ins, _wp(theta[a:b]), _wp(gx[a * nsrc : b * nsrc])],
                 outputs=[_wp(g_theta[a:b])],
-                device=str(wp.device_from_torch(theta.device)),
+                device=dev,
             )
 
         with torch_stream(theta.device):
-            launch_blocks(NROTOR, str(wp.device_from_torch(theta.device)), block)
+            launch_blocks(NROTOR, dev, block)
         return g_theta, None, None, None, None
 
 
@@ -176,9 +177,9 @@ class BinMixFn(torch.autograd.Function):
         if TAPE_ADJOINTS:
             return BinMixFn._tape_backward(ctx, g_yre, g_yim)
         h_re, h_im, x_re, x_im = ctx.saved_tensors
-        zeros = torch.zeros(h_re.shape[0], h_re.shape[2], h_re.shape[3], dtype=h_re.dtype)
-        gyr = (zeros.to(h_re.device) if g_yre is None else g_yre).contiguous()
-        gyi = (zeros.to(h_re.device) if g_yim is None else g_yim).contiguous()
+        g_any = g_yre if g_yre is not None else g_yim  # autograd passes at least one
+        gyr = (torch.zeros_like(g_any) if g_yre is None else g_yre).contiguous()
+        gyi = (torch.zeros_like(g_any) if g_yim is None else g_yim).contiguous()
         batched = int(x_re.shape[0] > 1)
         dev = _wp(h_re).device
         g_hre = g_him = g_xre = g_xim = None

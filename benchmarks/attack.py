@@ -44,17 +44,13 @@ def make_model(device: str):
     return model, "attacks.localizer paper (41.2 M parameters)"
 
 
-def load_room(name):
-    from acoustics.rooms import load_room as _load  # lazy: the free-field path needs no Warp
-
-    return _load(name)
-
-
 def make_transfer(kind: str = "ism"):
     if kind == "free-field":
         # For `fixed` the transfer is computed once, outside the timed iteration, so its
         # values do not change the cost; for `optimized` this is NOT the room's cost.
         return free_field_transfer, "free field (torch only; for `optimized` not the ISM cost)"
+    from acoustics.rooms import load_room  # lazy: the free-field path needs no Warp
+
     room = load_room("room")
 
     def tf(pos, mics):

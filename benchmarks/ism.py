@@ -32,6 +32,7 @@ import time
 import numpy as np
 
 from acoustics import ism
+from acoustics.parallel import cpu_threads
 from acoustics.rooms import load_room
 from dronesim.constants import (
     FLIGHT_HEIGHT,
@@ -196,7 +197,7 @@ def main():
     print(
         f"ours on {args.device}; machine: {cpu}, {os.cpu_count()} CPUs "
         f"(shared), {platform.python_implementation()} {platform.python_version()}; "
-        f"CPU kernel threads {ism.cpu_threads()}; matched = nufft_tol {MATCHED_TOL:g}"
+        f"CPU kernel threads {cpu_threads()}; matched = nufft_tol {MATCHED_TOL:g}"
     )
     hdr = (
         "room",
