@@ -43,6 +43,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lr-modulation", type=float, default=0.05)
     p.add_argument("--freeze-modulation", action="store_true", help="keep A = 0 (baseline)")
     p.add_argument(
+        "--modulation-warmup",
+        type=int,
+        default=0,
+        metavar="EPOCHS",
+        help="first EPOCHS epochs train the localizer on the frozen random initial A",
+    )
+    p.add_argument(
         "--collective-modulation",
         action="store_true",
         help="one modulation shared by all rotors (no body torque: phases hold in flight)",
@@ -71,6 +78,7 @@ def training_setup(args: argparse.Namespace, device: str):
         "lr_modulation": args.lr_modulation,
         "train_modulation": not args.freeze_modulation,
         "collective_modulation": getattr(args, "collective_modulation", False),
+        "modulation_warmup": getattr(args, "modulation_warmup", 0),
         "rate_limit": getattr(args, "rate_limit", DEFAULT_RATE_LIMIT),
         "accel_limit": getattr(args, "accel_limit", DEFAULT_ACCEL_LIMIT),
     }

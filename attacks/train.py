@@ -30,7 +30,7 @@ from attacks.checkpoint import (
     read_checkpoint,
     save_checkpoint,
 )
-from attacks.evaluate import SignalSource, forward_poses, predict, scale_xy, scaled_rms
+from attacks.evaluate import SignalSource, forward_poses, scale_xy, scaled_rms
 from attacks.localizer import Localizer, LocalizerConfig
 from dronesim.constants import FS, MIC_RADIUS, NMIC, NMOD, NROTOR, OMEGA, P
 
@@ -87,6 +87,14 @@ class TrainConfig:
     """accel_limit: peak |φ''| allowed before the soft penalty acts [rad/s²]."""
     penalty_weight: float = 1.0
     """penalty_weight: weight of the kinematic penalty against the MSE."""
+    modulation_warmup: int = 0
+    """modulation_warmup: epochs at the start during which A stays at its (random, seeded)
+    initialization and only the localizer learns; joint training follows. A localizer that
+    has not learned yet gives A no useful gradient, while Adam still moves every A_iτ by
+    about lr_modulation per step, so the input changes under it faster than it learns: in
+    `office` and `apartment` joint training from step 0 stayed at the mean predictor,
+    while a localizer trained on a frozen random A localized (docs/localizer.md). Frozen
+    epochs also reuse the synthesized windows (`FrozenWindows`), so they cost little."""
     collective_modulation: bool = False
     """collective_modulation: one modulation row shared by the 4 rotors (projected after
     every step). It exerts no torque on the body, so in hover the rotors keep their
@@ -106,6 +114,8 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.epochs < 0 or self.batch < 1:
             raise ValueError(f"epochs must be >= 0 and batch >= 1, got {self.epochs}, {self.batch}")
+        if self.modulation_warmup < 0:
+            raise ValueError(f"modulation_warmup must be >= 0, got {self.modulation_warmup}")
         for name in ("lr_localizer", "lr_modulation", "rate_limit", "accel_limit"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"TrainConfig.{name} must be > 0, got {getattr(self, name)}")
@@ -122,8 +132,11 @@ class TrainConfig:
 
     @staticmethod
     def from_dict(d: dict) -> "TrainConfig":
-        """Inverse of `to_dict`."""
+        """Inverse of `to_dict` (a checkpoint written before a field existed gets its
+        default, which is what that run used)."""
         d = dict(d)
+        d.setdefault("modulation_warmup", 0)
+        d.setdefault("collective_modulation", False)
         d["split"] = tuple(d["split"])
         return TrainConfig(**d)
 
@@ -360,6 +373,62 @@ def _seed_all(seed: int) -> None:
     random.seed(seed)
 
 
+def window_cache_bytes() -> int:
+    """Memory cap of `FrozenWindows` [bytes]: DRONESIM_WINDOW_CACHE_GB (default 4)."""
+    gb = os.environ.get("DRONESIM_WINDOW_CACHE_GB", "4")
+    try:
+        value = float(gb)
+    except ValueError:
+        raise ValueError(f"DRONESIM_WINDOW_CACHE_GB must be a number, got {gb!r}") from None
+    if value < 0:
+        raise ValueError(f"DRONESIM_WINDOW_CACHE_GB must be >= 0, got {value}")
+    return int(value * 2**30)
+
+
+class FrozenWindows:
+    """Synthesized windows of a pose grid, kept while the modulation is frozen.
+
+    With A fixed (the warm-up epochs, or the frozen baseline) each pose's window is a pure
+    function of the pose, so it is synthesized once, stored in the model's dtype, and
+    reused: every later step costs only the localizer. `windows(idx, amplitudes)` returns
+    exactly `synth(poses[idx], amplitudes).to(dtype)` (the synthesis is per pose, so
+    batch composition does not change a window; tests/test_localizer_train.py checks the
+    training result is the same with and without). A noisy source (`synth.noise > 0`)
+    draws fresh noise each call and is never cached; neither is a grid past `max_bytes`.
+    """
+
+    def __init__(self, synth, poses_t: torch.Tensor, dtype: torch.dtype, max_bytes: int):
+        self.synth, self.poses_t, self.dtype = synth, poses_t, dtype
+        self.max_bytes = max_bytes
+        self.enabled = not getattr(synth, "noise", 0.0)
+        self._key: bytes | None = None
+        self._store: dict[int, torch.Tensor] = {}
+        self._bytes = 0
+
+    def windows(self, idx: torch.Tensor, amplitudes: torch.Tensor) -> torch.Tensor:
+        """(B, nmic, window) windows of poses_t[idx] for the frozen `amplitudes`."""
+        a = amplitudes.detach()
+        if not self.enabled:
+            return self.synth(self.poses_t[idx], a).to(self.dtype)
+        key = a.cpu().numpy().tobytes()
+        if key != self._key:
+            self._key, self._store, self._bytes = key, {}, 0
+        ids = idx.tolist()
+        missing = [i for i in dict.fromkeys(ids) if i not in self._store]
+        if missing:
+            new = self.synth(self.poses_t[torch.as_tensor(missing, device=idx.device)], a)
+            new = new.to(self.dtype)
+            if self._bytes + new.numel() * new.element_size() > self.max_bytes:
+                if len(missing) == len(ids):  # nothing to combine: no need to keep it
+                    return new
+                fetched = dict(zip(missing, new))
+                return torch.stack([self._store.get(i, fetched.get(i)) for i in ids])
+            for i, w in zip(missing, new):
+                self._store[i] = w
+            self._bytes += new.numel() * new.element_size()
+        return torch.stack([self._store[i] for i in ids])
+
+
 def _tensorboard(out: Path):
     try:
         from torch.utils.tensorboard import SummaryWriter
@@ -463,8 +532,10 @@ def train(
         f"training {model.num_parameters()} parameters on {n_train} poses "
         f"({steps} steps/epoch), val {val_idx.numel()}, test {len(splits['test'])}"
     )
+    frozen_windows = FrozenWindows(synth, poses_t, dtype, window_cache_bytes())
     for epoch in range(start_epoch, cfg.epochs):
         t0 = time.perf_counter()
+        frozen = not cfg.train_modulation or epoch < cfg.modulation_warmup
         model.train()
         perm = torch.randperm(n_train, generator=shuffle).to(device)
         sum_mse = sum_pen = 0.0
@@ -473,17 +544,20 @@ def train(
             if idx.numel() < 2:  # the input standardization needs two samples
                 continue
             p = poses_t[idx]
-            pred = forward_poses(model, synth, p, amplitudes)
+            if frozen:  # A does not move this epoch: reuse the synthesized windows
+                pred = model(frozen_windows.windows(idx, amplitudes), p[:, 2].to(dtype))
+            else:
+                pred = forward_poses(model, synth, p, amplitudes)
             mse = ((pred - targets[idx]) ** 2).mean()
             pen, _, _ = modulation_penalty(
                 amplitudes, cfg.rate_limit, cfg.accel_limit, cfg.fs, cfg.P
             )
-            loss = mse + cfg.penalty_weight * pen if cfg.train_modulation else mse
+            loss = mse if frozen else mse + cfg.penalty_weight * pen
             opt_loc.zero_grad(set_to_none=True)
             opt_mod.zero_grad(set_to_none=True)
             loss.backward()
             opt_loc.step()
-            if cfg.train_modulation:
+            if not frozen:
                 opt_mod.step()
                 if cfg.collective_modulation:  # project onto equal rows
                     with torch.no_grad():
@@ -498,7 +572,7 @@ def train(
             _, peak_rate, peak_accel = modulation_penalty(
                 amplitudes, cfg.rate_limit, cfg.accel_limit, cfg.fs, cfg.P
             )
-        val = _val_rms(model, synth, poses_t, targets, val_idx, amplitudes, cfg.batch)
+        val = _val_rms(model, frozen_windows, targets, val_idx, amplitudes, cfg.batch)
         n_seen = n_train - (1 if n_train % cfg.batch == 1 else 0)
         row = {
             "epoch": epoch + 1,
@@ -580,9 +654,20 @@ def train(
     return TrainResult(model, amp, rows, splits, report)
 
 
-def _val_rms(model, synth, poses_t, targets, idx, amplitudes, batch) -> tuple[float, float]:
+@torch.no_grad()
+def _val_rms(model, windows: FrozenWindows, targets, idx, amplitudes, batch):
+    """Mean and std of the scaled RMS over poses idx, as `evaluate.predict` computes it
+    (eval mode, batches of `batch`), through the window store (A is fixed here)."""
     if idx.numel() == 0:
         return (float("nan"), float("nan"))
-    pred = predict(model, synth, poses_t[idx], amplitudes.detach(), batch)
+    was_training = model.training
+    model.eval()
+    pred = torch.cat(
+        [
+            model(windows.windows(b, amplitudes), windows.poses_t[b, 2].to(windows.dtype))
+            for b in torch.split(idx, batch)
+        ]
+    )
+    model.train(was_training)
     e = scaled_rms(pred.double(), targets[idx].double())
     return float(e.mean()), float(e.std(unbiased=False))

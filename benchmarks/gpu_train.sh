@@ -16,6 +16,8 @@ NORIENT=${NORIENT:-16}
 ORDER=${ORDER:-2}
 DEVICE=${DEVICE:-cuda}
 SMALL_EPOCHS=${SMALL_EPOCHS:-60}
+SMALL_WARMUP=${SMALL_WARMUP:-40}   # epochs on the frozen random A first (docs/localizer.md)
+SMALL_LR_MOD=${SMALL_LR_MOD:-0.005}
 PAPER_EPOCHS=${PAPER_EPOCHS:-80}
 ROOMS=${ROOMS:-"room office apartment"}
 mkdir -p "$OUT" "$RUNS"
@@ -41,7 +43,8 @@ nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$OUT/gpu.t
 one room_paper room --size paper --epochs "$PAPER_EPOCHS" &
 one room_paper_lr1e-4 room --size paper --epochs "$PAPER_EPOCHS" --lr-localizer 1e-4 &
 for r in $ROOMS; do
-  one "${r}_small" "$r" --size small --epochs "$SMALL_EPOCHS" &
+  one "${r}_small" "$r" --size small --epochs "$SMALL_EPOCHS" \
+    --modulation-warmup "$SMALL_WARMUP" --lr-modulation "$SMALL_LR_MOD" &
 done
 wait
 # What comes back: the small models, and one archive of every log, report and evaluation.

@@ -22,6 +22,7 @@ from attacks.evaluate import evaluate, locate, scale_xy, unscale_xy, write_evalu
 from attacks.heatmap import position_grid
 from attacks.localizer import Localizer, LocalizerConfig
 from attacks.train import (
+    FrozenWindows,
     TrainConfig,
     default_mic_array,
     modulation_derivatives,
@@ -302,6 +303,54 @@ def test_time_budget_stops_on_a_checkpoint_and_resume_finishes(tmp_path):
     assert len(part.rows) == 1 and part.report["complete"] is False
     done = train(*args, cfg, tmp_path, resume=True, **kw)
     assert [r["epoch"] for r in done.rows] == [1, 2, 3] and done.report["complete"]
+
+
+def test_modulation_warmup_holds_the_initial_A_then_trains_it(tmp_path):
+    init = _train(tmp_path / "init", 0).amplitudes
+    warm = _train(tmp_path / "warm", 1, modulation_warmup=1)
+    assert torch.equal(warm.amplitudes, init)  # frozen during the warm-up epoch
+    assert warm.rows[0]["train_penalty"] >= 0
+    joint = _train(tmp_path / "warm", 2, resume=True, modulation_warmup=1)
+    assert (joint.amplitudes - init).abs().max() > 1e-4  # trained after it
+    with pytest.raises(ValueError, match="modulation_warmup"):
+        TrainConfig(modulation_warmup=-1)
+
+
+@pytest.mark.parametrize("kw", [{"train_modulation": False}, {"modulation_warmup": 1}])
+def test_frozen_epochs_reuse_windows_without_changing_the_result(tmp_path, monkeypatch, kw):
+    """Frozen epochs train on stored windows (FrozenWindows); the run is bit-identical to
+    one that synthesizes every batch (store disabled by a 0 GB cap)."""
+    stored = _train(tmp_path / "stored", 2, **kw)
+    monkeypatch.setenv("DRONESIM_WINDOW_CACHE_GB", "0")
+    direct = _train(tmp_path / "direct", 2, **kw)
+    assert torch.equal(stored.amplitudes, direct.amplitudes)
+    for k, v in stored.model.state_dict().items():
+        assert torch.equal(v, direct.model.state_dict()[k]), k
+    strip = [{k: v for k, v in r.items() if k != "epoch_s"} for r in stored.rows]
+    assert strip == [{k: v for k, v in r.items() if k != "epoch_s"} for r in direct.rows]
+
+
+def test_frozen_windows_synthesize_each_pose_once_and_match_the_source():
+    poses = torch.as_tensor(_poses()[:12], dtype=torch.float64)
+    calls = []
+
+    def synth(p, a):
+        calls.append(p.shape[0])
+        return BoxRoomFixtureSynth()(p, a)
+
+    store = FrozenWindows(synth, poses, torch.float32, 2**30)
+    amp = 0.1 * torch.ones(NROTOR, NMOD, dtype=torch.float64)
+    first = store.windows(torch.tensor([3, 1, 3, 7]), amp)
+    again = store.windows(torch.tensor([7, 1, 5]), amp)
+    assert calls == [3, 1]  # each pose synthesized once
+    ref = BoxRoomFixtureSynth()(poses[[3, 1, 3, 7, 5]], amp).float()
+    assert torch.equal(torch.cat([first, again[2:]]), ref)
+    store.windows(torch.tensor([1]), amp * 2)  # another A: the store starts over
+    assert calls == [3, 1, 1]
+    small = FrozenWindows(synth, poses, torch.float32, 0)  # past its cap: nothing kept
+    small.windows(torch.tensor([0, 1]), amp)
+    small.windows(torch.tensor([0, 1]), amp)
+    assert calls[-2:] == [2, 2]
 
 
 def test_frozen_modulation_stays_zero(tmp_path):
