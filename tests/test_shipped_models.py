@@ -13,7 +13,7 @@ from dronesim.cli import main
 EVAL_RTOL = 1e-4
 
 
-@pytest.mark.parametrize("room", ["room"])
+@pytest.mark.parametrize("room", ["room", "office", "apartment"])
 def test_shipped_model_reproduces_recorded_error(room, tmp_path):
     model = ASSETS_DIR / "models" / f"{room}_small.pt"
     recorded = json.loads((ASSETS_DIR / "models" / f"{room}_small_eval.json").read_text())
