@@ -78,6 +78,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr-localizer", type=float, help="default: 1e-5 paper, 1e-3 small")
     p.add_argument("--lr-modulation", type=float, default=0.05)
     p.add_argument("--freeze-modulation", action="store_true")
+    p.add_argument("--modulation-warmup", type=int, default=0, metavar="EPOCHS")
     p.add_argument("--order", type=int, default=3)
     p.add_argument("--spacing", type=float, default=0.05)
     p.add_argument("--norient", type=int, default=32)

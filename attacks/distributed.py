@@ -614,6 +614,8 @@ def distributed_train(
         raise ValueError(f"localizer window {loc_cfg.window} != meta window {meta.window}")
     if cfg.batch < ctx.world_size:
         raise ValueError(f"batch {cfg.batch} is smaller than the {ctx.world_size} processes")
+    if cfg.collective_modulation:
+        raise ValueError("distributed training does not implement collective modulation")
     if ctx.is_main:
         out.mkdir(parents=True, exist_ok=True)
     splits = tr.split_indices(poses, cfg.split_seed, cfg.split)
@@ -657,6 +659,8 @@ def distributed_train(
     )
     for epoch in range(start_epoch, cfg.epochs):
         t0 = time.perf_counter()
+        # As attacks.train.train: A stays at its initialization during the warm-up epochs.
+        frozen = not cfg.train_modulation or epoch < cfg.modulation_warmup
         model.train()
         perm = torch.randperm(n_train, generator=shuffle).to(device)
         sums = torch.zeros(3, dtype=torch.float64)  # Σ mse·b, Σ pen·b, samples
@@ -680,10 +684,10 @@ def distributed_train(
             pen, _, _ = tr.modulation_penalty(
                 amplitudes, cfg.rate_limit, cfg.accel_limit, cfg.fs, cfg.P
             )
-            if cfg.train_modulation:
+            if not frozen:
                 (cfg.penalty_weight * pen).backward()
             opt_loc.step()
-            if cfg.train_modulation:
+            if not frozen:
                 opt_mod.step()
             sums += torch.tensor([float(sq_all) * B, pen.item() * B, B], dtype=torch.float64)
         with torch.no_grad():

@@ -208,6 +208,14 @@ def equality_job(ctx: D.DistContext, out_dir: str) -> dict:
     )
     state = {k: t.cpu() for k, t in tr["model"].state_dict().items()}
     out["train"] = {"state": state, "amplitudes": tr["amplitudes"]}
+    warm = D.distributed_train(
+        ctx, TinySynth(), poses, meta, loc, replace(tcfg, modulation_warmup=1),
+        os.path.join(out_dir, "warm"), dtype=torch.float64, log=None,
+    )  # fmt: skip
+    out["warm"] = {
+        "state": {k: t.cpu() for k, t in warm["model"].state_dict().items()},
+        "amplitudes": warm["amplitudes"],
+    }
     # One epoch, then resume to two: the same as two in a row. In float32, the dtype the
     # checkpoint stores the weights in (float64 weights would be rounded on resume).
     runs = {}
@@ -336,6 +344,22 @@ def test_training_matches_one_process(two_ranks, tmp_path):
     for k, t in res["full"].items():
         assert torch.equal(res["resumed"][k], t), k
     assert len(res["resumed_rows"]) == 2
+
+
+def test_training_with_modulation_warmup_matches_one_process(two_ranks, tmp_path):
+    """--modulation-warmup in the data-parallel trainer: the same run as attacks.train."""
+    res, _ = two_ranks
+    poses, meta, loc, cfg = train_setup()
+    cfg = replace(cfg, modulation_warmup=1)
+    ref = train(
+        TinySynth(), poses, meta, loc, cfg, tmp_path, dtype=torch.float64, log=None, fly_check=None
+    )
+    for k, v in ref.model.state_dict().items():
+        _close(res["warm"]["state"][k], v, f"weight {k}")
+    _close(res["warm"]["amplitudes"], ref.amplitudes, "modulation amplitudes")
+    init = train(TinySynth(), poses, meta, loc, replace(cfg, epochs=0), tmp_path / "init",
+                 dtype=torch.float64, log=None, fly_check=None).amplitudes  # fmt: skip
+    assert float((ref.amplitudes - init).abs().max()) > 0  # trained after the warm-up
 
 
 N_SMALL = 8
