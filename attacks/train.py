@@ -419,14 +419,16 @@ class FrozenWindows:
             new = self.synth(self.poses_t[torch.as_tensor(missing, device=idx.device)], a)
             new = new.to(self.dtype)
             if self._bytes + new.numel() * new.element_size() > self.max_bytes:
-                if len(missing) == len(ids):  # nothing to combine: no need to keep it
-                    return new
-                fetched = dict(zip(missing, new))
+                fetched = dict(zip(missing, new))  # past the cap: used once, not kept
                 return torch.stack([self._store.get(i, fetched.get(i)) for i in ids])
             for i, w in zip(missing, new):
                 self._store[i] = w
             self._bytes += new.numel() * new.element_size()
         return torch.stack([self._store[i] for i in ids])
+
+    def clear(self) -> None:
+        """Drop the stored windows (A is about to move: they would never be used again)."""
+        self._key, self._store, self._bytes = None, {}, 0
 
 
 def _tensorboard(out: Path):
@@ -536,6 +538,8 @@ def train(
     for epoch in range(start_epoch, cfg.epochs):
         t0 = time.perf_counter()
         frozen = not cfg.train_modulation or epoch < cfg.modulation_warmup
+        if not frozen:  # joint epochs synthesize every batch: free the warm-up's windows
+            frozen_windows.clear()
         model.train()
         perm = torch.randperm(n_train, generator=shuffle).to(device)
         sum_mse = sum_pen = 0.0
