@@ -385,6 +385,29 @@ def periodic_propagate_torch(
     return y.repeat(1, 1, reps)[..., :window]
 
 
+def rotor_delay_factors(
+    delays: torch.Tensor, bins: np.ndarray, nsrc: int, period: int = P
+) -> torch.Tensor:
+    """Phase factors complex128 (B, NROTOR*nsrc, Kb) that delay rotor r's sound by
+    delays[b, r] samples (fractional allowed; positive: later, a rotor behind its schedule).
+
+    The steady-state signal is `period`-periodic, so a delay is exactly the per-bin factor
+    exp(-2πi k d / period) on bin k (a circular shift of that rotor's one period). It delays
+    the rotor's whole sound, carrier and modulation; a flown drift of χ samples is an angle
+    offset of the carrier alone, which differs from it by the modulation's change over χ
+    samples (|φ'| χ / fs rad: 0.3 sample of shaft angle for χ = 16 and |φ'| = 4 rad/s).
+    Sources are rotor-major (`source_positions_torch`)."""
+    d = torch.as_tensor(delays, dtype=torch.float64)
+    if d.ndim != 2 or d.shape[1] != NROTOR:
+        raise ValueError(f"rotor delays must be (B, {NROTOR}) samples, got {tuple(d.shape)}")
+    if not torch.isfinite(d).all():
+        raise ValueError("rotor delays must be finite")
+    k = torch.as_tensor(np.asarray(bins), dtype=torch.float64, device=d.device)
+    f = torch.exp(torch.complex(torch.zeros((), dtype=torch.float64, device=d.device),
+                                -2 * math.pi * d[:, :, None] * k / period))  # fmt: skip
+    return f.repeat_interleave(nsrc, dim=1)
+
+
 DEFAULT_CACHE_BYTES = 2 << 30
 """Default cap of MicSynth's per-pose transfer cache [bytes] (2 GiB); the environment
 variable DRONESIM_SYNTH_CACHE_GB overrides it (a training grid whose transfers fit in
@@ -645,15 +668,26 @@ class MicSynth(torch.nn.Module):
     ) -> torch.Tensor:
         """Microphone windows (B, NMIC, window) [Pa] for poses (B, 3) and amplitudes (4, NMOD).
 
+        poses may carry NROTOR more columns: per-rotor delays [samples] of each rotor's
+        sound (`rotor_delay_factors`), the rotor phase drift of flight (training
+        augmentation, `TrainConfig.phase_jitter`).
+
         source_amps / source_phases (nsrc, nharm), if given, replace the module's
         parameters for this call (functional use, e.g. gradient checks).
         """
         poses = torch.as_tensor(poses, device=self.device)
-        if poses.ndim != 2 or poses.shape[1] != 3:
-            raise ValueError(f"poses must be (B, 3) [x, y, yaw], got {tuple(poses.shape)}")
+        if poses.ndim != 2 or poses.shape[1] not in (3, 3 + NROTOR):
+            raise ValueError(
+                f"poses must be (B, 3) [x, y, yaw] or (B, {3 + NROTOR}) with per-rotor delays, "
+                f"got {tuple(poses.shape)}"
+            )
+        delays = poses[:, 3:] if poses.shape[1] > 3 else None
+        poses = poses[:, :3]
         bins = self.bins_for(amplitudes)
         x = self.source_signals(amplitudes, source_amps, source_phases)
         h = self.transfer(poses, bins)
+        if delays is not None:
+            h = h * rotor_delay_factors(delays, bins, h.shape[1] // NROTOR)[:, :, None, :]
         y = periodic_propagate_torch(x, h, bins, self.window)
         if self.noise > 0:
             std = y.detach().std(dim=(1, 2), keepdim=True)

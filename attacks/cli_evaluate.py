@@ -3,6 +3,7 @@ spatial error heatmap.
 
     dronesim evaluate --model runs/room-small/model.pt --room room --out runs/room-small/eval
                       [--zero-modulation] [--split test|val|train|all] [--limit N]
+                      [--phase-jitter D [--jitter-seed S]]
 
 Writes OUT/summary.json (rms_mean, rms_std, n, ...), OUT/errors.csv and OUT/heatmap.png.
 """
@@ -21,6 +22,7 @@ from attacks.train import (
     build_signal_source,
     default_mic_array,
     load_room,
+    rotor_jitter,
     split_indices,
 )
 
@@ -33,6 +35,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch", type=int, default=128)
     p.add_argument("--split", choices=("test", "val", "train", "all"), default="test")
     p.add_argument("--limit", type=int, help="evaluate only the first N poses of the split")
+    p.add_argument(
+        "--phase-jitter",
+        type=float,
+        default=0.0,
+        metavar="SAMPLES",
+        help="delay each rotor's sound by a seeded uniform draw in [-D, D] samples per pose",
+    )
+    p.add_argument("--jitter-seed", type=int, default=1, help="seed of the --phase-jitter draw")
     p.add_argument(
         "--zero-modulation",
         action="store_true",
@@ -63,7 +73,16 @@ def run(args: argparse.Namespace) -> int:
         idx = idx[: args.limit]
     if args.zero_modulation:
         amplitudes = torch.zeros_like(amplitudes)
-    result = evaluate(model, synth, poses[idx], meta.bbox, amplitudes, args.batch, args.device)
+    if not (np.isfinite(args.phase_jitter) and args.phase_jitter >= 0):
+        raise ValueError(f"--phase-jitter must be finite and >= 0 samples, got {args.phase_jitter}")
+    delays = None
+    if args.phase_jitter > 0:
+        # Its own seed: the training draw (TrainConfig.seed) would replay the training
+        # poses' delays; a test pose never had any, so any seed is a fresh draw for it.
+        delays = rotor_jitter(len(poses), args.phase_jitter, args.jitter_seed)[idx]
+    result = evaluate(
+        model, synth, poses[idx], meta.bbox, amplitudes, args.batch, args.device, delays=delays
+    )
     summary = write_evaluation(
         result,
         args.out,
@@ -74,6 +93,9 @@ def run(args: argparse.Namespace) -> int:
             "room": room.name,
             "split": args.split,
             "zero_modulation": bool(args.zero_modulation),
+            "phase_jitter": float(args.phase_jitter),
+            "jitter_seed": int(args.jitter_seed) if args.phase_jitter > 0 else None,
+            "train_phase_jitter": tc.phase_jitter,
             "model": str(args.model),
         },
     )

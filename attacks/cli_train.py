@@ -54,6 +54,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="one modulation shared by all rotors (no body torque: phases hold in flight)",
     )
+    p.add_argument(
+        "--phase-jitter",
+        type=float,
+        default=0.0,
+        metavar="SAMPLES",
+        help="per-pose random per-rotor delays in [-D, D] samples (robust to flight's phase drift)",
+    )
+    p.add_argument(
+        "--time-jitter",
+        type=float,
+        default=0.0,
+        metavar="SAMPLES",
+        help="per-pose random delay in [-T, T] samples common to all rotors",
+    )
     p.add_argument("--rate-limit", type=float, default=DEFAULT_RATE_LIMIT, help="peak φ' [rad/s]")
     p.add_argument(
         "--accel-limit", type=float, default=DEFAULT_ACCEL_LIMIT, help="peak φ'' [rad/s²]"
@@ -79,6 +93,8 @@ def training_setup(args: argparse.Namespace, device: str):
         "train_modulation": not args.freeze_modulation,
         "collective_modulation": getattr(args, "collective_modulation", False),
         "modulation_warmup": getattr(args, "modulation_warmup", 0),
+        "phase_jitter": getattr(args, "phase_jitter", 0.0),
+        "time_jitter": getattr(args, "time_jitter", 0.0),
         "rate_limit": getattr(args, "rate_limit", DEFAULT_RATE_LIMIT),
         "accel_limit": getattr(args, "accel_limit", DEFAULT_ACCEL_LIMIT),
     }

@@ -240,6 +240,18 @@ class ClosedLoopResult:
     earlier one over their common time [m] (0: the re-runs repeat exactly)."""
 
 
+def encoder_window_start(log, s0: int) -> int:
+    """Start sample of the window due at s0 (a multiple of P), timed by the shaft encoders:
+    s0 - round(d) moved back by whole periods into (s0 - P, s0], d the rotors' mean
+    deviation from the schedule at s0 [samples] (a rotor d samples ahead reaches the
+    schedule's period-start angle d samples early). The window then ends no later than the
+    clock's, so it has been flown; s0 itself where that would start before sample 0."""
+    sd = log.schedule_deviation_samples().mean(axis=1)
+    d = float(np.interp(s0 / FS, log.t, sd))
+    back = int(round(d)) % P  # samples to start earlier, in [0, P)
+    return s0 - back if s0 - back >= 0 else s0
+
+
 def _period_poses(log, s0: int) -> np.ndarray:
     """Mean logged (x, y, yaw) over each of the three periods of the window at s0 (3, 3)."""
     yaw = log.yaw()
@@ -261,13 +273,26 @@ def fly_acoustic(
     seed: int = 0,
     config=None,
     fix_latency: float = 0.0,
+    settle_windows: int = 0,
+    timing: str = "clock",
 ) -> ClosedLoopResult:
-    """Fly an episode on the localizer's fixes (see the module docstring)."""
+    """Fly an episode on the localizer's fixes (see the module docstring).
+
+    settle_windows: the first windows give no fix (the modulation's fade-in,
+    `Schedule.ramped`; the drone holds on its IMU meanwhile). timing: "clock" takes window k
+    at samples [k·WINDOW, (k+1)·WINDOW); "encoder" moves its start back by less than a
+    period so that the rotors' mean shaft angle is where the schedule has it at a period
+    start (`encoder_window_start`), as a drone timing its windows by its shaft encoders
+    would, removing the rotors' common drift to within half a sample."""
     from dronesim.episode import EpisodeConfig, run_episode
 
     cfg = config or EpisodeConfig(duration=duration)
     if not (np.isfinite(fix_latency) and fix_latency >= 0):
         raise ValueError(f"fix latency must be finite and >= 0 s, got {fix_latency}")
+    if timing not in ("clock", "encoder"):
+        raise ValueError(f"window timing must be clock or encoder, got {timing!r}")
+    if settle_windows < 0:
+        raise ValueError(f"settle_windows must be >= 0, got {settle_windows}")
     nwin = int(math.floor(duration / WINDOW_S + 1e-9))
     if nwin < 1:
         raise ValueError(f"duration {duration} s is shorter than one window ({WINDOW_S} s)")
@@ -288,14 +313,19 @@ def fly_acoustic(
             seed=seed, config=cfg,
         )  # fmt: skip
 
-    for k in range(nwin):
+    if settle_windows >= nwin:
+        raise ValueError(f"{settle_windows} settle windows leave none of the {nwin} for fixes")
+    for k in range(settle_windows, nwin):
         t_end = (k + 1) * WINDOW_S
         log = episode(t_end)
         runs.append(log.pos.copy())
         _, theta = log.shaft_angles_at_fs()
         s0 = k * WINDOW
+        if timing == "encoder":
+            s0 = encoder_window_start(log, s0)
         poses = _period_poses(log, s0)
         xy, info = localizer.fix(theta, s0, poses)
+        info["clock_start"] = k * WINDOW
         t_mid = (k + 0.5) * WINDOW_S
         z = float(np.interp(t_mid, log.t, log.pos[:, 2]))
         truth = np.array([np.interp(t_mid, log.t, log.pos[:, i]) for i in range(2)])

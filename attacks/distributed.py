@@ -616,6 +616,8 @@ def distributed_train(
         raise ValueError(f"batch {cfg.batch} is smaller than the {ctx.world_size} processes")
     if cfg.collective_modulation:
         raise ValueError("distributed training does not implement collective modulation")
+    if cfg.phase_jitter or cfg.time_jitter:
+        raise ValueError("distributed training does not implement phase jitter (attacks.train does)")
     if ctx.is_main:
         out.mkdir(parents=True, exist_ok=True)
     splits = tr.split_indices(poses, cfg.split_seed, cfg.split)

@@ -144,13 +144,20 @@ def evaluate(
     batch: int = 128,
     device: str = "cpu",
     dtype: torch.dtype = torch.float32,
+    delays: np.ndarray | None = None,
 ) -> EvalResult:
-    """Evaluate `model` on poses (n, 3) with the modulation `amplitudes` (4, 10) [rad]."""
+    """Evaluate `model` on poses (n, 3) with the modulation `amplitudes` (4, 10) [rad];
+    `delays` (n, 4) [samples] delays each rotor's sound per pose (MicSynth.forward)."""
     poses = np.asarray(poses, dtype=np.float64)
     if poses.ndim != 2 or poses.shape[1] != 3:
         raise ValueError(f"poses must have shape (n, 3), got {poses.shape}")
     # Poses stay float64: the grid values are exact and MicSynth caches transfers by pose.
     poses_t = torch.as_tensor(poses, dtype=torch.float64, device=device)
+    if delays is not None:
+        delays = np.asarray(delays, dtype=np.float64)
+        if delays.shape != (poses.shape[0], 4):
+            raise ValueError(f"delays must have shape ({poses.shape[0]}, 4), got {delays.shape}")
+        poses_t = torch.cat([poses_t, torch.as_tensor(delays, device=device)], dim=1)
     amp = torch.as_tensor(amplitudes, dtype=dtype, device=device)
     pred = predict(model, synth, poses_t, amp, batch).to("cpu", torch.float64)
     target = torch.as_tensor(scale_xy(poses[:, :2], bbox))

@@ -99,6 +99,17 @@ class TrainConfig:
     """collective_modulation: one modulation row shared by the 4 rotors (projected after
     every step). It exerts no torque on the body, so in hover the rotors keep their
     relative phases (docs/flight.md); per-rotor modulation is the paper's."""
+    phase_jitter: float = 0.0
+    """phase_jitter: D [samples]; each grid pose gets its own per-rotor delays of the
+    rotors' sound, uniform in [-D, D] (drawn once, seeded by `seed`), in training and
+    validation. In flight the attitude loop moves single rotors off the schedule by several
+    samples per second, and a localizer trained at D = 0 fails on a 1-sample offset
+    (docs/closed-loop.md); D > 0 trains it to tolerate them. Test evaluations
+    (`dronesim evaluate`) stay at D = 0 unless `--phase-jitter` asks."""
+    time_jitter: float = 0.0
+    """time_jitter: T [samples]; each grid pose also gets one delay uniform in [-T, T]
+    common to all rotors (a time shift of the drone's whole sound: what a window timed
+    off the rotors' common drift sees), drawn like `phase_jitter`."""
     seed: int = 0
     """seed: seeds model init, A init, batch order (torch, numpy and python RNGs)."""
     split_seed: int = 0
@@ -114,6 +125,10 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.epochs < 0 or self.batch < 1:
             raise ValueError(f"epochs must be >= 0 and batch >= 1, got {self.epochs}, {self.batch}")
+        for name in ("phase_jitter", "time_jitter"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"TrainConfig.{name} must be finite and >= 0 samples, got {v}")
         if self.modulation_warmup < 0:
             raise ValueError(f"modulation_warmup must be >= 0, got {self.modulation_warmup}")
         for name in ("lr_localizer", "lr_modulation", "rate_limit", "accel_limit"):
@@ -137,6 +152,8 @@ class TrainConfig:
         d = dict(d)
         d.setdefault("modulation_warmup", 0)
         d.setdefault("collective_modulation", False)
+        d.setdefault("phase_jitter", 0.0)
+        d.setdefault("time_jitter", 0.0)
         d["split"] = tuple(d["split"])
         return TrainConfig(**d)
 
@@ -373,6 +390,15 @@ def _seed_all(seed: int) -> None:
     random.seed(seed)
 
 
+def rotor_jitter(n: int, d: float, seed: int, common: float = 0.0) -> np.ndarray:
+    """Per-rotor delays (n, NROTOR) [samples]: independent uniform draws in [-d, d] plus one
+    per pose in [-common, common] shared by its rotors; seeded (its own stream: the same for
+    every run with this seed, whatever else draws random numbers)."""
+    rng = np.random.default_rng([int(seed), 0x6A17])
+    own = rng.uniform(-d, d, size=(n, NROTOR))
+    return own + rng.uniform(-common, common, size=(n, 1))
+
+
 def window_cache_bytes() -> int:
     """Memory cap of `FrozenWindows` [bytes]: DRONESIM_WINDOW_CACHE_GB (default 4)."""
     gb = os.environ.get("DRONESIM_WINDOW_CACHE_GB", "4")
@@ -477,6 +503,9 @@ def train(
     splits = split_indices(poses, cfg.split_seed, cfg.split)
     # Poses stay float64: the grid values are exact and MicSynth caches transfers by pose.
     poses_t = torch.as_tensor(poses, dtype=torch.float64, device=device)
+    if cfg.phase_jitter > 0 or cfg.time_jitter > 0:  # 4 more pose columns: rotor delays
+        delays = rotor_jitter(len(poses), cfg.phase_jitter, cfg.seed, cfg.time_jitter)
+        poses_t = torch.cat([poses_t, torch.as_tensor(delays, device=device)], dim=1)
     targets = torch.as_tensor(scale_xy(poses[:, :2], meta.bbox), dtype=dtype, device=device)
     train_idx = torch.as_tensor(splits["train"], device=device)
     val_idx = torch.as_tensor(splits["val"], device=device)

@@ -8,8 +8,10 @@ OUT=${OUT:-out/gpu}
 mkdir -p "$OUT"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
 python3 -c "import torch, warp; print('torch', torch.__version__, 'warp', warp.__version__)" | tee -a "$OUT/gpu.txt"
+SKIP=${SKIP:-}  # names of runs to leave out (e.g. SKIP=attack when an earlier call made it)
 run() {  # run NAME SECONDS CMD...: one benchmark, its output in $OUT/NAME.txt
   local name=$1 secs=$2; shift 2
+  case " $SKIP " in *" $name "*) echo "=== $name: skipped (SKIP)"; return ;; esac
   echo "=== $name: $*" | tee "$OUT/$name.txt"
   timeout "$secs" "$@" 2>&1 | grep -v "^Module \|took .* ms" | tee -a "$OUT/$name.txt"
 }

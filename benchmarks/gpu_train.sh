@@ -15,9 +15,9 @@ SPACING_POLY=${SPACING_POLY:-0.2}  # of office and apartment (per-pose image tre
 NORIENT=${NORIENT:-16}
 ORDER=${ORDER:-2}
 DEVICE=${DEVICE:-cuda}
-SMALL_EPOCHS=${SMALL_EPOCHS:-60}
-SMALL_WARMUP=${SMALL_WARMUP:-40}   # epochs on the frozen random A first (docs/localizer.md)
-SMALL_LR_MOD=${SMALL_LR_MOD:-0.005}
+SMALL_EPOCHS=${SMALL_EPOCHS:-106}
+SMALL_WARMUP=${SMALL_WARMUP:-100}   # epochs on the frozen random A first (docs/localizer.md)
+SMALL_LR_MOD=${SMALL_LR_MOD:-0.0005}  # the shipped recipes' rate after the warm-up
 PAPER_EPOCHS=${PAPER_EPOCHS:-80}
 ROOMS=${ROOMS:-"room office apartment"}
 mkdir -p "$OUT" "$RUNS"

@@ -49,6 +49,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--synthesis", choices=("per-period", "last-period"), default="per-period",
         help="window synthesis from the logged shaft angles (docs/closed-loop.md)",
     )  # fmt: skip
+    parser.add_argument(
+        "--ramp-windows", type=int, default=1,
+        help="acoustic: fade the modulation in over this many windows, which give no fix "
+        "(0: start it at full amplitude; docs/closed-loop.md)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--window-timing", choices=("encoder", "clock"), default="encoder",
+        help="acoustic: time each window by the rotors' mean shaft angle, or by the clock",
+    )  # fmt: skip
     parser.add_argument("--start", default=None, help="start position x,y,z [m]")
     parser.add_argument(
         "--waypoint", action="append", default=[], help="x,y,z [m] to visit (repeatable)"
@@ -242,6 +251,12 @@ def _run_acoustic(args: argparse.Namespace) -> int:
     nwin = int(np.floor(args.duration / WINDOW_S + 1e-9))
     if nwin < 1:
         raise CLIError(f"--duration must cover at least one window ({WINDOW_S} s)")
+    if not 0 <= args.ramp_windows < nwin:
+        raise CLIError(
+            f"--ramp-windows must be in [0, {nwin - 1}] for {nwin} windows, got {args.ramp_windows}"
+        )
+    if args.ramp_windows:
+        sched = sched.ramped(args.ramp_windows * WINDOW_S)
     start, wps = _start_and_waypoints(args, room)
     cfg = EpisodeConfig(duration=args.duration, dt=args.dt, control_rate=args.control_rate)
     attack = load_attack(args.attack) if args.attack else None
@@ -255,6 +270,7 @@ def _run_acoustic(args: argparse.Namespace) -> int:
     common = dict(
         schedule=sched, duration=args.duration, start=start, waypoints=wps, yaw=args.yaw,
         seed=args.seed, config=cfg, fix_latency=args.fix_latency,
+        settle_windows=args.ramp_windows, timing=args.window_timing,
     )  # fmt: skip
     ref = run_episode(
         sched, duration=args.duration, sensor="truth", start=start, waypoints=wps,
@@ -283,6 +299,7 @@ def _run_acoustic(args: argparse.Namespace) -> int:
         "yaw": args.yaw, "seed": args.seed, "dt": args.dt, "control_rate": args.control_rate,
         "schedule": sched.to_dict(), "attack": args.attack, "defense": args.defense,
         "fix_latency": args.fix_latency, "synthesis": args.synthesis,
+        "ramp_windows": args.ramp_windows, "window_timing": args.window_timing,
     }  # fmt: skip
     if attack is not None:
         summary["speaker"] = attack.speaker.tolist()

@@ -125,6 +125,12 @@ class Schedule(ABC):
             base=self, j=float(j), t0=float(t0), duration=duration, wrap=wrap, neutral=neutral
         )
 
+    def ramped(self, duration: float, t0: float = 0.0) -> "RampSchedule":
+        """The same schedule faded in from zero over [t0, t0 + duration] by a quintic
+        envelope (see RampSchedule: a drone that starts a modulation this way keeps its
+        rotor phases; one that starts it at full amplitude does not)."""
+        return RampSchedule(base=self, duration=float(duration), t0=float(t0))
+
     def save(self, path: str | Path) -> None:
         """Write the schedule as JSON."""
         Path(path).write_text(json.dumps(self.to_dict(), indent=1))
@@ -193,6 +199,59 @@ class SineSchedule(Schedule):
     @property
     def natural_duration(self) -> float:
         return 3 * self.P / self.fs
+
+
+@dataclass(frozen=True, eq=False)
+class RampSchedule(Schedule):
+    """`base` faded in: φ(t) = r(t) φ_base(t), r the quintic smoothstep from 0 at t0 to 1 at
+    t0 + duration (so φ, φ' and φ'' start at zero and join the base smoothly).
+
+    Why (docs/closed-loop.md): a per-rotor modulation torques the body periodically. Started
+    at full amplitude from rest, its first cycles leave the body with a momentum that the
+    periodic steady state does not have; the attitude loop removes it with differential
+    rotor speeds, which integrate into phase offsets of 150-300 samples per rotor in the
+    first second, kept for good (a drone at rest must end with no net phase change,
+    docs/flight.md). Faded in over a window, the response follows the periodic state and
+    the offsets stay at a few samples.
+    """
+
+    base: Schedule
+    """base: the schedule faded in."""
+    duration: float
+    """duration: length of the fade [s] (> 0)."""
+    t0: float = 0.0
+    """t0: start of the fade [s]; before it φ = 0."""
+
+    def __post_init__(self):
+        if not isinstance(self.base, Schedule):
+            raise ValueError("a ramp needs a base Schedule")
+        if not (np.isfinite(self.duration) and self.duration > 0 and np.isfinite(self.t0)):
+            raise ValueError(f"ramp duration must be finite and > 0 s, got {self.duration}")
+
+    def phase(self, t) -> np.ndarray:
+        t = _times(t)
+        r, _, _ = _smoothstep(t, self.t0, self.duration)
+        return r * self.base.phase(t)
+
+    def rate(self, t) -> np.ndarray:
+        t = _times(t)
+        r, dr, _ = _smoothstep(t, self.t0, self.duration)
+        return dr * self.base.phase(t) + r * self.base.rate(t)
+
+    def accel(self, t) -> np.ndarray:
+        t = _times(t)
+        r, dr, ddr = _smoothstep(t, self.t0, self.duration)
+        b = self.base
+        return ddr * b.phase(t) + 2 * dr * b.rate(t) + r * b.accel(t)
+
+    def to_dict(self) -> dict:
+        return {
+            "type": "ramp", "base": self.base.to_dict(), "duration": self.duration, "t0": self.t0,
+        }  # fmt: skip
+
+    @property
+    def natural_duration(self) -> float:
+        return self.t0 + self.duration + self.base.natural_duration
 
 
 def default_transition(delta: float) -> float:
@@ -524,6 +583,12 @@ def schedule_from_dict(d: dict) -> Schedule:
                 fs=float(d.get("fs", FS)),
                 neutral=bool(d.get("neutral", False)),
                 dither_hz=float(d.get("dither_hz", 20.0)),
+            )
+        if kind == "ramp":
+            return RampSchedule(
+                base=schedule_from_dict(d["base"]),
+                duration=float(d["duration"]),
+                t0=float(d.get("t0", 0.0)),
             )
         if kind == "piecewise":
             return PiecewiseSchedule(

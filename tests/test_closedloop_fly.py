@@ -158,9 +158,13 @@ def test_cli_acoustic_attack_defense(room, tmp_path):
     )
     out = tmp_path / "fly"
     argv = ["fly", "--sensor", "acoustic", "--model", str(ck), "--room", "room", "--duration",
-            "1.024", "--attack", str(at), "--defense", "fast", "--out", str(out)]  # fmt: skip
+            "2.048", "--attack", str(at), "--defense", "fast", "--out", str(out)]  # fmt: skip
     assert main(argv) == 0
     s = json.loads((out / "summary.json").read_text())
+    # The default fade-in takes window 0 (no fix); window 1 is timed by the encoders.
+    assert [f["window"] for f in s["acoustic"]["fixes"]] == [1]
+    assert s["config"]["ramp_windows"] == 1 and s["config"]["schedule"]["type"] == "ramp"
+    assert WINDOW - P < s["acoustic"]["fixes"][0]["s0"] <= WINDOW
     assert set(s) >= {"acoustic", "attacked", "attacked + fast defense", "reference"}
     assert s["attacked"]["target_m"] == pytest.approx([1.0, 1.0])
     assert s["acoustic"]["position_rms_vs_reference_m"] < HOVER_TOL_M
@@ -170,6 +174,27 @@ def test_cli_acoustic_attack_defense(room, tmp_path):
     assert main(["fly", "--sensor", "acoustic", "--model", str(ck), "--defense", "fast",
                  "--out", str(out)]) == 2  # fmt: skip
     assert main(["fly", "--model", str(ck), "--out", str(out)]) == 2
+    assert main(["fly", "--sensor", "acoustic", "--model", str(ck), "--duration", "1.024",
+                 "--out", str(out)]) == 2  # fmt: skip  # the fade-in would leave no window
+
+
+def test_encoder_window_start_follows_the_rotors_mean_drift():
+    from attacks.closed_loop import encoder_window_start
+
+    class Log:  # the two things encoder_window_start reads
+        t = np.array([0.0, 10.0])
+
+        def __init__(self, d):
+            self.d = np.asarray(d, dtype=float)
+
+        def schedule_deviation_samples(self):
+            return np.tile(self.d, (2, 1))
+
+    s0 = 3 * WINDOW
+    assert encoder_window_start(Log([10, 11, 10, 11]), s0) == s0 - 10  # ahead: earlier
+    assert encoder_window_start(Log([-3, -3, -3, -3]), s0) == s0 - (P - 3)  # behind
+    assert encoder_window_start(Log([P, P, P, P]), s0) == s0  # whole periods: no move
+    assert encoder_window_start(Log([5, 5, 5, 5]), 0) == 0  # would start before sample 0
 
 
 def test_plain_fly_never_imports_torch():

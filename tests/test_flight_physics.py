@@ -242,3 +242,24 @@ def test_rotor_differential_modulation_pulls_phases_apart_collective_does_not(qu
     # first order in A (measured -7.1 vs -5.8 samples here: the controller's own higher-order
     # response adds to it), so a loose relative tolerance
     assert dc.mean() == pytest.approx(predicted, rel=0.3)
+
+
+def test_fading_the_modulation_in_keeps_the_rotor_phases_together(quad):
+    """The offsets of the test above come from starting the modulation at full amplitude:
+    from rest, its first cycles leave the body with momentum the periodic state does not
+    have, and the attitude loop's answer integrates into phase. Faded in over one window
+    (`Schedule.ramped`), the rotors stay within a few samples of each other at its end
+    (measured 7.9 against 485 samples of spread for this A)."""
+    from dronesim.constants import WINDOW
+    from dronesim.schedule import SineSchedule
+
+    A = np.random.default_rng(3).uniform(-0.3, 0.3, size=(4, 10))
+    T = WINDOW / FS
+
+    def spread(sch):
+        d = run_episode(sch, duration=T, quad=quad).schedule_deviation_samples()[-1]
+        return d.max() - d.min()
+
+    abrupt, faded = spread(SineSchedule(A)), spread(SineSchedule(A).ramped(T))
+    assert abrupt > 200.0
+    assert faded < 0.05 * abrupt

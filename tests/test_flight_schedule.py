@@ -38,6 +38,7 @@ def _schedules():
         PiecewiseSchedule((ZeroSchedule(), sines, sines.shifted(100)), (0.0, 0.3, 0.6), 0.25),
         SampledSchedule(phi, fs=200.0),
         SampledSchedule(phi[:, :50], fs=200.0, periodic=False),
+        sines.ramped(0.25, t0=0.01),
     ]
 
 
@@ -168,3 +169,18 @@ def test_neutral_shift_has_no_net_thrust_impulse():
         imp = np.trapezoid(2 * OMEGA * x + x * x, t, axis=1)
         assert np.abs(imp).max() < 0.01 * 2 * OMEGA * abs(sch.delta)
         assert check_analytic(sch).feasible
+
+
+def test_ramp_fades_the_base_in_and_rejects_bad_durations():
+    sines = SineSchedule(default_sine_amplitudes())
+    r = sines.ramped(0.5, t0=0.1)
+    t = np.array([0.0, 0.05, 0.1])
+    assert np.array_equal(r.phase(t), np.zeros((4, 3)))
+    assert np.array_equal(r.rate(t), np.zeros((4, 3)))
+    after = np.linspace(0.6, 2.0, 50)
+    assert np.array_equal(r.phase(after), sines.phase(after))
+    assert np.array_equal(r.accel(after), sines.accel(after))
+    assert r.to_dict()["base"] == sines.to_dict()
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="ramp duration"):
+            sines.ramped(bad)

@@ -27,6 +27,7 @@ from attacks.train import (
     default_mic_array,
     modulation_derivatives,
     modulation_penalty,
+    rotor_jitter,
     split_indices,
     train,
 )
@@ -351,6 +352,38 @@ def test_frozen_windows_synthesize_each_pose_once_and_match_the_source():
     small.windows(torch.tensor([0, 1]), amp)
     small.windows(torch.tensor([0, 1]), amp)
     assert calls[-2:] == [2, 2]
+
+
+def test_rotor_jitter_is_seeded_bounded_and_reaches_the_synth(tmp_path):
+    """phase_jitter / time_jitter: each pose's per-rotor delays (own draw in [-D, D] plus
+    a common one in [-T, T]) travel to the signal source as 4 more pose columns, the same
+    draw every epoch and run (the warm-up's window store stays valid)."""
+    j = rotor_jitter(500, 3.0, 7, common=5.0)
+    assert j.shape == (500, NROTOR) and np.abs(j).max() <= 8.0
+    assert np.array_equal(j, rotor_jitter(500, 3.0, 7, common=5.0))
+    c = rotor_jitter(50, 0.0, 7, common=5.0)
+    assert np.array_equal(c, np.repeat(c[:, :1], NROTOR, axis=1)) and np.abs(c).max() <= 5.0
+    assert np.array_equal(rotor_jitter(9, 0.0, 1), np.zeros((9, NROTOR)))
+    poses = _poses()
+    seen = {}
+    base = BoxRoomFixtureSynth()
+
+    def synth(p, a):
+        for row in p.detach().cpu().numpy():
+            seen.setdefault(tuple(row[:3]), []).append(row[3:])
+        return base(p[:, :3], a)
+
+    cfg = TrainConfig(epochs=2, batch=16, lr_localizer=1e-3, phase_jitter=3.0, time_jitter=5.0)
+    train(synth, poses, _meta(poses), _tiny_cfg(), cfg, tmp_path, log=None, fly_check=None)
+    want = rotor_jitter(len(poses), 3.0, cfg.seed, common=5.0)
+    for i, p in enumerate(poses):
+        for got in seen.get(tuple(p), []):
+            assert np.array_equal(got, want[i])
+    assert len(seen) > 0.5 * len(poses)
+    with pytest.raises(ValueError, match="phase_jitter"):
+        TrainConfig(phase_jitter=-1.0)
+    with pytest.raises(ValueError, match="time_jitter"):
+        TrainConfig(time_jitter=float("nan"))
 
 
 def test_frozen_modulation_stays_zero(tmp_path):

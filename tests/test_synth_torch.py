@@ -140,6 +140,38 @@ def test_micsynth_forward_matches_numpy_path():
     assert h.shape == (2, 4 * m.offsets.shape[0], NMIC, bins.size)
 
 
+def test_micsynth_rotor_delays_match_shaft_angles_sampled_late():
+    """Per-rotor delays (poses' extra columns) against the obviously right reference: the
+    source signals computed from each rotor's shaft angles sampled d_r samples earlier
+    (θ_r(t - d_r); fractional d too: the sound is a finite sum of harmonics, so sampling it
+    at shifted times is the exact delay), then the NumPy propagation."""
+    rng = np.random.default_rng(14)
+    syn, m, amp0, bins = _synth(rng, window=P)
+    pose = rng.uniform(1, 4, size=3)
+    delays = np.array([3.0, -17.0, 0.0, 2.5])
+    y = syn(_f64(np.r_[pose, delays][None]), _f64(amp0)).detach().numpy()[0]
+    from acoustics import mics
+
+    n = np.arange(P, dtype=np.float64)
+    theta = np.stack(
+        [sy.sine_shaft_angles(amp0, samples=n - d)[r] for r, d in enumerate(delays)]
+    )
+    x = sy.source_signals(theta, m)
+    H = pr.free_field_transfer(
+        mics.drone_source_positions(pose, m), mics.mic_positions(pose), pr.bin_freqs(bins)
+    )
+    ref = pr.periodic_mic_signals(x, H, bins, window=P)
+    np.testing.assert_allclose(y, ref, rtol=0, atol=FORWARD_RTOL * np.abs(ref).max())
+    # Zero delays are the plain pose; a common integer delay is a circular shift.
+    y0 = syn(_f64(pose[None]), _f64(amp0)).detach().numpy()[0]
+    z = syn(_f64(np.r_[pose, np.zeros(4)][None]), _f64(amp0)).detach().numpy()[0]
+    np.testing.assert_array_equal(z, y0)
+    c = syn(_f64(np.r_[pose, np.full(4, 5.0)][None]), _f64(amp0)).detach().numpy()[0]
+    np.testing.assert_allclose(c, np.roll(y0, 5, axis=-1), rtol=0, atol=1e-10 * np.abs(y0).max())
+    with pytest.raises(ValueError, match="finite"):
+        syn(_f64(np.r_[pose, [0, np.nan, 0, 0]][None]), _f64(amp0))
+
+
 def test_micsynth_gradcheck_amplitudes_source_amps_and_poses():
     rng = np.random.default_rng(5)
     syn, m, amp0, bins = _synth(rng, window=P)
