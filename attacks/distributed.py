@@ -617,7 +617,9 @@ def distributed_train(
     if cfg.collective_modulation:
         raise ValueError("distributed training does not implement collective modulation")
     if cfg.phase_jitter or cfg.time_jitter:
-        raise ValueError("distributed training does not implement phase jitter (attacks.train does)")
+        raise ValueError(
+            "distributed training does not implement rotor jitter (attacks.train does)"
+        )
     if ctx.is_main:
         out.mkdir(parents=True, exist_ok=True)
     splits = tr.split_indices(poses, cfg.split_seed, cfg.split)

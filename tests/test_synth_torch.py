@@ -153,9 +153,7 @@ def test_micsynth_rotor_delays_match_shaft_angles_sampled_late():
     from acoustics import mics
 
     n = np.arange(P, dtype=np.float64)
-    theta = np.stack(
-        [sy.sine_shaft_angles(amp0, samples=n - d)[r] for r, d in enumerate(delays)]
-    )
+    theta = np.stack([sy.sine_shaft_angles(amp0, samples=n - d)[r] for r, d in enumerate(delays)])
     x = sy.source_signals(theta, m)
     H = pr.free_field_transfer(
         mics.drone_source_positions(pose, m), mics.mic_positions(pose), pr.bin_freqs(bins)
