@@ -330,8 +330,10 @@ def modulation_bins(
     amplitudes: np.ndarray,
     energy_fraction: float = propagate.DEFAULT_ENERGY_FRACTION,
     device: str = "cpu",
+    theta_offset: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Bins needed for the drone's signal AND its gradient w.r.t. the modulation amplitudes.
+    """Bins needed for the drone's signal AND its gradient w.r.t. the modulation amplitudes
+    (shaft angles: the sine schedule's plus `theta_offset` (4, P) [rad], if given).
 
     Bins by energy alone would drop the sidebands at A = 0, where their energy is 0 but
     their derivative is not. ∂x_{r,q}/∂A_rτ = ∂x/∂ψ · s_r sin(2πτt/P)/τ, so the bins keep
@@ -340,6 +342,8 @@ def modulation_bins(
     """
     amplitudes = np.asarray(amplitudes, dtype=np.float64)
     theta = synthesis.sine_shaft_angles(amplitudes, P)
+    if theta_offset is not None:
+        theta = theta + theta_offset
     x = synthesis.source_signals(theta, model, device)
     deriv = RotorSourceModel(
         offsets=model.offsets,
@@ -503,13 +507,27 @@ class MicSynth(torch.nn.Module):
         self.cache_bytes = default_cache_bytes() if cache_bytes is None else int(cache_bytes)
         self._cache: OrderedDict[tuple, tuple[np.ndarray, torch.Tensor]] = OrderedDict()
         self._cache_used = 0
+        self.theta_offset: np.ndarray | None = None
+
+    def set_theta_offset(self, offset: np.ndarray | None) -> None:
+        """Add `offset` (NROTOR, P) [rad, signed shaft angle] to the schedule's shaft angles
+        of every later forward (None: none): the flown rotors' periodic deviation from the
+        schedule (`attacks.train.flown_ripple`). It is data, not a function of the
+        amplitudes: their gradient ignores how the ripple would change with them."""
+        if offset is not None:
+            offset = np.asarray(offset, dtype=np.float64)
+            if offset.shape != (NROTOR, P) or not np.isfinite(offset).all():
+                raise ValueError(f"theta offset must be finite ({NROTOR}, {P}) [rad]")
+        self.theta_offset = offset
+        self._bins_key = None
 
     def bins_for(self, amplitudes: torch.Tensor) -> np.ndarray:
         """The rFFT bins used for these modulation amplitudes (cached per amplitude value)."""
         if self.fixed_bins is not None:
             return self.fixed_bins
         a = amplitudes.detach().cpu().numpy()
-        key = a.tobytes()
+        off = self.theta_offset
+        key = a.tobytes() + (b"" if off is None else off.tobytes())
         if key != self._bins_key:
             model = RotorSourceModel(
                 offsets=self.model.offsets,
@@ -517,7 +535,7 @@ class MicSynth(torch.nn.Module):
                 amps=self.source_amps.detach().cpu().numpy(),
                 phases=self.source_phases.detach().cpu().numpy(),
             )
-            self._bins = modulation_bins(model, a, self.energy_fraction)
+            self._bins = modulation_bins(model, a, self.energy_fraction, theta_offset=off)
             self._bins_key = key
         return self._bins
 
@@ -655,6 +673,8 @@ class MicSynth(torch.nn.Module):
         source_amps / source_phases (nsrc, nharm) override the module's parameters.
         """
         theta = sine_theta_torch(amplitudes.to(device=self.device, dtype=torch.float64))
+        if self.theta_offset is not None:
+            theta = theta + torch.as_tensor(self.theta_offset, device=self.device)
         sa = self.source_amps if source_amps is None else source_amps
         sp = self.source_phases if source_phases is None else source_phases
         return SourceSignalsFn.apply(theta, sa, sp, self.spin, self.harmonics)

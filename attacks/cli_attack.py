@@ -206,6 +206,10 @@ def load_inputs(args) -> AttackInputs:
     synth = MicSynth(
         room, load_default_source_model(), args.order, window=window, device=args.device
     )
+    if getattr(tc, "flown_modulation", False):  # the drone's sound as flown (cli_train)
+        from attacks.train import apply_flown_modulation
+
+        apply_flown_modulation(synth, amps)
     pt = torch.as_tensor(poses, dtype=torch.float32, device=synth.device)
     a = torch.as_tensor(amps, device=synth.device)
     with torch.no_grad():

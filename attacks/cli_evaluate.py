@@ -18,6 +18,7 @@ from attacks.checkpoint import check_meta, load_checkpoint, pose_digest, read_ch
 from attacks.evaluate import evaluate, write_evaluation
 from attacks.train import (
     TrainConfig,
+    apply_flown_modulation,
     build_poses,
     build_signal_source,
     default_mic_array,
@@ -73,6 +74,8 @@ def run(args: argparse.Namespace) -> int:
         idx = idx[: args.limit]
     if args.zero_modulation:
         amplitudes = torch.zeros_like(amplitudes)
+    if tc.flown_modulation:  # the sound it was trained on: the flown rotor angles
+        apply_flown_modulation(synth, amplitudes)
     if not (np.isfinite(args.phase_jitter) and args.phase_jitter >= 0):
         raise ValueError(f"--phase-jitter must be finite and >= 0 samples, got {args.phase_jitter}")
     delays = None
@@ -96,6 +99,7 @@ def run(args: argparse.Namespace) -> int:
             "phase_jitter": float(args.phase_jitter),
             "jitter_seed": int(args.jitter_seed) if args.phase_jitter > 0 else None,
             "train_phase_jitter": tc.phase_jitter,
+            "flown_modulation": tc.flown_modulation,
             "model": str(args.model),
         },
     )

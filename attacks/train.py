@@ -32,7 +32,7 @@ from attacks.checkpoint import (
 )
 from attacks.evaluate import SignalSource, forward_poses, scale_xy, scaled_rms
 from attacks.localizer import Localizer, LocalizerConfig
-from dronesim.constants import FS, MIC_RADIUS, NMIC, NMOD, NROTOR, OMEGA, P
+from dronesim.constants import FS, MIC_RADIUS, NMIC, NMOD, NROTOR, OMEGA, WINDOW, P
 
 THRUST_RIPPLE_MAX = 0.25
 """Largest relative thrust deviation per rotor, as in dronesim.feasibility (thrust ∝ speed²)."""
@@ -106,6 +106,12 @@ class TrainConfig:
     samples per second, and a localizer trained at D = 0 fails on a 1-sample offset
     (docs/closed-loop.md); D > 0 trains it to tolerate them. Test evaluations
     (`dronesim evaluate`) stay at D = 0 unless `--phase-jitter` asks."""
+    flown_modulation: bool = False
+    """flown_modulation: synthesize from the schedule's shaft angles plus the rotors'
+    periodic deviation in hover flight (`flown_ripple`, recomputed whenever A has moved
+    since, at an epoch's start), i.e. train on the sound the drone makes when flying the
+    schedule rather than on the commanded schedule's. Needs a signal source with
+    `set_theta_offset` (MicSynth)."""
     time_jitter: float = 0.0
     """time_jitter: T [samples]; each grid pose also gets one delay uniform in [-T, T]
     common to all rotors (a time shift of the drone's whole sound: what a window timed
@@ -154,6 +160,7 @@ class TrainConfig:
         d.setdefault("collective_modulation", False)
         d.setdefault("phase_jitter", 0.0)
         d.setdefault("time_jitter", 0.0)
+        d.setdefault("flown_modulation", False)
         d["split"] = tuple(d["split"])
         return TrainConfig(**d)
 
@@ -314,6 +321,36 @@ def fly_learned_schedule(amplitudes: np.ndarray) -> dict:
     return {"status": "passed" if result["feasible"] else "failed", "flown": True, "detail": result}
 
 
+def flown_ripple(amplitudes: np.ndarray, settle_windows: int = 2) -> np.ndarray:
+    """The rotors' periodic deviation from the schedule SineSchedule(A) in hover flight,
+    (NROTOR, P) [rad of signed shaft angle], to add to the schedule's angles
+    (`MicSynth.set_theta_offset`).
+
+    Flown in MuJoCo with the flight controller (truth sensor, hover at the default start),
+    the modulation faded in over one window (`Schedule.ramped`); the period starting at
+    sample settle_windows·WINDOW (a multiple of P: the schedule's period start) is taken
+    from `EpisodeLog.shaft_angles_at_fs`, minus the commanded angles, minus its
+    least-squares line (the slow common and differential drift, which encoder-timed
+    windows and `phase_jitter` cover). What is left is the attitude loop's periodic answer
+    to the modulation's torques: ±10-15 samples per rotor for the shipped models' A
+    (docs/closed-loop.md), linear in A, the same wherever the drone hovers."""
+    from dronesim.episode import run_episode
+    from dronesim.schedule import SineSchedule, commanded_shaft_angles
+
+    if settle_windows < 2:
+        raise ValueError("flown_ripple needs the fade-in window and one more to settle")
+    a = np.asarray(amplitudes, dtype=np.float64)
+    base = SineSchedule(a)
+    n0 = settle_windows * WINDOW
+    log = run_episode(base.ramped(WINDOW / FS), duration=(n0 + 2 * P) / FS)
+    _, theta = log.shaft_angles_at_fs()
+    n = np.arange(n0, n0 + P)
+    dev = theta[:, n0 : n0 + P] - commanded_shaft_angles(base, n / FS)
+    u = (n - n0) / P - 0.5
+    slope = (dev * u).sum(1, keepdims=True) / (u * u).sum()
+    return dev - dev.mean(1, keepdims=True) - slope * u[None, :]
+
+
 # ----------------------------------------------------------------------------------------
 # Training
 
@@ -388,6 +425,14 @@ def _seed_all(seed: int) -> None:
     torch.manual_seed(seed)
     np.random.seed(seed)
     random.seed(seed)
+
+
+def apply_flown_modulation(synth, amplitudes) -> bytes:
+    """Give `synth` the flown ripple of these amplitudes (`flown_ripple`); returns the
+    amplitudes' bytes it was computed for."""
+    a = torch.as_tensor(amplitudes).detach().to("cpu", torch.float64).numpy()
+    synth.set_theta_offset(flown_ripple(a))
+    return torch.as_tensor(amplitudes).detach().cpu().numpy().tobytes()
 
 
 def rotor_jitter(n: int, d: float, seed: int, common: float = 0.0) -> np.ndarray:
@@ -564,8 +609,13 @@ def train(
         f"({steps} steps/epoch), val {val_idx.numel()}, test {len(splits['test'])}"
     )
     frozen_windows = FrozenWindows(synth, poses_t, dtype, window_cache_bytes())
+    if cfg.flown_modulation and not hasattr(synth, "set_theta_offset"):
+        raise ValueError("flown_modulation needs a signal source with set_theta_offset (MicSynth)")
+    ripple_key = None
     for epoch in range(start_epoch, cfg.epochs):
         t0 = time.perf_counter()
+        if cfg.flown_modulation and amplitudes.detach().cpu().numpy().tobytes() != ripple_key:
+            ripple_key = apply_flown_modulation(synth, amplitudes)
         frozen = not cfg.train_modulation or epoch < cfg.modulation_warmup
         if not frozen:  # joint epochs synthesize every batch: free the warm-up's windows
             frozen_windows.clear()

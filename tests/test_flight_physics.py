@@ -263,3 +263,29 @@ def test_fading_the_modulation_in_keeps_the_rotor_phases_together(quad):
     abrupt, faded = spread(SineSchedule(A)), spread(SineSchedule(A).ramped(T))
     assert abrupt > 200.0
     assert faded < 0.05 * abrupt
+
+
+def test_flown_ripple_is_the_periodic_part_of_the_flown_angles_anywhere(quad):
+    """attacks.train.flown_ripple (hover at the default start) predicts the rotors' angles
+    in hover elsewhere, a window later: flown - commanded - ripple is a slow line per rotor
+    to within a sample, against a ripple of ~10-20 samples (linear in A; zero at A = 0)."""
+    from attacks.train import flown_ripple
+    from dronesim.constants import WINDOW, P
+    from dronesim.episode import RAD_PER_SAMPLE
+    from dronesim.schedule import SineSchedule, commanded_shaft_angles
+
+    A = np.random.default_rng(8).normal(scale=0.1, size=(4, 10))
+    r = flown_ripple(A)
+    assert np.abs(r).max() / RAD_PER_SAMPLE > 5.0
+    np.testing.assert_allclose(flown_ripple(0.5 * A), 0.5 * r, atol=0.05 * np.abs(r).max())
+    assert np.abs(flown_ripple(np.zeros((4, 10)))).max() / RAD_PER_SAMPLE < 1e-3
+    base = SineSchedule(A)
+    n0 = 3 * WINDOW
+    log = run_episode(base.ramped(WINDOW / FS), duration=(n0 + 2 * P) / FS, start=[1.0, 1.2, 1.4])
+    _, theta = log.shaft_angles_at_fs()
+    n = np.arange(n0, n0 + P)
+    rest = theta[:, n0 : n0 + P] - commanded_shaft_angles(base, n / FS) - r
+    u = np.arange(P) / P
+    fit = np.polynomial.polynomial.polyfit(u, rest.T, 1)  # (2, 4): a slow line per rotor
+    resid = rest - (fit[0][:, None] + fit[1][:, None] * u[None, :])
+    assert np.abs(resid).max() / RAD_PER_SAMPLE < 1.0

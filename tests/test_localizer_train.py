@@ -386,6 +386,31 @@ def test_rotor_jitter_is_seeded_bounded_and_reaches_the_synth(tmp_path):
         TrainConfig(time_jitter=float("nan"))
 
 
+def test_flown_modulation_sets_the_ripple_of_the_current_A(tmp_path, monkeypatch):
+    """flown_modulation: the source gets flown_ripple(A) at the first epoch and again at
+    the start of each epoch after A moved; a source without set_theta_offset is refused."""
+    import attacks.train as T
+
+    calls = []
+    monkeypatch.setattr(T, "flown_ripple", lambda a: calls.append(a.copy()) or np.zeros((4, P)))
+
+    class Source(BoxRoomFixtureSynth):
+        def set_theta_offset(self, offset):
+            self.offset = offset
+
+    poses = _poses()
+    cfg = TrainConfig(epochs=3, batch=16, lr_localizer=1e-3, modulation_warmup=1,
+                      flown_modulation=True)  # fmt: skip
+    src = Source()
+    res = train(src, poses, _meta(poses), _tiny_cfg(), cfg, tmp_path, log=None, fly_check=None)
+    assert len(calls) == 2  # epoch 1 (initial A; frozen through epoch 2's start), epoch 3
+    assert not np.array_equal(calls[0], calls[1])
+    assert np.array_equal(src.offset, np.zeros((4, P)))
+    assert res.report["complete"]
+    with pytest.raises(ValueError, match="set_theta_offset"):
+        _train(tmp_path / "plain", 1, flown_modulation=True)
+
+
 def test_frozen_modulation_stays_zero(tmp_path):
     res = _train(tmp_path, 1, train_modulation=False)
     assert torch.count_nonzero(res.amplitudes) == 0

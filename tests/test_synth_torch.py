@@ -170,6 +170,34 @@ def test_micsynth_rotor_delays_match_shaft_angles_sampled_late():
         syn(_f64(np.r_[pose, [0, np.nan, 0, 0]][None]), _f64(amp0))
 
 
+def test_micsynth_theta_offset_adds_to_the_schedule_angles():
+    """set_theta_offset (the flown ripple): the same as the NumPy path fed the schedule's
+    shaft angles plus the offset; its bins follow the offset; bad offsets are refused."""
+    rng = np.random.default_rng(15)
+    m = _model(rng)
+    amp0 = rng.normal(size=(4, 10)) * 0.02
+    syn = st.MicSynth(None, m, 0, window=P, energy_fraction=1e-8)
+    off = 0.05 * np.sin(2 * np.pi * np.outer([1, 2, 3, 1], np.arange(P)) / P)
+    syn.set_theta_offset(off)
+    bins = syn.bins_for(_f64(amp0))
+    assert np.array_equal(bins, st.modulation_bins(m, amp0, 1e-8, theta_offset=off))
+    pose = rng.uniform(1, 4, size=3)
+    y = syn(_f64(pose[None]), _f64(amp0)).detach().numpy()[0]
+    from acoustics import mics
+
+    x = sy.source_signals(sy.sine_shaft_angles(amp0) + off, m)
+    H = pr.free_field_transfer(
+        mics.drone_source_positions(pose, m), mics.mic_positions(pose), pr.bin_freqs(bins)
+    )
+    ref = pr.periodic_mic_signals(x, H, bins, window=P)
+    np.testing.assert_allclose(y, ref, rtol=0, atol=FORWARD_RTOL * np.abs(ref).max())
+    syn.set_theta_offset(None)
+    assert not np.array_equal(syn(_f64(pose[None]), _f64(amp0)).detach().numpy()[0], y)
+    for bad in (np.zeros((4, 10)), np.full((4, P), np.nan)):
+        with pytest.raises(ValueError, match="theta offset"):
+            syn.set_theta_offset(bad)
+
+
 def test_micsynth_gradcheck_amplitudes_source_amps_and_poses():
     rng = np.random.default_rng(5)
     syn, m, amp0, bins = _synth(rng, window=P)
