@@ -243,11 +243,15 @@ class ClosedLoopResult:
 def encoder_window_start(log, s0: int) -> int:
     """Start sample of the window due at s0 (a multiple of P), timed by the shaft encoders:
     s0 - round(d) moved back by whole periods into (s0 - P, s0], d the rotors' mean
-    deviation from the schedule at s0 [samples] (a rotor d samples ahead reaches the
-    schedule's period-start angle d samples early). The window then ends no later than the
+    deviation from the schedule [samples] over the period before s0 (a rotor d samples
+    ahead reaches the schedule's period-start angle d samples early; the period mean leaves
+    out the attitude loop's periodic ripple, `attacks.train.flown_ripple`, which is part of
+    the sound a flown-modulation localizer knows). The window then ends no later than the
     clock's, so it has been flown; s0 itself where that would start before sample 0."""
     sd = log.schedule_deviation_samples().mean(axis=1)
-    d = float(np.interp(s0 / FS, log.t, sd))
+    a = max(s0 - P, 0)
+    tt = np.linspace(a, a + P, 257) / FS
+    d = float(np.interp(tt, log.t, sd).mean())
     back = int(round(d)) % P  # samples to start earlier, in [0, P)
     return s0 - back if s0 - back >= 0 else s0
 
@@ -275,6 +279,7 @@ def fly_acoustic(
     fix_latency: float = 0.0,
     settle_windows: int = 0,
     timing: str = "clock",
+    angles: str = "flown",
 ) -> ClosedLoopResult:
     """Fly an episode on the localizer's fixes (see the module docstring).
 
@@ -283,7 +288,11 @@ def fly_acoustic(
     at samples [k·WINDOW, (k+1)·WINDOW); "encoder" moves its start back by less than a
     period so that the rotors' mean shaft angle is where the schedule has it at a period
     start (`encoder_window_start`), as a drone timing its windows by its shaft encoders
-    would, removing the rotors' common drift to within half a sample."""
+    would, removing the rotors' common drift to within half a sample. angles: "flown"
+    synthesizes each window from the simulated shaft angles; "commanded" from the
+    schedule's (`commanded_shaft_angles`) at the flown poses: the paper's assumption that
+    the drone realizes its modulation exactly, which flight does not grant
+    (docs/closed-loop.md) but which isolates what the attack and the defense do."""
     from dronesim.episode import EpisodeConfig, run_episode
 
     cfg = config or EpisodeConfig(duration=duration)
@@ -291,6 +300,10 @@ def fly_acoustic(
         raise ValueError(f"fix latency must be finite and >= 0 s, got {fix_latency}")
     if timing not in ("clock", "encoder"):
         raise ValueError(f"window timing must be clock or encoder, got {timing!r}")
+    if angles not in ("flown", "commanded"):
+        raise ValueError(f"rotor angles must be flown or commanded, got {angles!r}")
+    if angles == "commanded" and timing == "encoder":
+        raise ValueError("encoder timing follows the flown angles; commanded angles need clock")
     if settle_windows < 0:
         raise ValueError(f"settle_windows must be >= 0, got {settle_windows}")
     nwin = int(math.floor(duration / WINDOW_S + 1e-9))
@@ -319,7 +332,11 @@ def fly_acoustic(
         t_end = (k + 1) * WINDOW_S
         log = episode(t_end)
         runs.append(log.pos.copy())
-        _, theta = log.shaft_angles_at_fs()
+        ts, theta = log.shaft_angles_at_fs()
+        if angles == "commanded":
+            from dronesim.schedule import commanded_shaft_angles, load_schedule
+
+            theta = commanded_shaft_angles(load_schedule(schedule), ts)
         s0 = k * WINDOW
         if timing == "encoder":
             s0 = encoder_window_start(log, s0)

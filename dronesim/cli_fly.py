@@ -55,8 +55,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "(0: start it at full amplitude; docs/closed-loop.md)",
     )  # fmt: skip
     parser.add_argument(
-        "--window-timing", choices=("encoder", "clock"), default="encoder",
-        help="acoustic: time each window by the rotors' mean shaft angle, or by the clock",
+        "--rotor-angles", choices=("flown", "commanded"), default="flown",
+        help="acoustic: synthesize from the simulated shaft angles, or from the schedule's "
+        "(the paper's exact-modulation assumption)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--window-timing", choices=("encoder", "clock"), default=None,
+        help="acoustic: time each window by the rotors' mean shaft angle (default with flown "
+        "angles), or by the clock (default, and the only choice, with commanded angles)",
     )  # fmt: skip
     parser.add_argument("--start", default=None, help="start position x,y,z [m]")
     parser.add_argument(
@@ -257,6 +263,10 @@ def _run_acoustic(args: argparse.Namespace) -> int:
         )
     if args.ramp_windows:
         sched = sched.ramped(args.ramp_windows * WINDOW_S)
+    if args.window_timing is None:
+        args.window_timing = "encoder" if args.rotor_angles == "flown" else "clock"
+    if args.rotor_angles == "commanded" and args.window_timing == "encoder":
+        raise CLIError("--window-timing encoder reads the flown angles; commanded ones need clock")
     start, wps = _start_and_waypoints(args, room)
     cfg = EpisodeConfig(duration=args.duration, dt=args.dt, control_rate=args.control_rate)
     attack = load_attack(args.attack) if args.attack else None
@@ -270,7 +280,7 @@ def _run_acoustic(args: argparse.Namespace) -> int:
     common = dict(
         schedule=sched, duration=args.duration, start=start, waypoints=wps, yaw=args.yaw,
         seed=args.seed, config=cfg, fix_latency=args.fix_latency,
-        settle_windows=args.ramp_windows, timing=args.window_timing,
+        settle_windows=args.ramp_windows, timing=args.window_timing, angles=args.rotor_angles,
     )  # fmt: skip
     ref = run_episode(
         sched, duration=args.duration, sensor="truth", start=start, waypoints=wps,
@@ -300,6 +310,7 @@ def _run_acoustic(args: argparse.Namespace) -> int:
         "schedule": sched.to_dict(), "attack": args.attack, "defense": args.defense,
         "fix_latency": args.fix_latency, "synthesis": args.synthesis,
         "ramp_windows": args.ramp_windows, "window_timing": args.window_timing,
+        "rotor_angles": args.rotor_angles,
     }  # fmt: skip
     if attack is not None:
         summary["speaker"] = attack.speaker.tolist()

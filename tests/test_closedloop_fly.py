@@ -200,3 +200,31 @@ def test_encoder_window_start_follows_the_rotors_mean_drift():
 def test_plain_fly_never_imports_torch():
     code = "import sys, dronesim.cli_fly; assert 'torch' not in sys.modules, 'torch imported'"
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_commanded_angles_feed_the_schedule_and_settle_windows_give_no_fix(room):
+    """angles="commanded" (the paper's exact-modulation assumption) hands the localizer the
+    schedule's shaft angles, not the flown ones; settle windows are skipped; encoder timing
+    is refused with commanded angles."""
+    from dronesim.schedule import commanded_shaft_angles, schedule_from_name
+
+    sch = schedule_from_name("sines").ramped(WINDOW / 12000)
+    seen = []
+
+    class Spy(WindowLocalizer):
+        def fix(self, theta, s0, poses):
+            seen.append((theta.copy(), s0))
+            return super().fix(theta, s0, poses)
+
+    loc = Spy(room, constant_localizer(room, START[:2]), bbox_of(room), ORDER)
+    res = fly_acoustic(loc, sch, 2 * WINDOW / 12000, START, settle_windows=1, angles="commanded")
+    assert [f["window"] for f in res.fixes] == [1] and seen[0][1] == WINDOW
+    theta = seen[0][0]
+    want = commanded_shaft_angles(sch, np.arange(theta.shape[1]) / 12000)
+    np.testing.assert_allclose(theta, want, rtol=0, atol=1e-9)
+    flown = res.log.shaft_angles_at_fs()[1][:, : theta.shape[1]]
+    assert np.abs(flown - theta).max() > 1e-3  # flight moved the rotors: not the same
+    with pytest.raises(ValueError, match="commanded angles need clock"):
+        fly_acoustic(loc, sch, 2 * WINDOW / 12000, START, angles="commanded", timing="encoder")
+    with pytest.raises(ValueError, match="leave none"):
+        fly_acoustic(loc, sch, WINDOW / 12000, START, settle_windows=1)
