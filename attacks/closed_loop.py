@@ -25,9 +25,10 @@ localized: the fix's z is the true height (an altimeter).
 
 Attack: the speaker's steady perturbation (attacks.perturbation) at each period's
 microphone positions, added to the drone's sound. Defense on each window:
-- ``fast``: `defense.delineate_fast` with recordings re-synthesized from the window's
-  last-period shaft angles delayed by j samples (θ(t + j), j ≤ 0: the log holds them) plus
-  the steady perturbation; the recovered σ̂ is subtracted from the window.
+- ``fast``: `defense.delineate_fast` once per period of the window, with recordings
+  re-synthesized from that period's shaft angles delayed by j samples (θ(t + j), j ≤ 0: the
+  log holds them) at its pose plus the steady perturbation there; each period's recovered
+  σ̂ is subtracted from it.
 - ``paper``: Alg. 1's closed form on steady recordings (`defense.paper_defense_map`,
   tested against the loop in tests/test_attack_defense.py): the window minus σ plus σ(0);
   4096 syntheses per window would be too slow.
@@ -196,22 +197,36 @@ class WindowLocalizer:
         x = clean if sig is None else clean + sig
         info = {"s0": int(s0)}
         if self.defense == "fast":
-            a = s0 + 2 * P  # the last period; j <= 0 reaches back into the window
-            synth = self._synth(poses[2])
-            sig_last = sig[:, 2 * P : 3 * P]
+            # One delineation per period, at that period's pose: the speaker's sound at the
+            # microphones moves with the drone (at 2 kHz a 1 cm move turns its phase by
+            # 21 degrees), so the last period's σ̂ does not fit the earlier ones of a
+            # moving drone. j <= 0 reaches back before the period (into the window, or
+            # before it; a period too close to sample 0 reuses the next period's σ̂).
+            periods = range(3) if self.synthesis == "per-period" else [2]
+            shats, errs, misfit, latency = {}, [], 0.0, 0.0
+            for p in reversed(periods):
+                a = s0 + p * P
+                if a + min(self.shifts) < 0:
+                    shats[p] = shats[p + 1]
+                    continue
+                synth = self._synth(poses[p])
+                sig_p = sig[:, p * P : (p + 1) * P]
 
-            def record(j: int) -> torch.Tensor:
-                d = synth(theta[:, a + j : a + j + P], window=P)
-                return torch.as_tensor(d + sig_last)
+                def record(j: int, synth=synth, a=a, sig_p=sig_p) -> torch.Tensor:
+                    d = synth(theta[:, a + j : a + j + P], window=P)
+                    return torch.as_tensor(d + sig_p)
 
-            dl = D.delineate_fast(record, shifts=self.shifts)
-            shat = dl.sigma.numpy()
-            x = x - np.tile(shat, WINDOW // P)
-            info.update(
-                latency_cycles=dl.latency_cycles,
-                sigma_error_rel=float(np.linalg.norm(shat - sig_last) / np.linalg.norm(sig_last)),
-                ls_misfit=float(dl.residual),
-            )
+                dl = D.delineate_fast(record, shifts=self.shifts)
+                shats[p] = dl.sigma.numpy()
+                errs.append(float(np.linalg.norm(shats[p] - sig_p) / np.linalg.norm(sig_p)))
+                misfit = max(misfit, float(dl.residual))
+                latency = dl.latency_cycles
+            if len(shats) == 3:
+                shat = np.concatenate([shats[p] for p in range(3)], axis=-1)
+            else:
+                shat = shats[2]
+            x = x - np.tile(shat, WINDOW // shat.shape[-1])
+            info.update(latency_cycles=latency, sigma_error_rel=max(errs), ls_misfit=misfit)
         elif self.defense == "paper":
             # Alg. 1 on steady recordings leaves the offset δ = σ(0) per microphone.
             x = clean + sig[:, :1]

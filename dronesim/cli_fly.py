@@ -55,6 +55,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "(0: start it at full amplitude; docs/closed-loop.md)",
     )  # fmt: skip
     parser.add_argument(
+        "--drag-target", default=None,
+        help="acoustic: x,y [m] the pull metrics measure against (default: the attack's "
+        "target; a drone fooled toward a point flies away from it, docs/closed-loop.md)",
+    )  # fmt: skip
+    parser.add_argument(
         "--rotor-angles", choices=("flown", "commanded"), default="flown",
         help="acoustic: synthesize from the simulated shaft angles, or from the schedule's "
         "(the paper's exact-modulation assumption)",
@@ -275,6 +280,17 @@ def _run_acoustic(args: argparse.Namespace) -> int:
     if attack is not None and attack.target_scaled is not None:
         u, v = attack.target_scaled
         target_m = (bbox[0] + u * (bbox[2] - bbox[0]), bbox[1] + v * (bbox[3] - bbox[1]))
+    if args.drag_target is not None:
+        if attack is None:
+            raise CLIError("--drag-target needs --attack DIR")
+        try:
+            target_m = tuple(float(x) for x in args.drag_target.split(","))
+        except ValueError:
+            target_m = ()
+        if len(target_m) != 2 or not np.isfinite(target_m).all():
+            raise CLIError(
+                f"--drag-target must be two finite numbers x,y, got {args.drag_target!r}"
+            )
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     common = dict(
@@ -310,7 +326,7 @@ def _run_acoustic(args: argparse.Namespace) -> int:
         "schedule": sched.to_dict(), "attack": args.attack, "defense": args.defense,
         "fix_latency": args.fix_latency, "synthesis": args.synthesis,
         "ramp_windows": args.ramp_windows, "window_timing": args.window_timing,
-        "rotor_angles": args.rotor_angles,
+        "rotor_angles": args.rotor_angles, "drag_target": args.drag_target,
     }  # fmt: skip
     if attack is not None:
         summary["speaker"] = attack.speaker.tolist()

@@ -158,7 +158,8 @@ def test_cli_acoustic_attack_defense(room, tmp_path):
     )
     out = tmp_path / "fly"
     argv = ["fly", "--sensor", "acoustic", "--model", str(ck), "--room", "room", "--duration",
-            "2.048", "--attack", str(at), "--defense", "fast", "--out", str(out)]  # fmt: skip
+            "2.048", "--attack", str(at), "--defense", "fast", "--drag-target", "1.2,1.4",
+            "--out", str(out)]  # fmt: skip
     assert main(argv) == 0
     s = json.loads((out / "summary.json").read_text())
     # The default fade-in takes window 0 (no fix); window 1 is timed by the encoders.
@@ -166,7 +167,7 @@ def test_cli_acoustic_attack_defense(room, tmp_path):
     assert s["config"]["ramp_windows"] == 1 and s["config"]["schedule"]["type"] == "ramp"
     assert WINDOW - P < s["acoustic"]["fixes"][0]["s0"] <= WINDOW
     assert set(s) >= {"acoustic", "attacked", "attacked + fast defense", "reference"}
-    assert s["attacked"]["target_m"] == pytest.approx([1.0, 1.0])
+    assert s["attacked"]["target_m"] == pytest.approx([1.2, 1.4])  # --drag-target, not (1, 1)
     assert s["acoustic"]["position_rms_vs_reference_m"] < HOVER_TOL_M
     for f in ("log.npz", "reference_log.npz", "trajectory.png"):
         assert (out / f).is_file()
@@ -176,6 +177,9 @@ def test_cli_acoustic_attack_defense(room, tmp_path):
     assert main(["fly", "--model", str(ck), "--out", str(out)]) == 2
     assert main(["fly", "--sensor", "acoustic", "--model", str(ck), "--duration", "1.024",
                  "--out", str(out)]) == 2  # fmt: skip  # the fade-in would leave no window
+    assert main(["fly", "--sensor", "acoustic", "--model", str(ck), "--duration", "2.048",
+                 "--drag-target", "1,2", "--out", str(out)]) == 2  # fmt: skip  # no attack
+    assert main(argv[:-4] + ["--drag-target", "1,x", "--out", str(out)]) == 2
 
 
 def test_encoder_window_start_follows_the_rotors_mean_drift():
