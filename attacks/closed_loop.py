@@ -174,13 +174,15 @@ class WindowLocalizer:
         at = self.attack
         return speaker_window(self.room, at.speaker, at.a, at.b, pose, self.order, n=P, t0=t0)
 
-    def window_signals(self, theta: np.ndarray, s0: int, poses: np.ndarray):
+    def window_signals(self, theta: np.ndarray, s0: int, poses: np.ndarray, starts=None):
         """(clean (8, WINDOW), sigma (8, WINDOW) or None) for the window starting at sample
-        s0 of the episode; theta (4, n) the episode's angles, poses (3, 3) per period."""
+        s0 of the episode; theta (4, n) the episode's angles, poses (3, 3) per period;
+        `starts` (3,) the samples each period is cut from (default s0 + p P)."""
+        starts = [s0 + p * P for p in range(3)] if starts is None else [int(a) for a in starts]
         clean, sig = [], []
         periods = range(3) if self.synthesis == "per-period" else [2]
         for p in periods:
-            a = s0 + p * P
+            a = starts[p]
             clean.append(self._synth(poses[p])(theta[:, a : a + P], window=P))
             if self.attack is not None:
                 sig.append(self._sigma(poses[p], a))
@@ -189,13 +191,17 @@ class WindowLocalizer:
         sig = np.tile(np.concatenate(sig, axis=-1), reps) if sig else None
         return clean, sig
 
-    def fix(self, theta: np.ndarray, s0: int, poses: np.ndarray) -> tuple[np.ndarray, dict]:
-        """Position fix (x, y) [m] of the window starting at sample s0."""
+    def fix(
+        self, theta: np.ndarray, s0: int, poses: np.ndarray, starts=None
+    ) -> tuple[np.ndarray, dict]:
+        """Position fix (x, y) [m] of the window starting at sample s0 (its periods cut at
+        `starts`, default s0 + p P)."""
         from attacks import defense as D
 
-        clean, sig = self.window_signals(theta, s0, poses)
+        starts = [s0 + p * P for p in range(3)] if starts is None else [int(a) for a in starts]
+        clean, sig = self.window_signals(theta, s0, poses, starts)
         x = clean if sig is None else clean + sig
-        info = {"s0": int(s0)}
+        info = {"s0": int(s0), "period_starts": starts}
         if self.defense == "fast":
             # One delineation per period, at that period's pose: the speaker's sound at the
             # microphones moves with the drone (at 2 kHz a 1 cm move turns its phase by
@@ -205,7 +211,7 @@ class WindowLocalizer:
             periods = range(3) if self.synthesis == "per-period" else [2]
             shats, errs, misfit, latency = {}, [], 0.0, 0.0
             for p in reversed(periods):
-                a = s0 + p * P
+                a = starts[p]
                 if a + min(self.shifts) < 0:
                     shats[p] = shats[p + 1]
                     continue
@@ -256,18 +262,23 @@ class ClosedLoopResult:
 
 
 def encoder_window_start(log, s0: int) -> int:
-    """Start sample of the window due at s0 (a multiple of P), timed by the shaft encoders:
+    """Start sample of the segment due at s0 (a multiple of P), timed by the shaft encoders:
     s0 - round(d) moved back by whole periods into (s0 - P, s0], d the rotors' mean
-    deviation from the schedule [samples] over the period before s0 (a rotor d samples
-    ahead reaches the schedule's period-start angle d samples early; the period mean leaves
-    out the attitude loop's periodic ripple, `attacks.train.flown_ripple`, which is part of
-    the sound a flown-modulation localizer knows). The window then ends no later than the
-    clock's, so it has been flown; s0 itself where that would start before sample 0."""
+    deviation from the schedule [samples] averaged over one period (a rotor d samples ahead
+    reaches the schedule's period-start angle d samples early; a period's mean leaves out
+    the attitude loop's periodic ripple, `attacks.train.flown_ripple`, which is part of the
+    sound a flown-modulation localizer knows). d is first taken over the period before s0,
+    then over the segment so found (the rotors drift by samples per period). The segment
+    then ends no later than the clock's, so it has been flown; s0 itself where it would
+    start before sample 0."""
     sd = log.schedule_deviation_samples().mean(axis=1)
-    a = max(s0 - P, 0)
-    tt = np.linspace(a, a + P, 257) / FS
-    d = float(np.interp(tt, log.t, sd).mean())
-    back = int(round(d)) % P  # samples to start earlier, in [0, P)
+
+    def mean_dev(a: int) -> float:
+        a = max(a, 0)
+        return float(np.interp(np.linspace(a, a + P, 257) / FS, log.t, sd).mean())
+
+    back = int(round(mean_dev(s0 - P))) % P  # samples to start earlier, in [0, P)
+    back = int(round(mean_dev(s0 - back))) % P
     return s0 - back if s0 - back >= 0 else s0
 
 
@@ -303,7 +314,9 @@ def fly_acoustic(
     at samples [k·WINDOW, (k+1)·WINDOW); "encoder" moves its start back by less than a
     period so that the rotors' mean shaft angle is where the schedule has it at a period
     start (`encoder_window_start`), as a drone timing its windows by its shaft encoders
-    would, removing the rotors' common drift to within half a sample. angles: "flown"
+    would, removing the rotors' common drift to within half a sample; "encoder-period"
+    times each of the window's three periods so (the drift within a window is several
+    samples). angles: "flown"
     synthesizes each window from the simulated shaft angles; "commanded" from the
     schedule's (`commanded_shaft_angles`) at the flown poses: the paper's assumption that
     the drone realizes its modulation exactly, which flight does not grant
@@ -313,11 +326,11 @@ def fly_acoustic(
     cfg = config or EpisodeConfig(duration=duration)
     if not (np.isfinite(fix_latency) and fix_latency >= 0):
         raise ValueError(f"fix latency must be finite and >= 0 s, got {fix_latency}")
-    if timing not in ("clock", "encoder"):
-        raise ValueError(f"window timing must be clock or encoder, got {timing!r}")
+    if timing not in ("clock", "encoder", "encoder-period"):
+        raise ValueError(f"window timing must be clock, encoder or encoder-period, {timing!r}")
     if angles not in ("flown", "commanded"):
         raise ValueError(f"rotor angles must be flown or commanded, got {angles!r}")
-    if angles == "commanded" and timing == "encoder":
+    if angles == "commanded" and timing != "clock":
         raise ValueError("encoder timing follows the flown angles; commanded angles need clock")
     if settle_windows < 0:
         raise ValueError(f"settle_windows must be >= 0, got {settle_windows}")
@@ -353,10 +366,13 @@ def fly_acoustic(
 
             theta = commanded_shaft_angles(load_schedule(schedule), ts)
         s0 = k * WINDOW
+        starts = None
         if timing == "encoder":
             s0 = encoder_window_start(log, s0)
+        elif timing == "encoder-period":
+            starts = [encoder_window_start(log, s0 + p * P) for p in range(3)]
         poses = _period_poses(log, s0)
-        xy, info = localizer.fix(theta, s0, poses)
+        xy, info = localizer.fix(theta, s0, poses, starts)
         info["clock_start"] = k * WINDOW
         t_mid = (k + 0.5) * WINDOW_S
         z = float(np.interp(t_mid, log.t, log.pos[:, 2]))

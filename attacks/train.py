@@ -329,9 +329,11 @@ def flown_ripple(amplitudes: np.ndarray, settle_windows: int = 2) -> np.ndarray:
     Flown in MuJoCo with the flight controller (truth sensor, hover at the default start),
     the modulation faded in over one window (`Schedule.ramped`); the period starting at
     sample settle_windows·WINDOW (a multiple of P: the schedule's period start) is taken
-    from `EpisodeLog.shaft_angles_at_fs`, minus the commanded angles, minus its
-    least-squares line (the slow common and differential drift, which encoder-timed
-    windows and `phase_jitter` cover). What is left is the attitude loop's periodic answer
+    from `EpisodeLog.shaft_angles_at_fs`, minus the commanded angles, minus the line
+    through its values at the period's two ends (the slow common and differential drift,
+    which encoder-timed windows and `phase_jitter` cover; a least-squares line would also
+    take the ripple's own projection on a line), minus its mean. What is left is the
+    attitude loop's periodic answer
     to the modulation's torques: ±10-15 samples per rotor for the shipped models' A
     (docs/closed-loop.md), linear in A, the same wherever the drone hovers."""
     from dronesim.episode import run_episode
@@ -344,11 +346,12 @@ def flown_ripple(amplitudes: np.ndarray, settle_windows: int = 2) -> np.ndarray:
     n0 = settle_windows * WINDOW
     log = run_episode(base.ramped(WINDOW / FS), duration=(n0 + 2 * P) / FS)
     _, theta = log.shaft_angles_at_fs()
-    n = np.arange(n0, n0 + P)
-    dev = theta[:, n0 : n0 + P] - commanded_shaft_angles(base, n / FS)
-    u = (n - n0) / P - 0.5
-    slope = (dev * u).sum(1, keepdims=True) / (u * u).sum()
-    return dev - dev.mean(1, keepdims=True) - slope * u[None, :]
+    n = np.arange(n0, n0 + P + 1)
+    dev = theta[:, n0 : n0 + P + 1] - commanded_shaft_angles(base, n / FS)
+    u = (n - n0) / P
+    dev = dev - (dev[:, -1:] - dev[:, :1]) * u[None, :]  # periodic: equal ends
+    dev = dev[:, :P]
+    return dev - dev.mean(1, keepdims=True)
 
 
 # ----------------------------------------------------------------------------------------

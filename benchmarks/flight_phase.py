@@ -95,17 +95,23 @@ def hover_row(path: str, loc: WindowLocalizer, base, start, nwin: int) -> str:
     log = run_episode(base.ramped(WINDOW / FS), duration=nwin * WINDOW / FS, start=start)
     _, theta = log.shaft_angles_at_fs()
     cmd = commanded_shaft_angles(base, np.arange(theta.shape[1]) / FS)
-    errs = {"cmd": [], "clock": [], "encoder": []}
+    errs = {"cmd": [], "clock": [], "encoder": [], "period": []}
     for k in range(1, nwin):
         s0 = k * WINDOW
         poses = _period_poses(log, s0)
         truth = poses[:, :2].mean(0)
         s1 = encoder_window_start(log, s0)
-        for key, th, s in (("cmd", cmd, s0), ("clock", theta, s0), ("encoder", theta, s1)):
+        per = [encoder_window_start(log, s0 + p * P) for p in range(3)]
+        for key, th, s, st in (
+            ("cmd", cmd, s0, None), ("clock", theta, s0, None),
+            ("encoder", theta, s1, None), ("period", theta, s0, per),
+        ):  # fmt: skip
             p = poses if s == s0 else _period_poses(log, s)
-            errs[key].append(float(np.linalg.norm(loc.fix(th, s, p)[0] - truth)))
-    rms = {k: float(np.sqrt(np.mean(np.square(v)))) for k, v in errs.items()}
-    return f"| {path} | {rms['cmd']:.3f} | {rms['clock']:.3f} | {rms['encoder']:.3f} |"
+            errs[key].append(float(np.linalg.norm(loc.fix(th, s, p, st)[0] - truth)))
+    r = {k: float(np.sqrt(np.mean(np.square(v)))) for k, v in errs.items()}
+    return (
+        f"| {path} | {r['cmd']:.3f} | {r['clock']:.3f} | {r['encoder']:.3f} | {r['period']:.3f} |"
+    )
 
 
 def main() -> None:
@@ -127,9 +133,13 @@ def main() -> None:
     base = SineSchedule(a)
     loc = WindowLocalizer(room, model, tuple(meta.bbox), meta.order)
     sensitivity_table(loc, base, at)
-    print(f"\n## Hover at {tuple(at)}, faded in, windows 1-{args.windows - 1}: fix error RMS [m]\n")
-    print("| model | commanded angles | flown, clock timing | flown, encoder timing |")
-    print("|---|---|---|---|")
+    nw = args.windows - 1
+    print(f"\n## Hover at {tuple(at)}, faded in, windows 1-{nw}: fix error RMS [m]\n")
+    print(
+        "| model | commanded angles | flown, clock timing | flown, encoder timing "
+        "| flown, encoder timing per period |"
+    )
+    print("|---|---|---|---|---|")
     for path in [args.model, *args.models]:
         m, me, am = load_checkpoint(path, room=room.name, mic_array=default_mic_array())
         loc = WindowLocalizer(room, m, tuple(me.bbox), me.order)

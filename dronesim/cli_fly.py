@@ -65,7 +65,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "(the paper's exact-modulation assumption)",
     )  # fmt: skip
     parser.add_argument(
-        "--window-timing", choices=("encoder", "clock"), default=None,
+        "--window-timing", choices=("encoder", "encoder-period", "clock"), default=None,
         help="acoustic: time each window by the rotors' mean shaft angle (default with flown "
         "angles), or by the clock (default, and the only choice, with commanded angles)",
     )  # fmt: skip
@@ -270,7 +270,7 @@ def _run_acoustic(args: argparse.Namespace) -> int:
         sched = sched.ramped(args.ramp_windows * WINDOW_S)
     if args.window_timing is None:
         args.window_timing = "encoder" if args.rotor_angles == "flown" else "clock"
-    if args.rotor_angles == "commanded" and args.window_timing == "encoder":
+    if args.rotor_angles == "commanded" and args.window_timing != "clock":
         raise CLIError("--window-timing encoder reads the flown angles; commanded ones need clock")
     start, wps = _start_and_waypoints(args, room)
     cfg = EpisodeConfig(duration=args.duration, dt=args.dt, control_rate=args.control_rate)

@@ -216,9 +216,9 @@ def test_commanded_angles_feed_the_schedule_and_settle_windows_give_no_fix(room)
     seen = []
 
     class Spy(WindowLocalizer):
-        def fix(self, theta, s0, poses):
+        def fix(self, theta, s0, poses, starts=None):
             seen.append((theta.copy(), s0))
-            return super().fix(theta, s0, poses)
+            return super().fix(theta, s0, poses, starts)
 
     loc = Spy(room, constant_localizer(room, START[:2]), bbox_of(room), ORDER)
     res = fly_acoustic(loc, sch, 2 * WINDOW / 12000, START, settle_windows=1, angles="commanded")

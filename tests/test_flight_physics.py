@@ -267,8 +267,9 @@ def test_fading_the_modulation_in_keeps_the_rotor_phases_together(quad):
 
 def test_flown_ripple_is_the_periodic_part_of_the_flown_angles_anywhere(quad):
     """attacks.train.flown_ripple (hover at the default start) predicts the rotors' angles
-    in hover elsewhere, a window later: flown - commanded - ripple is a slow line per rotor
-    to within a sample, against a ripple of ~10-20 samples (linear in A; zero at A = 0)."""
+    in hover elsewhere, a window later: flown - commanded - ripple is the line through its
+    two ends (the slow drift) to within a sample, against a ripple of ~10-20 samples
+    (linear in A; zero at A = 0)."""
     from attacks.train import flown_ripple
     from dronesim.constants import WINDOW, P
     from dronesim.episode import RAD_PER_SAMPLE
@@ -283,9 +284,13 @@ def test_flown_ripple_is_the_periodic_part_of_the_flown_angles_anywhere(quad):
     n0 = 3 * WINDOW
     log = run_episode(base.ramped(WINDOW / FS), duration=(n0 + 2 * P) / FS, start=[1.0, 1.2, 1.4])
     _, theta = log.shaft_angles_at_fs()
-    n = np.arange(n0, n0 + P)
-    rest = theta[:, n0 : n0 + P] - commanded_shaft_angles(base, n / FS) - r
-    u = np.arange(P) / P
-    fit = np.polynomial.polynomial.polyfit(u, rest.T, 1)  # (2, 4): a slow line per rotor
-    resid = rest - (fit[0][:, None] + fit[1][:, None] * u[None, :])
+    n = np.arange(n0, n0 + P + 1)
+    rest = theta[:, n0 : n0 + P + 1] - commanded_shaft_angles(base, n / FS)
+    rest -= np.concatenate([r, r[:, :1]], axis=1)  # the ripple is P-periodic
+    u = (n - n0) / P
+    resid = rest - rest[:, :1] - (rest[:, -1:] - rest[:, :1]) * u[None, :]
     assert np.abs(resid).max() / RAD_PER_SAMPLE < 1.0
+    assert (
+        np.abs(rest[:, -1] - rest[:, 0]).max() / RAD_PER_SAMPLE
+        < 0.5 * np.abs(r).max() / RAD_PER_SAMPLE
+    )
