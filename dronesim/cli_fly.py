@@ -66,8 +66,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )  # fmt: skip
     parser.add_argument(
         "--window-timing", choices=("encoder", "encoder-period", "clock"), default=None,
-        help="acoustic: time each window by the rotors' mean shaft angle (default with flown "
-        "angles), or by the clock (default, and the only choice, with commanded angles)",
+        help="acoustic: cut each window (encoder) or each of its periods (encoder-period, the "
+        "default with flown angles) where the rotors' mean shaft angle is at a schedule period "
+        "start, or by the clock (default, and the only choice, with commanded angles)",
     )  # fmt: skip
     parser.add_argument("--start", default=None, help="start position x,y,z [m]")
     parser.add_argument(
@@ -269,7 +270,7 @@ def _run_acoustic(args: argparse.Namespace) -> int:
     if args.ramp_windows:
         sched = sched.ramped(args.ramp_windows * WINDOW_S)
     if args.window_timing is None:
-        args.window_timing = "encoder" if args.rotor_angles == "flown" else "clock"
+        args.window_timing = "encoder-period" if args.rotor_angles == "flown" else "clock"
     if args.rotor_angles == "commanded" and args.window_timing != "clock":
         raise CLIError("--window-timing encoder reads the flown angles; commanded ones need clock")
     start, wps = _start_and_waypoints(args, room)

@@ -162,10 +162,12 @@ def test_cli_acoustic_attack_defense(room, tmp_path):
             "--out", str(out)]  # fmt: skip
     assert main(argv) == 0
     s = json.loads((out / "summary.json").read_text())
-    # The default fade-in takes window 0 (no fix); window 1 is timed by the encoders.
+    # The default fade-in takes window 0 (no fix); window 1's periods are encoder-timed.
     assert [f["window"] for f in s["acoustic"]["fixes"]] == [1]
     assert s["config"]["ramp_windows"] == 1 and s["config"]["schedule"]["type"] == "ramp"
-    assert WINDOW - P < s["acoustic"]["fixes"][0]["s0"] <= WINDOW
+    assert s["config"]["window_timing"] == "encoder-period"
+    starts = s["acoustic"]["fixes"][0]["period_starts"]
+    assert all(WINDOW + (p - 1) * P < a <= WINDOW + p * P for p, a in enumerate(starts))
     assert set(s) >= {"acoustic", "attacked", "attacked + fast defense", "reference"}
     assert s["attacked"]["target_m"] == pytest.approx([1.2, 1.4])  # --drag-target, not (1, 1)
     assert s["acoustic"]["position_rms_vs_reference_m"] < HOVER_TOL_M
