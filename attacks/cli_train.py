@@ -62,6 +62,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="per-pose random per-rotor delays in [-D, D] samples (robust to flight's phase drift)",
     )
     p.add_argument(
+        "--balanced-modulation",
+        action="store_true",
+        help="keep the rows of A at equal norms (equal mean-square rotor speed modulation)",
+    )
+    p.add_argument(
         "--flown-modulation",
         action="store_true",
         help="train on the flown rotor angles: schedule + the hover ripple (flown_ripple)",
@@ -101,6 +106,7 @@ def training_setup(args: argparse.Namespace, device: str):
         "phase_jitter": getattr(args, "phase_jitter", 0.0),
         "time_jitter": getattr(args, "time_jitter", 0.0),
         "flown_modulation": getattr(args, "flown_modulation", False),
+        "balanced_modulation": getattr(args, "balanced_modulation", False),
         "rate_limit": getattr(args, "rate_limit", DEFAULT_RATE_LIMIT),
         "accel_limit": getattr(args, "accel_limit", DEFAULT_ACCEL_LIMIT),
     }

@@ -616,7 +616,7 @@ def distributed_train(
         raise ValueError(f"batch {cfg.batch} is smaller than the {ctx.world_size} processes")
     if cfg.collective_modulation:
         raise ValueError("distributed training does not implement collective modulation")
-    if cfg.phase_jitter or cfg.time_jitter or cfg.flown_modulation:
+    if cfg.phase_jitter or cfg.time_jitter or cfg.flown_modulation or cfg.balanced_modulation:
         raise ValueError(
             "distributed training does not implement rotor jitter (attacks.train does)"
         )

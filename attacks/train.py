@@ -116,6 +116,11 @@ class TrainConfig:
     """time_jitter: T [samples]; each grid pose also gets one delay uniform in [-T, T]
     common to all rotors (a time shift of the drone's whole sound: what a window timed
     off the rotors' common drift sees), drawn like `phase_jitter`."""
+    balanced_modulation: bool = False
+    """balanced_modulation: rows of A rescaled to their RMS norm at initialization and after
+    every step (`balance_rows`), so every rotor's ⟨φ_i'²⟩ is the same: in hover the rotors
+    then drift together rather than apart (docs/closed-loop.md: ±1.5 instead of ±4 samples
+    per window for the shipped room model's A)."""
     seed: int = 0
     """seed: seeds model init, A init, batch order (torch, numpy and python RNGs)."""
     split_seed: int = 0
@@ -161,6 +166,7 @@ class TrainConfig:
         d.setdefault("phase_jitter", 0.0)
         d.setdefault("time_jitter", 0.0)
         d.setdefault("flown_modulation", False)
+        d.setdefault("balanced_modulation", False)
         d["split"] = tuple(d["split"])
         return TrainConfig(**d)
 
@@ -430,6 +436,14 @@ def _seed_all(seed: int) -> None:
     random.seed(seed)
 
 
+def balance_rows(a: torch.Tensor) -> torch.Tensor:
+    """A with every row rescaled to the rows' RMS norm: ⟨φ_i'²⟩ = (w0²/2) Σ_τ A_iτ² is then
+    the same for every rotor (all-zero rows stay zero)."""
+    n = a.norm(dim=1, keepdim=True)
+    target = n.pow(2).mean().sqrt()
+    return torch.where(n > 0, a * (target / n.clamp_min(1e-300)), a)
+
+
 def apply_flown_modulation(synth, amplitudes) -> bytes:
     """Give `synth` the flown ripple of these amplitudes (`flown_ripple`); returns the
     amplitudes' bytes it was computed for."""
@@ -565,6 +579,8 @@ def train(
         init = cfg.init_amplitude_std * torch.randn(NROTOR, NMOD, dtype=torch.float64)
         if cfg.collective_modulation:
             init = init.mean(0, keepdim=True).expand(NROTOR, NMOD) * math.sqrt(NROTOR)
+        if cfg.balanced_modulation:
+            init = balance_rows(init)
     else:
         init = torch.zeros(NROTOR, NMOD, dtype=torch.float64)
     amplitudes = torch.nn.Parameter(init.to(device=device, dtype=dtype))
@@ -648,6 +664,9 @@ def train(
                 if cfg.collective_modulation:  # project onto equal rows
                     with torch.no_grad():
                         amplitudes.copy_(amplitudes.mean(0, keepdim=True).expand_as(amplitudes))
+                if cfg.balanced_modulation:
+                    with torch.no_grad():
+                        amplitudes.copy_(balance_rows(amplitudes))
             sum_mse += mse.item() * idx.numel()
             sum_pen += pen.item() * idx.numel()
             if log and (step + 1) % max(1, steps // 10) == 0 and steps > 1:

@@ -24,6 +24,7 @@ from attacks.localizer import Localizer, LocalizerConfig
 from attacks.train import (
     FrozenWindows,
     TrainConfig,
+    balance_rows,
     default_mic_array,
     modulation_derivatives,
     modulation_penalty,
@@ -293,6 +294,22 @@ def test_collective_modulation_keeps_one_row_and_still_learns_it(tmp_path):
     seeded = _train(tmp_path / "coll0", 0, collective_modulation=True).amplitudes
     assert torch.equal(seeded, seeded[:1].expand_as(seeded))
     assert (A - seeded).abs().max() > 1e-4
+
+
+def test_balanced_modulation_keeps_equal_row_norms_and_still_learns_A(tmp_path):
+    """--balanced-modulation: every row of A has the rows' RMS norm (equal ⟨φ_i'²⟩) from the
+    start to the end of training, and A is trained."""
+    seeded = _train(tmp_path / "b0", 0, balanced_modulation=True).amplitudes
+    res = _train(tmp_path / "b", 2, balanced_modulation=True)
+    for A in (seeded, res.amplitudes):
+        n = A.double().norm(dim=1)
+        assert torch.allclose(n, n.mean().expand_as(n), rtol=1e-5)
+    raw = _train(tmp_path / "raw", 0).amplitudes.double()  # the same seeded draw, unscaled
+    rms = raw.norm(dim=1).pow(2).mean().sqrt()
+    assert seeded.double().norm(dim=1)[0] == pytest.approx(float(rms), rel=1e-5)
+    assert (res.amplitudes - seeded).abs().max() > 1e-4
+    z = torch.zeros(4, 10)
+    assert torch.equal(balance_rows(z), z)
 
 
 def test_time_budget_stops_on_a_checkpoint_and_resume_finishes(tmp_path):
