@@ -407,9 +407,8 @@ def rotor_delay_factors(
     if not torch.isfinite(d).all():
         raise ValueError("rotor delays must be finite")
     k = torch.as_tensor(np.asarray(bins), dtype=torch.float64, device=d.device)
-    f = torch.exp(torch.complex(torch.zeros((), dtype=torch.float64, device=d.device),
-                                -2 * math.pi * d[:, :, None] * k / period))  # fmt: skip
-    return f.repeat_interleave(nsrc, dim=1)
+    angle = -2 * math.pi * d[:, :, None] * k / period
+    return torch.polar(torch.ones_like(angle), angle).repeat_interleave(nsrc, dim=1)
 
 
 DEFAULT_CACHE_BYTES = 2 << 30

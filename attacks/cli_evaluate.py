@@ -52,6 +52,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if not (np.isfinite(args.phase_jitter) and args.phase_jitter >= 0):
+        raise ValueError(f"--phase-jitter must be finite and >= 0 samples, got {args.phase_jitter}")
     room = load_room(args.room)
     model, meta, amplitudes = load_checkpoint(
         args.model, room=room.name, mic_array=default_mic_array(), device=args.device
@@ -76,8 +78,6 @@ def run(args: argparse.Namespace) -> int:
         amplitudes = torch.zeros_like(amplitudes)
     if tc.flown_modulation:  # the sound it was trained on: the flown rotor angles
         apply_flown_modulation(synth, amplitudes)
-    if not (np.isfinite(args.phase_jitter) and args.phase_jitter >= 0):
-        raise ValueError(f"--phase-jitter must be finite and >= 0 samples, got {args.phase_jitter}")
     delays = None
     if args.phase_jitter > 0:
         # Its own seed: the training draw (TrainConfig.seed) would replay the training

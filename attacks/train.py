@@ -339,9 +339,9 @@ def flown_ripple(amplitudes: np.ndarray, settle_windows: int = 2) -> np.ndarray:
     through its values at the period's two ends (the slow common and differential drift,
     which encoder-timed windows and `phase_jitter` cover; a least-squares line would also
     take the ripple's own projection on a line), minus its mean. What is left is the
-    attitude loop's periodic answer
-    to the modulation's torques: ±10-15 samples per rotor for the shipped models' A
-    (docs/closed-loop.md), linear in A, the same wherever the drone hovers."""
+    attitude loop's periodic answer to the modulation's torques: ±10-16 samples per rotor
+    for the shipped room model's A (docs/closed-loop.md), linear in A, the same wherever
+    the drone hovers."""
     from dronesim.episode import run_episode
     from dronesim.schedule import SineSchedule, commanded_shaft_angles
 
@@ -444,12 +444,10 @@ def balance_rows(a: torch.Tensor) -> torch.Tensor:
     return torch.where(n > 0, a * (target / n.clamp_min(1e-300)), a)
 
 
-def apply_flown_modulation(synth, amplitudes) -> bytes:
-    """Give `synth` the flown ripple of these amplitudes (`flown_ripple`); returns the
-    amplitudes' bytes it was computed for."""
+def apply_flown_modulation(synth, amplitudes) -> None:
+    """Give `synth` the flown ripple of these amplitudes (`flown_ripple`)."""
     a = torch.as_tensor(amplitudes).detach().to("cpu", torch.float64).numpy()
     synth.set_theta_offset(flown_ripple(a))
-    return torch.as_tensor(amplitudes).detach().cpu().numpy().tobytes()
 
 
 def rotor_jitter(n: int, d: float, seed: int, common: float = 0.0) -> np.ndarray:
@@ -633,8 +631,10 @@ def train(
     ripple_key = None
     for epoch in range(start_epoch, cfg.epochs):
         t0 = time.perf_counter()
-        if cfg.flown_modulation and amplitudes.detach().cpu().numpy().tobytes() != ripple_key:
-            ripple_key = apply_flown_modulation(synth, amplitudes)
+        key = amplitudes.detach().cpu().numpy().tobytes()
+        if cfg.flown_modulation and key != ripple_key:  # A moved since the last ripple
+            apply_flown_modulation(synth, amplitudes)
+            ripple_key = key
         frozen = not cfg.train_modulation or epoch < cfg.modulation_warmup
         if not frozen:  # joint epochs synthesize every batch: free the warm-up's windows
             frozen_windows.clear()
