@@ -34,6 +34,7 @@ import math
 import os
 import signal
 import socket
+import sys
 import tempfile
 import time
 import traceback
@@ -873,8 +874,17 @@ def _worker(
             # them makes that peer abort (SIGABRT, "terminate called without an active
             # exception"; seen about 1 run in 8 of tests/test_distributed_parallel.py).
             dist.barrier()
-    finally:
+    except BaseException:
         shutdown(ctx)
+        raise
+    # Done, and every rank is past the barrier (rank 0's result is saved): leave without
+    # tearing the process group down. Its destructors (destroy_process_group, or the
+    # interpreter's exit) still aborted a rank now and then after the barrier (SIGABRT,
+    # "terminate called without an active exception", 6 setup errors in one suite run of
+    # the fourth session), which failed a job whose result was already written.
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
 
 
 def _failure_message(tmp: str, processes) -> str:
