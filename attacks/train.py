@@ -327,7 +327,9 @@ def fly_learned_schedule(amplitudes: np.ndarray) -> dict:
     return {"status": "passed" if result["feasible"] else "failed", "flown": True, "detail": result}
 
 
-def flown_ripple(amplitudes: np.ndarray, settle_windows: int = 2) -> np.ndarray:
+def flown_ripple(
+    amplitudes: np.ndarray, settle_windows: int = 2, phase_control: str = "speed"
+) -> np.ndarray:
     """The rotors' periodic deviation from the schedule SineSchedule(A) in hover flight,
     (NROTOR, P) [rad of signed shaft angle], to add to the schedule's angles
     (`MicSynth.set_theta_offset`).
@@ -341,8 +343,10 @@ def flown_ripple(amplitudes: np.ndarray, settle_windows: int = 2) -> np.ndarray:
     take the ripple's own projection on a line), minus its mean. What is left is the
     attitude loop's periodic answer to the modulation's torques: ±10-16 samples per rotor
     for the shipped room model's A (docs/closed-loop.md), linear in A, the same wherever
-    the drone hovers."""
-    from dronesim.episode import run_episode
+    the drone hovers. That is the speed-only rotor control's ripple (`phase_control`
+    "speed", the default here); phase-locked rotors ("angle", the flight default) leave a
+    small fraction of it (docs/flight.md)."""
+    from dronesim.episode import EpisodeConfig, run_episode
     from dronesim.schedule import SineSchedule, commanded_shaft_angles
 
     if settle_windows < 2:
@@ -350,7 +354,8 @@ def flown_ripple(amplitudes: np.ndarray, settle_windows: int = 2) -> np.ndarray:
     a = np.asarray(amplitudes, dtype=np.float64)
     base = SineSchedule(a)
     n0 = settle_windows * WINDOW
-    log = run_episode(base.ramped(WINDOW / FS), duration=(n0 + 2 * P) / FS)
+    cfg = EpisodeConfig(phase_control=phase_control)
+    log = run_episode(base.ramped(WINDOW / FS), duration=(n0 + 2 * P) / FS, config=cfg)
     _, theta = log.shaft_angles_at_fs()
     n = np.arange(n0, n0 + P + 1)
     dev = theta[:, n0 : n0 + P + 1] - commanded_shaft_angles(base, n / FS)

@@ -20,7 +20,8 @@ integer step counter, so nothing drifts over long episodes.
 """
 
 import json
-from dataclasses import asdict, dataclass, field
+import math
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import mujoco
@@ -34,14 +35,14 @@ from dronesim.controller import (
 )
 from dronesim.model import QuadModel, load_quadrotor
 from dronesim.motors import PhaseLoopGains, lag_factor
-from dronesim.schedule import Schedule, load_schedule
+from dronesim.schedule import Schedule, ZeroSchedule, load_schedule
 from dronesim.sensors import GroundTruthSensor, Sensor, make_sensor
 
 RAD_PER_SAMPLE = 2 * np.pi / SAMPLES_PER_REV
 """Shaft angle per audio sample at the nominal speed [rad] (a shift of one sample)."""
 
-_CHUNK = 500
-"""Physics steps per schedule evaluation chunk (bounds memory on long episodes)."""
+PHASE_CONTROLS = ("auto", "angle", "speed")
+"""Values of `EpisodeConfig.phase_control`."""
 
 
 @dataclass(frozen=True)
@@ -64,6 +65,24 @@ class EpisodeConfig:
     flight_control: bool = True
     """flight_control: run the SE(3) controller; False flies open loop (the motors follow the
     schedule alone, a "test stand" for the phase loop; the drone then drifts)."""
+    phase_control: str = "auto"
+    """phase_control: how the rotors hold the schedule (docs/flight.md, "Phase-locked rotors").
+    "angle": phase-locked rotors. The schedule runs on the drone's clock Ω t + χ̄ (χ̄ the
+    common part of the controller's speed corrections, which thrust needs), each rotor's
+    differential correction is pulled back to zero by `phase_feedback`, and the controller
+    is fed the state minus the body's open-loop answer to the modulation (so it does not
+    spend differential speed fighting it). "speed": the flight controller's speed
+    corrections integrate into the rotor phases unchecked (the earlier behaviour). "auto":
+    angle for any schedule but the zero one."""
+    phase_feedback: float = 2.0
+    """phase_feedback: K_φ [1/s] of the differential phase loop, χ_d' = Δω_d - K_φ χ_d (angle
+    mode). Body rates are tied to the differential phases (roll rate = (8 a k_T Ω / I_x) x
+    roll-mode phase, docs/flight.md), so K_φ acts as rate damping toward the schedule."""
+    phase_tilt_rate: float = 0.05
+    """phase_tilt_rate: largest turn rate of the commanded thrust direction in angle mode
+    [rad/s] (replaces gains.tilt_rate_max there). 0.05 rad/s of roll rate needs 7 samples of
+    roll-mode phase (0.58 rad/s per rad): the budget that keeps every rotor within 8 samples
+    of its schedule while manoeuvring."""
 
 
 @dataclass
@@ -142,6 +161,13 @@ class EpisodeLog:
     """dt: physics timestep [s]."""
     meta: dict
     """meta: schedule, sensor and config descriptions (JSON-serializable)."""
+    clock: np.ndarray | None = None
+    """clock: the drone's clock offset χ̄ [rad of shaft angle] (n+1,): the clock runs at
+    Ω t + χ̄ and the schedule on it (angle mode; zeros in speed mode, None in old logs)."""
+
+    def __post_init__(self):
+        if self.clock is None:
+            self.clock = np.zeros_like(self.t)
 
     def shaft_angles_at_fs(self, fs: float = FS) -> tuple[np.ndarray, np.ndarray]:
         """Shaft angles resampled at fs: t (n,) = k/fs over the episode, theta (nrotor, n).
@@ -159,6 +185,37 @@ class EpisodeLog:
         dev = self.shaft_angle - s * OMEGA * self.t[:, None]
         n = int(np.floor(self.t[-1] * fs + 1e-9)) + 1
         ts = np.arange(n) / fs
+        spline = CubicSpline(self.t, dev, axis=0)
+        theta = s[:, None] * OMEGA * ts[None, :] + spline(ts).T
+        return ts, theta
+
+    def clock_time(self) -> np.ndarray:
+        """The drone's clock at the physics steps [s] (n+1,): t + χ̄/Ω (t in speed mode)."""
+        return self.t + self.clock / OMEGA
+
+    def shaft_angles_on_clock(self, fs: float = FS) -> tuple[np.ndarray, np.ndarray]:
+        """Shaft angles sampled on the drone's clock: (t_n (n,) the real times [s] at which
+        the clock reads n/fs, theta (nrotor, n)).
+
+        A drone that samples its microphones on the clock its rotors are locked to (an ADC
+        clocked from the motor controller's reference, or recordings resampled by the shaft
+        encoders: order tracking) hears its own sound exactly periodic in P samples however
+        the thrust loop moves the common rotor speed. In speed mode the clock is real time
+        and this equals `shaft_angles_at_fs`. Same spline as `shaft_angles_at_fs` through
+        θ_i - s_i Ω t; the clock (monotonic, χ̄' << Ω) is inverted by linear interpolation
+        between steps, whose error (dt² |χ̄''| / 8 / Ω) is far below a microsecond.
+        """
+        from scipy.interpolate import CubicSpline
+
+        tc = self.clock_time()
+        if not np.all(np.diff(tc) > 0):
+            raise ValueError("the drone's clock must run forward")
+        n = int(np.floor(tc[-1] * fs + 1e-9)) + 1
+        n0 = int(np.ceil(tc[0] * fs - 1e-9))
+        ts = np.interp(np.arange(n0, n) / fs, tc, self.t)
+        s = np.sign(self.shaft_speed[0]).astype(float)
+        s[s == 0] = 1.0
+        dev = self.shaft_angle - s * OMEGA * self.t[:, None]
         spline = CubicSpline(self.t, dev, axis=0)
         theta = s[:, None] * OMEGA * ts[None, :] + spline(ts).T
         return ts, theta
@@ -204,8 +261,11 @@ class EpisodeLog:
             "saturation_time_s": [float(x) for x in sat_time],
             "phase_error_rms_samples": [float(x) for x in np.sqrt(np.mean(pe**2, axis=0))],
             "phase_error_max_samples": [float(x) for x in np.abs(pe).max(axis=0)],
+            "schedule_deviation_rms_samples": [float(x) for x in np.sqrt(np.mean(sd**2, axis=0))],
             "schedule_deviation_max_samples": [float(x) for x in np.abs(sd).max(axis=0)],
             "schedule_deviation_end_samples": [float(x) for x in sd[-1]],
+            "phase_control": self.meta.get("phase_control", "speed"),
+            "clock_offset_end_samples": float(self.clock[-1] / RAD_PER_SAMPLE),
         }
 
     def save(self, path: str | Path) -> None:
@@ -220,6 +280,7 @@ class EpisodeLog:
         """Read a log written by `save`."""
         with np.load(path) as z:
             kw = {k: z[k] for k in z.files if k not in ("meta", "yaw_des", "dt")}
+            kw.setdefault("clock", None)
             return cls(
                 **kw,
                 yaw_des=float(z["yaw_des"]),
@@ -240,369 +301,534 @@ def _validate(spec: EpisodeSpec) -> None:
         raise ValueError("yaw must be finite")
 
 
-def _scalar_chunk(
-    m,
-    d,
-    xf,
-    ks,
-    nstep,
-    nsub,
-    control,
-    flight_control,
-    vb,
-    vf,
-    af,
-    sc,
-    log_qpos,
-    log_qvel,
-    log_chi,
-    log_tau,
-    log_hi,
-    chi,
-    dw,
-    dwp,
-    ffp,
-    dwr,
-    consts,
-):
-    """The vectorized step loop of `run_episodes` for one drone, in Python floats.
+def _validate_config(config: EpisodeConfig) -> int:
+    """Check the shared settings; return the physics steps per control update."""
+    if not (np.isfinite(config.duration) and config.duration > 0):
+        raise ValueError(f"duration must be positive, got {config.duration}")
+    if not (np.isfinite(config.dt) and config.dt > 0):
+        raise ValueError(f"dt must be a positive number of seconds, got {config.dt}")
+    if not (np.isfinite(config.control_rate) and config.control_rate > 0):
+        raise ValueError(f"control rate must be a positive number of Hz, got {config.control_rate}")
+    nsub_f = 1.0 / (config.dt * config.control_rate)
+    nsub = int(round(nsub_f))
+    if nsub < 1 or abs(nsub - nsub_f) > 1e-9:
+        raise ValueError("control_rate must divide the physics rate 1/dt")
+    if config.phase_control not in PHASE_CONTROLS:
+        choices = ", ".join(PHASE_CONTROLS)
+        raise ValueError(f"phase control must be one of {choices}, got {config.phase_control!r}")
+    if not (np.isfinite(config.phase_feedback) and config.phase_feedback >= 0):
+        raise ValueError(f"phase feedback must be >= 0 [1/s], got {config.phase_feedback}")
+    if not (np.isfinite(config.phase_tilt_rate) and config.phase_tilt_rate > 0):
+        raise ValueError(f"phase tilt rate must be > 0 [rad/s], got {config.phase_tilt_rate}")
+    return nsub
 
-    Same arithmetic as the batch path, rotor by rotor; returns the loop state.
+
+def resolve_phase_control(config: EpisodeConfig, schedule: Schedule) -> str:
+    """ "angle" or "speed" for this schedule ("auto": angle unless the schedule is zero)."""
+    if config.phase_control != "auto":
+        return config.phase_control
+    return "speed" if isinstance(schedule, ZeroSchedule) else "angle"
+
+
+def _quat_zaxis(q) -> tuple[float, float, float]:
+    """Third column of the rotation matrix of a unit quaternion (w, x, y, z): body z in world."""
+    w, x, y, z = float(q[0]), float(q[1]), float(q[2]), float(q[3])
+    return 2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)
+
+
+def _quat_mat(q) -> list[float]:
+    """Row-major rotation matrix (9 floats) of a unit quaternion (w, x, y, z)."""
+    w, x, y, z = float(q[0]), float(q[1]), float(q[2]), float(q[3])
+    return [
+        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+    ]  # fmt: skip
+
+
+class ModulationFeedForward:
+    """The body's open-loop answer to the modulation, which angle-mode control accepts.
+
+    A rotor flying φ_i changes its thrust by 2 k_T Ω φ_i' and its yaw reaction by
+    -s_i (J φ_i'' + 2 k_Q Ω φ_i') (first order in φ). Integrated over the body's inertia,
+    with the body at rest at t = 0, the rates and angles it causes are linear in φ and its
+    integral (docs/flight.md, "Phase-locked rotors"):
+
+        ω_x = (2 k_T Ω / I_x) Σ y_i φ̃_i,  ω_y = -(2 k_T Ω / I_y) Σ x_i φ̃_i,
+        ω_z = -(1 / I_z) Σ s_i (J φ_i' + 2 k_Q Ω φ̃_i),
+
+    and the same with φ̃ → ∫φ̃ dt (J φ' → J φ̃) for the small attitude wobble. φ̃ = φ - φ̄ is
+    the modulation with its slow mean (an exponential average over `tau` seconds) removed:
+    a periodic schedule's wobble is then zero-mean, and a lasting differential offset (which
+    truly rotates the body) is left to the attitude loop. The controller is given the state
+    minus this wobble, so it does not fight the modulation with differential speed, which
+    would integrate into the rotor phases. The vertical
+    (common-mode) answer is not fed
+    forward: the thrust loop's common corrections move only the drone's clock, which the
+    rotors' sound follows exactly, and a collective shift must be taken back in real time
+    anyway (docs/flight.md).
     """
-    S, kp, kd, Jdt, kT, kQ, c_ff, c_prev, tau_max, tau_stall, slope, dt, body, q0, v0 = consts
-    r4 = range(len(S))
-    u = [0.0] * len(S)
-    hi_l = [0.0] * len(S)
-    ctrl = [0.0] * len(S)
-    rows = [[0.0] * 6 for _ in r4]
-    for j, k in enumerate(ks):
-        qpos, qvel = d.qpos, d.qvel
-        log_qpos[k] = qpos
-        log_qvel[k] = qvel
-        log_chi[k] = chi
-        if k == nstep:
-            break
-        if k % nsub == 0:
-            target = control(k)[0].tolist()
-            dwr = [(target[i] - dw[i]) / nsub if flight_control else 0.0 for i in r4]
-        Q = qpos[q0 : q0 + 4].tolist()
-        W = qvel[v0 : v0 + 4].tolist()
-        vbj, vfj, afj, scj = vb[j], vf[j], af[j], sc[j]
-        xm = d.xmat[body]
-        z0, z1, z2 = float(xm[2]), float(xm[5]), float(xm[8])
-        for i in r4:
-            s, w = S[i], W[i]
-            dwi = dw[i] + dwr[i]
-            v_k = vbj[i] + dwp[i]
-            v_k1 = vfj[i] + dwi
-            ff = afj[i] + Jdt[i] * (dwi - dwp[i]) + kQ * v_k1 * abs(v_k1)
-            ui = kp[i] * (scj[i] + chi[i] - s * Q[i]) + kd[i] * (v_k - s * w)
-            ui += c_ff * ff - c_prev * ffp[i]
-            ffp[i] = ff
-            dwp[i] = dwi
-            dw[i] = dwi
-            hi = tau_stall - slope * s * w
-            if hi > tau_max:
-                hi = tau_max
-            if ui > hi:
-                ui = hi
-            if ui < -tau_max:
-                ui = -tau_max
-            u[i], hi_l[i], ctrl[i] = ui, hi, s * ui
-            th = kT * w * w
-            dr = -kQ * w * abs(w)
-            rows[i][:] = (th * z0, th * z1, th * z2, dr * z0, dr * z1, dr * z2)
-            chi[i] += dwi * dt
-        log_tau[k] = u
-        log_hi[k] = hi_l
-        d.ctrl[:] = ctrl
-        xf[:] = rows
-        mujoco.mj_step(m, d)
-    return chi, dw, dwp, ffp, dwr
+
+    def __init__(self, p, dt_ctrl: float, tau: float = 5.0):
+        I = np.diag(p.inertia)
+        c = 2 * p.k_T * OMEGA
+        x, y = p.hub[:, 0], p.hub[:, 1]
+        # rows: roll, pitch, yaw rates per unit φ̃ (angle part) [rad/s per rad]
+        self.G = np.stack([c * y / I[0], -c * x / I[1], -2 * p.k_Q * OMEGA * p.spin / I[2]])
+        self.Gr = -p.J_rotor * p.spin / I[2]  # yaw rate per unit φ' (reaction) [rad/s per rad/s]
+        self.alpha = -math.expm1(-dt_ctrl / tau)
+        self.mean = None  # φ̄ (4,)
+        self.integral = np.zeros(NROTOR)  # ∫ φ̃ dt (4,)
+
+    def update(self, phi_prev, phi_now, interval_sum, dt: float, dt_ctrl: float):
+        """Advance to a control step k: φ (4,) at steps k - 1 and k, and Σ φ over the steps
+        of the interval that ends at k (4,) (None at the first step); dt the physics step,
+        dt_ctrl the control interval [s]. Returns (wobble rate (3,) body frame [rad/s],
+        wobble angle (3,) [rad]).
+
+        The model is taken at the simulator's instants: the body is integrated explicitly
+        (its rate at step k has seen the thrusts up to step k - 1: a 4 ms lag, 0.7 rad at
+        the basis' 29 Hz top term), and the rotor-acceleration reaction acts through the
+        hinge at once. Measured on the test stand (no control): residual 5 % / 4 % / 1 % of
+        the roll / pitch / yaw rate wobble, against 37 % / 21 % / 22 % for the continuous-
+        time formula. The angle is the same sum the simulator makes, dt Σ_j ω_j."""
+        if self.mean is None:
+            self.mean = phi_prev.copy()  # the body is at rest with the schedule's start
+        if interval_sum is not None:
+            self.integral += dt * interval_sum - dt_ctrl * self.mean
+            self.integral *= 1 - self.alpha
+        self.mean += self.alpha * (phi_prev - self.mean)
+        w = self.G @ (phi_prev - self.mean)
+        w[2] += self.Gr @ ((phi_now - phi_prev) / dt)
+        ang = self.G @ self.integral
+        ang[2] += self.Gr @ (phi_now - self.mean)
+        return w, ang
+
+
+class Episode:
+    """A batch of closed-loop episodes that can be advanced step by step (resumable).
+
+    `advance(k)` runs the physics up to step k (exclusive of k's own update: the state is
+    that at t = k dt); `logs()` returns what was recorded so far. Running to the end in one
+    call or in many gives bit-identical logs, so a caller can stop at any step, look at the
+    shaft angles flown so far (e.g. to localize a finished window) and hand the sensor a new
+    fix before going on: the closed loop is then linear in the number of windows.
+    """
+
+    def __init__(
+        self,
+        specs: list[EpisodeSpec],
+        config: EpisodeConfig = EpisodeConfig(),
+        quad: QuadModel | None = None,
+    ):
+        if not specs:
+            raise ValueError("run_episodes needs at least one episode")
+        self.nsub = nsub = _validate_config(config)
+        for s in specs:
+            _validate(s)
+        quad = quad or load_quadrotor(dt=config.dt)
+        if abs(quad.params.dt - config.dt) > 1e-15:
+            quad = load_quadrotor(dt=config.dt)
+        self.quad, self.config, self.specs = quad, config, specs
+        m, p = quad.model, quad.params
+        B = self.B = len(specs)
+        self.nstep = int(round(config.duration / config.dt))
+        self.schedules = [load_schedule(s.schedule) for s in specs]
+        self.modes = [resolve_phase_control(config, s) for s in self.schedules]
+        self.angle = np.array([md == "angle" for md in self.modes])
+        self.sensors = [make_sensor(s.sensor) for s in specs]
+        for sen, sp in zip(self.sensors, specs):
+            sen.reset(sp.seed)
+        self.refs = [_reference(sp.start, sp.waypoints, config.vmax)[0] for sp in specs]
+        self.yaw_d = [float(sp.yaw) for sp in specs]
+        if not (np.diff(quad.rotor_body_ids) == 1).all():
+            raise ValueError("rotor bodies must be consecutive")
+        self.rot = slice(int(quad.rotor_body_ids[0]), int(quad.rotor_body_ids[0]) + NROTOR)
+        q0, v0 = int(quad.shaft_qpos[0]), int(quad.shaft_dof[0])
+        if not (np.diff(quad.shaft_qpos) == 1).all() or not (np.diff(quad.shaft_dof) == 1).all():
+            raise ValueError("rotor hinges must be consecutive in qpos/qvel")
+        self.q0, self.v0 = q0, v0
+        self.qs, self.vs = slice(q0, q0 + NROTOR), slice(v0, v0 + NROTOR)
+        S = self.S = p.spin
+        self.kp, self.kd = config.loop.pd(p.J_rotor)
+        e = lag_factor(p)
+        self.c_ff, self.c_prev = 1.0 / (1.0 - e), e / (1.0 - e)
+        dt = config.dt
+
+        # Initial state: hovering at rest on the schedule, motors settled on the drag torque.
+        phi0 = np.stack([sch.phase([0.0])[:, 0] for sch in self.schedules])
+        phim = np.stack([sch.phase([-dt])[:, 0] for sch in self.schedules])
+        rate0 = (phi0 - phim) / dt  # backward difference, as the discrete feed-forward expects
+        self.datas = []
+        for b, sp in enumerate(specs):
+            d = mujoco.MjData(m)
+            d.qpos[0:3] = sp.start
+            d.qpos[3:7] = [np.cos(sp.yaw / 2), 0, 0, np.sin(sp.yaw / 2)]
+            d.qpos[self.qs] = S * phi0[b]
+            d.qvel[self.vs] = S * (OMEGA + rate0[b])
+            d.act[:] = S * p.k_Q * (OMEGA + rate0[b]) ** 2
+            mujoco.mj_forward(m, d)
+            self.datas.append(d)
+        self.xf_views = [d.xfrc_applied[self.rot] for d in self.datas]
+
+        n1 = self.nstep + 1
+        self.log_qpos = np.empty((B, n1, m.nq))
+        self.log_qvel = np.empty((B, n1, m.nv))
+        self.log_chi = np.empty((B, n1, NROTOR))
+        self.log_phi = np.empty((B, n1, NROTOR))
+        self.log_clock = np.empty((B, n1))
+        self.log_tau = np.empty((B, self.nstep, NROTOR))
+        self.log_hi = np.empty((B, self.nstep, NROTOR))
+        nctrl = (self.nstep + nsub - 1) // nsub + 1
+        self.log_tc = np.empty(nctrl)
+        self.log_pd = np.empty((B, nctrl, 3))
+        self.log_pe = np.empty((B, nctrl, 3))
+        self.ic = 0
+
+        self.est = AlphaBetaEstimator(np.array([sp.start for sp in specs], dtype=float))
+        self.all_truth = all(isinstance(sen, GroundTruthSensor) for sen in self.sensors)
+        self.imu = [None, None]
+        self.ctl = ScalarLee(p, config.gains, config.control_rate)
+        phase_gains = replace(config.gains, tilt_rate_max=config.phase_tilt_rate)
+        self.ctl_angle = ScalarLee(p, phase_gains, config.control_rate)
+        self.b3_prev = [None] * B
+        self.ydelta = np.zeros(B)
+        self.ff_models = [
+            ModulationFeedForward(p, nsub * dt) if a else None for a in self.angle
+        ]  # fmt: skip
+        self.kphi = np.where(self.angle, config.phase_feedback, 0.0)
+
+        # Loop state per episode and rotor: integrated speed corrections chi, the ramped
+        # controller correction dw and its per-step increment, the speed correction applied
+        # last step, the last lagged feed-forward, the clock offset chibar (angle mode: the
+        # common part of chi, the drone's clock runs at Omega t + chibar), and the schedule
+        # on the clock at the previous, current and following steps of the control interval.
+        self.chi = np.zeros((B, NROTOR))
+        self.dw = np.zeros((B, NROTOR))
+        self.dwr = np.zeros((B, NROTOR))
+        self.corr_prev = np.zeros((B, NROTOR))
+        self.ff_prev = S * np.stack([d.act.copy() for d in self.datas])
+        self.chibar = np.zeros(B)
+        self.phi_prev = phim
+        self.phi_int = None  # (B, nsub + 1, 4): φ on the clock at steps k0 .. k0 + nsub
+        self.cb_int = None  # (B, nsub + 1): chibar at those steps
+        self.k0 = 0
+        self.k = 0
+
+    # -- control ---------------------------------------------------------------------
+    def _control(self, k: int) -> None:
+        """Sensor, estimator, SE(3) controller and mixer at step k; sets the interval's
+        speed-correction ramp and the schedule on the clock over the interval."""
+        p, cfg, B, nsub, dt = self.quad.params, self.config, self.B, self.nsub, self.config.dt
+        t = k * dt
+        est = self.est
+        xs, vs_ = np.empty((B, 3)), np.empty((B, 3))
+        for b, d in enumerate(self.datas):
+            xs[b], vs_[b] = d.qpos[0:3], d.qvel[0:3]
+        if self.all_truth:
+            est.x[:], est.v[:] = xs, vs_
+        else:
+            if k:
+                # Perfect IMU: the true velocity change and the displacement beyond v_start T.
+                imu = self.imu
+                est.predict(nsub * dt, vs_ - imu[1], xs - imu[0] - imu[1] * (nsub * dt))
+            self.imu[0], self.imu[1] = xs, vs_
+            for b in range(B):
+                meas = self.sensors[b].measure(t, xs[b].copy(), vs_[b].copy())
+                if meas is not None:
+                    est.update(b, t, meas.pos, meas.vel, meas.time)
+            est.record(t)
+        T_all = np.empty((B, NROTOR))
+        xd = np.empty((B, 3))
+        for b, d in enumerate(self.datas):
+            xd_b, vd_b, ad_b = self.refs[b](t)
+            xd[b] = xd_b
+            R = _quat_mat(d.qpos[3:7])
+            W = d.qvel[3:6].tolist()
+            v = est.v[b].tolist()
+            ctl = self.ctl
+            ffm = self.ff_models[b]
+            if ffm is not None:
+                ctl = self.ctl_angle
+                tau = t + self.chibar[b] / OMEGA
+                sch = self.schedules[b]
+                ph = sch.phase([tau - dt, tau])
+                isum = None if self.phi_int is None else self.phi_int[b, :nsub].sum(axis=0)
+                w_w, a_w = ffm.update(ph[:, 0], ph[:, 1], isum, dt, nsub * dt)
+                R = _dewobble(R, a_w)
+                W = [W[0] - w_w[0], W[1] - w_w[1], W[2] - w_w[2]]
+            T, ystep, self.b3_prev[b] = ctl.thrusts(
+                R, W, est.x[b].tolist(), v, xd_b.tolist(), vd_b.tolist(), ad_b.tolist(),
+                self.yaw_d[b], self.b3_prev[b],
+            )  # fmt: skip
+            self.ydelta[b] += ystep
+            T_all[b] = T
+        self.log_tc[self.ic] = t
+        self.log_pd[:, self.ic], self.log_pe[:, self.ic] = xd, est.x
+        self.ic += 1
+        target = np.sqrt(T_all / p.k_T) - OMEGA + self.S * self.ydelta[:, None]
+        if cfg.flight_control:
+            # First-order hold: ramp to the new correction over the control interval
+            # rather than jumping (a jump is a torque spike J Δw/dt on every motor).
+            self.dwr = (target - self.dw) / nsub
+        else:
+            self.dwr = np.zeros_like(self.dw)
+        # The clock over the interval: chibar grows by the mean applied correction (the
+        # phase feedback below is differential, so it leaves the mean alone).
+        j1 = np.arange(1, nsub + 1)
+        dw_steps = self.dw[:, None, :] + j1[None, :, None] * self.dwr[:, None, :]  # (B, nsub, 4)
+        cb = np.empty((B, nsub + 1))
+        cb[:, 0] = self.chibar
+        acc = self.chibar.copy()
+        for j in range(nsub):
+            acc = acc + dw_steps[:, j].mean(axis=1) * dt
+            cb[:, j + 1] = acc
+        cb[~self.angle] = 0.0
+        ts = (k + np.arange(nsub + 1)) * dt
+        self.phi_int = np.stack(
+            [sch.phase(ts + cb[b] / OMEGA).T for b, sch in enumerate(self.schedules)]
+        )  # (B, nsub + 1, 4)
+        self.cb_int = cb
+        self.k0 = k
+
+    # -- stepping --------------------------------------------------------------------
+    def advance(self, k_end: int | None = None) -> None:
+        """Run the physics until step k_end (default: the end of the episode)."""
+        k_end = self.nstep if k_end is None else int(k_end)
+        if k_end < self.k or k_end > self.nstep:
+            raise ValueError(f"cannot advance from step {self.k} to {k_end} (0..{self.nstep})")
+        if self.B == 1:
+            self._advance_scalar(k_end)
+        else:
+            self._advance_batch(k_end)
+
+    def _record(self, k: int) -> None:
+        for b, d in enumerate(self.datas):
+            self.log_qpos[b, k] = d.qpos
+            self.log_qvel[b, k] = d.qvel
+
+    def _advance_batch(self, k_end: int) -> None:
+        p, S, dt, nsub = self.quad.params, self.S, self.config.dt, self.nsub
+        J, kT, kQ = p.J_rotor, p.k_T, p.k_Q
+        kp, kd, kpS, kdS = self.kp, self.kd, self.kp * S, self.kd * S
+        tau_max, tau_stall, slopeS = p.tau_max, p.tau_stall, p.tau_stall / p.omega_noload * S
+        body_q = slice(3, 7)
+        while self.k <= k_end:
+            k = self.k
+            self._record(k)
+            if k == k_end:
+                break
+            if k % nsub == 0:
+                self._control(k)
+            j = k - self.k0
+            Q = self.log_qpos[:, k, self.qs]
+            W = self.log_qvel[:, k, self.vs]
+            self.dw = self.dw + self.dwr
+            chibar = self.cb_int[:, j]
+            corr = self.dw - self.kphi[:, None] * (self.chi - chibar[:, None])
+            phk, phk1 = self.phi_int[:, j], self.phi_int[:, j + 1]
+            self.log_chi[:, k] = self.chi
+            self.log_phi[:, k] = phk
+            self.log_clock[:, k] = chibar
+            v_k = OMEGA + (phk - self.phi_prev) / dt + self.corr_prev
+            v_k1 = OMEGA + (phk1 - phk) / dt + corr
+            ff = J * (v_k1 - v_k) / dt + kQ * v_k1 * np.abs(v_k1)
+            r_k = OMEGA * (k * dt) + self.chi + phk
+            u = kp * r_k - kpS * Q + kd * v_k - kdS * W
+            u += self.c_ff * ff - self.c_prev * self.ff_prev
+            hi = np.minimum(tau_max, tau_stall - slopeS * W)  # = motors.torque_bounds()
+            np.maximum(u, -tau_max, out=u)
+            np.minimum(u, hi, out=u)
+            self.log_tau[:, k], self.log_hi[:, k] = u, hi
+            ctrl = S * u
+            thrust = kT * W * W
+            drag = -kQ * W * np.abs(W)
+            for b, d in enumerate(self.datas):
+                zb = np.array(_quat_zaxis(d.qpos[body_q]))
+                d.ctrl[:] = ctrl[b]
+                xf = self.xf_views[b]
+                np.multiply.outer(thrust[b], zb, out=xf[:, 0:3])
+                np.multiply.outer(drag[b], zb, out=xf[:, 3:6])
+                mujoco.mj_step(self.quad.model, d)
+            self.chi = self.chi + corr * dt
+            self.chibar = self.cb_int[:, j + 1].copy()
+            self.phi_prev = phk
+            self.corr_prev = corr
+            self.ff_prev = ff
+            self.k = k + 1
+        self._finish_record()
+
+    def _advance_scalar(self, k_end: int) -> None:
+        """The same step as `_advance_batch` for one drone, in Python floats (NumPy's
+        per-call overhead on 4-vectors dominates otherwise); tests check they agree."""
+        p, dt, nsub = self.quad.params, self.config.dt, self.nsub
+        m, d, xf = self.quad.model, self.datas[0], self.xf_views[0]
+        S = self.S.tolist()
+        kp, kd = self.kp.tolist(), self.kd.tolist()
+        Jdt = (p.J_rotor / dt).tolist()
+        kT, kQ = p.k_T, p.k_Q
+        c_ff, c_prev = self.c_ff, self.c_prev
+        tau_max, tau_stall, slope = p.tau_max, p.tau_stall, p.tau_stall / p.omega_noload
+        kphi = float(self.kphi[0])
+        q0, v0 = self.q0, self.v0
+        r4 = range(NROTOR)
+        chi, dw = self.chi[0].tolist(), self.dw[0].tolist()
+        dwr, corr_prev = self.dwr[0].tolist(), self.corr_prev[0].tolist()
+        ffp, php = self.ff_prev[0].tolist(), self.phi_prev[0].tolist()
+        u_l, hi_l, ctrl, corr = [0.0] * 4, [0.0] * 4, [0.0] * 4, [0.0] * 4
+        rows = [[0.0] * 6 for _ in r4]
+        lq, lv = self.log_qpos[0], self.log_qvel[0]
+        lchi, lphi, lclk = self.log_chi[0], self.log_phi[0], self.log_clock[0]
+        ltau, lhi = self.log_tau[0], self.log_hi[0]
+        phi_l = cb_l = None
+        k = self.k
+        while k <= k_end:
+            qpos, qvel = d.qpos, d.qvel
+            lq[k] = qpos
+            lv[k] = qvel
+            if k == k_end:
+                break
+            if k % nsub == 0:
+                self.chi[0], self.dw[0] = chi, dw
+                if self.cb_int is not None:
+                    self.chibar[0] = self.cb_int[0, k - self.k0]
+                self._control(k)
+                dwr = self.dwr[0].tolist()
+                phi_l, cb_l = self.phi_int[0].tolist(), self.cb_int[0].tolist()
+            elif phi_l is None:
+                phi_l, cb_l = self.phi_int[0].tolist(), self.cb_int[0].tolist()
+            j = k - self.k0
+            phk, phk1, chibar = phi_l[j], phi_l[j + 1], cb_l[j]
+            lchi[k] = chi
+            lphi[k] = phk
+            lclk[k] = chibar
+            Q = qpos[q0 : q0 + 4].tolist()
+            W = qvel[v0 : v0 + 4].tolist()
+            z0, z1, z2 = _quat_zaxis(qpos[3:7])
+            base = OMEGA * (k * dt)
+            for i in r4:
+                s, w = S[i], W[i]
+                dwi = dw[i] + dwr[i]
+                dw[i] = dwi
+                ci = dwi - kphi * (chi[i] - chibar)
+                corr[i] = ci
+                v_k = OMEGA + (phk[i] - php[i]) / dt + corr_prev[i]
+                v_k1 = OMEGA + (phk1[i] - phk[i]) / dt + ci
+                ff = Jdt[i] * (v_k1 - v_k) + kQ * v_k1 * abs(v_k1)
+                ui = kp[i] * (base + chi[i] + phk[i] - s * Q[i]) + kd[i] * (v_k - s * w)
+                ui += c_ff * ff - c_prev * ffp[i]
+                ffp[i] = ff
+                hi = tau_stall - slope * s * w
+                if hi > tau_max:
+                    hi = tau_max
+                if ui > hi:
+                    ui = hi
+                if ui < -tau_max:
+                    ui = -tau_max
+                u_l[i], hi_l[i], ctrl[i] = ui, hi, s * ui
+                th = kT * w * w
+                dr = -kQ * w * abs(w)
+                rows[i][:] = (th * z0, th * z1, th * z2, dr * z0, dr * z1, dr * z2)
+            ltau[k] = u_l
+            lhi[k] = hi_l
+            d.ctrl[:] = ctrl
+            xf[:] = rows
+            mujoco.mj_step(m, d)
+            for i in r4:
+                chi[i] += corr[i] * dt
+            corr_prev = corr[:]
+            php = phk
+            k += 1
+        self.k = k
+        self.chi[0], self.dw[0], self.dwr[0] = chi, dw, dwr
+        self.corr_prev[0], self.ff_prev[0], self.phi_prev[0] = corr_prev, ffp, php
+        if self.cb_int is not None:
+            self.chibar[0] = self.cb_int[0, self.k - self.k0]
+        self._finish_record()
+
+    def _finish_record(self) -> None:
+        # The state at the current step is recorded by the loop; its chi/phi/clock too.
+        k = self.k
+        if self.cb_int is None:
+            self.log_chi[:, k] = self.chi
+            self.log_phi[:, k] = self.phi_prev if k == 0 else self.log_phi[:, k - 1]
+            self.log_clock[:, k] = 0.0
+            return
+        j = k - self.k0
+        self.log_chi[:, k] = self.chi
+        if j <= self.nsub:
+            self.log_phi[:, k] = self.phi_int[:, j]
+            self.log_clock[:, k] = self.cb_int[:, j]
+
+    @property
+    def t(self) -> float:
+        """Current simulated time [s]."""
+        return self.k * self.config.dt
+
+    def logs(self) -> list[EpisodeLog]:
+        """Logs of the steps run so far (0 .. current step)."""
+        n1 = self.k + 1
+        cfg, S = self.config, self.S
+        tau = self.log_tau[:, : self.k]
+        sat = (tau >= self.log_hi[:, : self.k]) | (tau <= -self.quad.params.tau_max)
+        meta_cfg = json.loads(json.dumps(asdict(cfg)))  # tuples -> lists, as saved
+        t_all = np.arange(n1) * cfg.dt
+        ic = self.ic
+        out = []
+        for b in range(self.B):
+            clock = self.log_clock[b, :n1].copy()
+            sched = S * (OMEGA * t_all[:, None] + clock[:, None] + self.log_phi[b, :n1])
+            out.append(
+                EpisodeLog(
+                    t=t_all,
+                    pos=self.log_qpos[b, :n1, 0:3].copy(),
+                    quat=self.log_qpos[b, :n1, 3:7].copy(),
+                    vel=self.log_qvel[b, :n1, 0:3].copy(),
+                    shaft_angle=self.log_qpos[b, :n1, self.qs].copy(),
+                    shaft_speed=self.log_qvel[b, :n1, self.vs].copy(),
+                    ref_angle=sched + S * (self.log_chi[b, :n1] - clock[:, None]),
+                    schedule_angle=sched,
+                    torque=tau[b].copy(),
+                    saturated=sat[b].copy(),
+                    t_ctrl=self.log_tc[:ic].copy(),
+                    pos_des=self.log_pd[b, :ic].copy(),
+                    pos_est=self.log_pe[b, :ic].copy(),
+                    yaw_des=self.yaw_d[b],
+                    dt=cfg.dt,
+                    clock=clock,
+                    meta={
+                        "schedule": self.schedules[b].to_dict(),
+                        "sensor": self.sensors[b].describe(),
+                        "start": list(map(float, self.specs[b].start)),
+                        "waypoints": [list(map(float, w)) for w in self.specs[b].waypoints],
+                        "seed": int(self.specs[b].seed),
+                        "phase_control": self.modes[b],
+                        "config": meta_cfg,
+                    },
+                )
+            )
+        return out
+
+
+def _dewobble(R: list, a: np.ndarray) -> list:
+    """R (row-major 9 floats) times exp(-[a]x) to first order: the attitude without the
+    small body-frame wobble a [rad] (3,)."""
+    a0, a1, a2 = float(a[0]), float(a[1]), float(a[2])
+    # R (I - [a]x): column j of [a]x: [0,-a2,a1; a2,0,-a0; -a1,a0,0]
+    out = []
+    for r in range(3):
+        r0, r1, r2 = R[3 * r], R[3 * r + 1], R[3 * r + 2]
+        out += [r0 - (r1 * a2 - r2 * a1), r1 - (-r0 * a2 + r2 * a0), r2 - (r0 * a1 - r1 * a0)]
+    return out
 
 
 def run_episodes(
     specs: list[EpisodeSpec], config: EpisodeConfig = EpisodeConfig(), quad: QuadModel | None = None
 ) -> list[EpisodeLog]:
     """Run a batch of closed-loop episodes that share `config`; one log per spec."""
-    if not specs:
-        raise ValueError("run_episodes needs at least one episode")
-    if not (np.isfinite(config.duration) and config.duration > 0):
-        raise ValueError(f"duration must be positive, got {config.duration}")
-    nsub_f = 1.0 / (config.dt * config.control_rate)
-    nsub = int(round(nsub_f))
-    if nsub < 1 or abs(nsub - nsub_f) > 1e-9:
-        raise ValueError("control_rate must divide the physics rate 1/dt")
-    for s in specs:
-        _validate(s)
-    quad = quad or load_quadrotor(dt=config.dt)
-    if abs(quad.params.dt - config.dt) > 1e-15:
-        quad = load_quadrotor(dt=config.dt)
-    m, p = quad.model, quad.params
-    B, nstep = len(specs), int(round(config.duration / config.dt))
-    schedules = [load_schedule(s.schedule) for s in specs]
-    sensors = [make_sensor(s.sensor) for s in specs]
-    for sen, sp in zip(sensors, specs):
-        sen.reset(sp.seed)
-    refs = [_reference(sp.start, sp.waypoints, config.vmax)[0] for sp in specs]
-    yaw_d = np.array([float(sp.yaw) for sp in specs])
-
-    S = p.spin  # (4,)
-    J, kT, kQ = p.J_rotor, p.k_T, p.k_Q
-    kp, kd = config.loop.pd(J)
-    e = lag_factor(p)
-    if not (np.diff(quad.rotor_body_ids) == 1).all():
-        raise ValueError("rotor bodies must be consecutive")
-    rot = slice(int(quad.rotor_body_ids[0]), int(quad.rotor_body_ids[0]) + NROTOR)
-    tau_max, tau_stall = p.tau_max, p.tau_stall
-    tau_slope = p.tau_stall / p.omega_noload
-    q0 = int(quad.shaft_qpos[0])
-    v0 = int(quad.shaft_dof[0])
-    if not (np.diff(quad.shaft_qpos) == 1).all() or not (np.diff(quad.shaft_dof) == 1).all():
-        raise ValueError("rotor hinges must be consecutive in qpos/qvel")
-    qs, vs = slice(q0, q0 + NROTOR), slice(v0, v0 + NROTOR)
-    body = quad.body_id
-
-    # Initial state: hovering at rest on the schedule, motors settled on the drag torque.
-    datas = []
-    phi0 = np.stack([sch.phase([0.0])[:, 0] for sch in schedules])
-    # Backward-difference speed at t = 0, as the discrete feed-forward expects.
-    rate0 = np.stack([(sch.phase([0.0]) - sch.phase([-config.dt]))[:, 0] for sch in schedules])
-    rate0 = rate0 / config.dt
-    for b, sp in enumerate(specs):
-        d = mujoco.MjData(m)
-        d.qpos[0:3] = sp.start
-        d.qpos[3:7] = [np.cos(sp.yaw / 2), 0, 0, np.sin(sp.yaw / 2)]
-        d.qpos[qs] = S * phi0[b]
-        d.qvel[vs] = S * (OMEGA + rate0[b])
-        d.act[:] = S * kQ * (OMEGA + rate0[b]) ** 2
-        mujoco.mj_forward(m, d)
-        datas.append(d)
-
-    n1 = nstep + 1
-    nq, nv = m.nq, m.nv
-    log_qpos = np.empty((B, n1, nq))
-    log_qvel = np.empty((B, n1, nv))
-    log_chi = np.empty((B, n1, NROTOR))
-    log_sched = np.empty((B, n1, NROTOR))
-    log_tau = np.empty((nstep, B, NROTOR))
-    log_hi = np.empty((nstep, B, NROTOR))
-    nctrl = (nstep + nsub - 1) // nsub
-    log_tc = np.empty(nctrl)
-    log_pd = np.empty((B, nctrl, 3))
-    log_pe = np.empty((B, nctrl, 3))
-
-    est = AlphaBetaEstimator(np.array([sp.start for sp in specs], dtype=float))
-    chi = np.zeros((B, NROTOR))  # integrated controller speed corrections [rad]
-    dw = np.zeros((B, NROTOR))  # current speed correction [rad/s]
-    dw_ramp = np.zeros((B, NROTOR))
-    ff_prev = S * np.stack([d.act.copy() for d in datas])  # lagged feed-forward so far
-    xd, vd, ad = np.empty((B, 3)), np.empty((B, 3)), np.empty((B, 3))
-    ic = 0
-    dw_prev = np.zeros((B, NROTOR))
-    ydelta = np.zeros(B)  # yaw speed differential [rad/s]
-    Tb = np.empty((B, NROTOR))
-    ctl = ScalarLee(p, config.gains, config.control_rate)
-    b3_prev = [None] * B  # commanded thrust direction of the last update
-    yaw_d = [float(y) for y in yaw_d]
-    # Per-step constants of the phase loop, folded so the hot loop does few array ops:
-    # u = kp (ref - psi) + kd (v_k - psid) + (ff - e ff_prev) / (1 - e), psi = s theta.
-    c_ff, c_prev = 1.0 / (1.0 - e), e / (1.0 - e)
-    kpS, kdS = kp * S, kd * S  # act on theta, theta' directly
-    slopeS = tau_slope * S
-    dt = config.dt
-    Jdt = J / dt
-    xf_views = [d.xfrc_applied[rot] for d in datas]
-    # One drone: the per-rotor arithmetic in Python floats (NumPy's per-call overhead on
-    # 4-vectors dominates otherwise); a batch: vectorized. Tests check they agree.
-    scalar = B == 1
-    d0, xf0 = datas[0], xf_views[0]
-    chi_l, dw_l, dwp_l, dwr_l = [0.0] * NROTOR, [0.0] * NROTOR, [0.0] * NROTOR, [0.0] * NROTOR
-    ffp_l = ff_prev[0].tolist()
-    consts = (
-        S.tolist(),
-        kp.tolist(),
-        kd.tolist(),
-        (J / config.dt).tolist(),
-        kT,
-        kQ,
-        c_ff,
-        c_prev,
-        tau_max,
-        tau_stall,
-        tau_slope,
-        config.dt,
-        body,
-        q0,
-        v0,
-    )
-
-    imu = [None, None]  # true position and velocity at the last control step
-    all_truth = all(isinstance(sen, GroundTruthSensor) for sen in sensors)
-
-    def control(k: int) -> np.ndarray:
-        """Sensor, estimator, SE(3) controller and mixer at step k: speed corrections (B, 4)."""
-        nonlocal ic
-        t = k * dt
-        xs, vs_ = np.empty((B, 3)), np.empty((B, 3))
-        for b, d in enumerate(datas):
-            xs[b], vs_[b] = d.qpos[0:3], d.qvel[0:3]
-        if all_truth:
-            # Ground truth everywhere: the estimate is the state (what update() would set).
-            est.x[:], est.v[:] = xs, vs_
-        else:
-            if k:
-                # Perfect IMU: the true velocity change and the displacement beyond v_start T.
-                est.predict(nsub * dt, vs_ - imu[1], xs - imu[0] - imu[1] * (nsub * dt))
-            imu[0], imu[1] = xs, vs_
-            for b in range(B):
-                meas = sensors[b].measure(t, xs[b].copy(), vs_[b].copy())
-                if meas is not None:
-                    est.update(b, t, meas.pos, meas.vel, meas.time)
-            est.record(t)
-        for b, d in enumerate(datas):
-            xd[b], vd[b], ad[b] = refs[b](t)
-            T, ystep, b3_prev[b] = ctl.thrusts(
-                d.xmat[body].tolist(),
-                d.qvel[3:6].tolist(),
-                est.x[b].tolist(),
-                est.v[b].tolist(),
-                xd[b].tolist(),
-                vd[b].tolist(),
-                ad[b].tolist(),
-                yaw_d[b],
-                b3_prev[b],
-            )
-            ydelta[b] += ystep
-            Tb[b] = T
-        log_tc[ic] = t
-        log_pd[:, ic], log_pe[:, ic] = xd, est.x
-        ic += 1
-        return np.sqrt(Tb / kT) - OMEGA + S * ydelta[:, None]
-
-    for c0 in range(0, n1, _CHUNK):
-        ks = np.arange(c0, min(c0 + _CHUNK, n1))
-        # Schedule at steps ks[0]-1 .. ks[-1]+1: the discrete feed-forward needs neighbours.
-        te = np.arange(ks[0] - 1, ks[-1] + 2) * dt
-        base = OMEGA * te[1:-1]
-        phie = np.stack([sch.phase(te) for sch in schedules])  # (B, 4, nk+2)
-        sched = base + phie[:, :, 1:-1]  # Omega t + phi (B, 4, nk)
-        log_sched[:, ks] = np.swapaxes(S[:, None] * sched, 1, 2)
-        # Discrete speeds: the semi-implicit Euler step makes qvel_k the backward difference
-        # of qpos, so feed-forward built from differences of the reference reproduces it at
-        # every step exactly (a continuous feed-forward would leave an O(dt φ') error).
-        dphi = np.diff(phie, axis=2) / dt
-        vel_back = np.ascontiguousarray(np.moveaxis(OMEGA + dphi[:, :, :-1], 2, 0))  # (nk,B,4)
-        vel_fwd = np.ascontiguousarray(np.moveaxis(OMEGA + dphi[:, :, 1:], 2, 0))
-        acc_ff = J * (vel_fwd - vel_back) / dt  # inertial feed-forward without dw
-        sched_t = np.ascontiguousarray(np.moveaxis(sched, 2, 0))
-        if scalar:
-            chi_l, dw_l, dwp_l, ffp_l, dwr_l = _scalar_chunk(
-                m,
-                d0,
-                xf0,
-                ks,
-                nstep,
-                nsub,
-                control,
-                config.flight_control,
-                vel_back[:, 0].tolist(),
-                vel_fwd[:, 0].tolist(),
-                acc_ff[:, 0].tolist(),
-                sched_t[:, 0].tolist(),
-                log_qpos[0],
-                log_qvel[0],
-                log_chi[0],
-                log_tau[:, 0],
-                log_hi[:, 0],
-                chi_l,
-                dw_l,
-                dwp_l,
-                ffp_l,
-                dwr_l,
-                consts,
-            )
-            continue
-        for j, k in enumerate(ks):
-            for b, d in enumerate(datas):
-                log_qpos[b, k] = d.qpos
-                log_qvel[b, k] = d.qvel
-            log_chi[:, k] = chi
-            if k == nstep:
-                break
-            Q = log_qpos[:, k, qs]
-            W = log_qvel[:, k, vs]
-            if k % nsub == 0:
-                dw_target = control(k)
-                # First-order hold: ramp to the new correction over the control interval
-                # rather than jumping (a jump is a torque spike J Δw/dt on every motor).
-                dw_ramp = (dw_target - dw) / nsub if config.flight_control else 0.0 * dw
-            dw = dw + dw_ramp
-            v_k = vel_back[j] + dw_prev
-            v_k1 = vel_fwd[j] + dw
-            # Inertial feed-forward J (v_k1 - v_k) / dt: the schedule's part is in acc_ff.
-            ff = acc_ff[j] + Jdt * (dw - dw_prev) + kQ * v_k1 * np.abs(v_k1)
-            u = kp * (sched_t[j] + chi) - kpS * Q + kd * v_k - kdS * W
-            u += c_ff * ff - c_prev * ff_prev
-            ff_prev = ff
-            dw_prev = dw
-            hi = np.minimum(tau_max, tau_stall - slopeS * W)  # = motors.torque_bounds()
-            np.maximum(u, -tau_max, out=u)
-            np.minimum(u, hi, out=u)
-            log_tau[k], log_hi[k] = u, hi
-            ctrl = S * u
-            thrust = kT * W * W
-            drag = -kQ * W * np.abs(W)
-            for b, d in enumerate(datas):
-                zb = d.xmat[body][2::3]
-                d.ctrl[:] = ctrl[b]
-                xf = xf_views[b]
-                np.multiply.outer(thrust[b], zb, out=xf[:, 0:3])
-                np.multiply.outer(drag[b], zb, out=xf[:, 3:6])
-                mujoco.mj_step(m, d)
-            chi = chi + dw * dt
-
-    # A clipped command sits exactly on a bound; an unclipped one is strictly inside.
-    log_sat = np.swapaxes((log_tau >= log_hi) | (log_tau <= -tau_max), 0, 1)
-    log_tau = np.swapaxes(log_tau, 0, 1)
-    log_pos = log_qpos[:, :, 0:3]
-    log_quat = log_qpos[:, :, 3:7]
-    log_vel = log_qvel[:, :, 0:3]
-    log_q = log_qpos[:, :, qs]
-    log_w = log_qvel[:, :, vs]
-    log_ref = log_sched + S * log_chi
-    meta_cfg = json.loads(json.dumps(asdict(config)))  # tuples -> lists, as saved
-    logs = []
-    t_all = np.arange(n1) * config.dt
-    for b in range(B):
-        logs.append(
-            EpisodeLog(
-                t=t_all,
-                pos=log_pos[b],
-                quat=log_quat[b],
-                vel=log_vel[b],
-                shaft_angle=log_q[b],
-                shaft_speed=log_w[b],
-                ref_angle=log_ref[b],
-                schedule_angle=log_sched[b],
-                torque=log_tau[b],
-                saturated=log_sat[b],
-                t_ctrl=log_tc[:ic].copy(),
-                pos_des=log_pd[b, :ic],
-                pos_est=log_pe[b, :ic],
-                yaw_des=yaw_d[b],
-                dt=config.dt,
-                meta={
-                    "schedule": schedules[b].to_dict(),
-                    "sensor": sensors[b].describe(),
-                    "start": list(map(float, specs[b].start)),
-                    "waypoints": [list(map(float, w)) for w in specs[b].waypoints],
-                    "seed": int(specs[b].seed),
-                    "config": meta_cfg,
-                },
-            )
-        )
-    return logs
+    ep = Episode(specs, config, quad)
+    ep.advance()
+    return ep.logs()
 
 
 def run_episode(

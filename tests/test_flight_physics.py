@@ -12,6 +12,7 @@ from dronesim.schedule import schedule_from_name
 # Float64 round-off over a few thousand steps of quantities of size ~1e3 rad.
 ROUNDOFF = 1e-9
 ONE_SAMPLE = 2 * np.pi / 512  # rad of shaft angle per audio sample
+SPEED = EpisodeConfig(phase_control="speed")  # the speed-only rotor control these tests pin
 
 
 @pytest.fixture(scope="module")
@@ -145,11 +146,17 @@ def test_closed_loop_hover_undoes_a_collective_shift(quad):
     # impulse, sum_i 2 k_T Omega dpsi_i = 0 to first order, so a position-holding controller
     # takes the shift back. Pin it: the realized shift ends within a few samples of zero.
     j = 100
-    log = run_episode(f"shift:{j}", duration=4.0, quad=quad)
+    log = run_episode(f"shift:{j}", duration=4.0, quad=quad, config=SPEED)
     dev = log.schedule_deviation_samples()[-1]  # shaft - schedule, in samples
     realized = j + dev  # shaft - unshifted angle
     assert np.all(np.abs(realized) < 5.0)
     assert np.abs(log.phase_error_samples()).max() < 0.1  # the motors did track their loop
+    # Phase-locked rotors (angle mode) obey the same physics: the thrust loop takes the
+    # shift back through the drone's clock, which ends ~j samples behind real time, while
+    # the rotors hold the schedule on that clock.
+    log = run_episode(f"shift:{j}", duration=4.0, quad=quad)
+    assert np.abs(log.clock[-1] / ONE_SAMPLE + j) < 5.0
+    assert np.abs(log.schedule_deviation_samples()).max() < 0.5
 
 
 def test_test_stand_step_equals_plain_mj_step_loop(quad):
@@ -205,7 +212,7 @@ def test_closed_loop_hover_keeps_a_momentum_neutral_shift(quad):
     # the dither adds a little), against ~100 % lost for the plain shift.
     j = -20
     sch = schedule_from_name(f"nshift:{j}")
-    log = run_episode(sch, duration=sch.duration + 1.0, quad=quad)
+    log = run_episode(sch, duration=sch.duration + 1.0, quad=quad, config=SPEED)
     realized = sch.delta / ONE_SAMPLE + log.schedule_deviation_samples()[-1]
     assert np.all(np.abs(realized - j) < 0.1 * abs(j))
     assert np.abs(log.pos - log.pos[0]).max() < 0.01
@@ -226,7 +233,7 @@ def test_rotor_differential_modulation_pulls_phases_apart_collective_does_not(qu
     T = 2.0
 
     def deviation(a):
-        log = run_episode(SineSchedule(a), duration=T, quad=quad)
+        log = run_episode(SineSchedule(a), duration=T, quad=quad, config=SPEED)
         return log.schedule_deviation_samples()[-1]
 
     d1, d_half = deviation(A), deviation(0.5 * A)
@@ -257,7 +264,7 @@ def test_fading_the_modulation_in_keeps_the_rotor_phases_together(quad):
     T = WINDOW / FS
 
     def spread(sch):
-        d = run_episode(sch, duration=T, quad=quad).schedule_deviation_samples()[-1]
+        d = run_episode(sch, duration=T, quad=quad, config=SPEED).schedule_deviation_samples()[-1]
         return d.max() - d.min()
 
     abrupt, faded = spread(SineSchedule(A)), spread(SineSchedule(A).ramped(T))
@@ -282,7 +289,9 @@ def test_flown_ripple_is_the_periodic_part_of_the_flown_angles_anywhere(quad):
     assert np.abs(flown_ripple(np.zeros((4, 10)))).max() / RAD_PER_SAMPLE < 1e-3
     base = SineSchedule(A)
     n0 = 3 * WINDOW
-    log = run_episode(base.ramped(WINDOW / FS), duration=(n0 + 2 * P) / FS, start=[1.0, 1.2, 1.4])
+    log = run_episode(
+        base.ramped(WINDOW / FS), duration=(n0 + 2 * P) / FS, start=[1.0, 1.2, 1.4], config=SPEED
+    )
     _, theta = log.shaft_angles_at_fs()
     n = np.arange(n0, n0 + P + 1)
     rest = theta[:, n0 : n0 + P + 1] - commanded_shaft_angles(base, n / FS)
