@@ -44,6 +44,9 @@ RAD_PER_SAMPLE = 2 * np.pi / SAMPLES_PER_REV
 PHASE_CONTROLS = ("auto", "angle", "speed")
 """Values of `EpisodeConfig.phase_control`."""
 
+MAX_TRIM = 0.2
+"""Largest modulation trim |g_i| (angle mode): a fifth of the amplitude."""
+
 
 @dataclass(frozen=True)
 class EpisodeConfig:
@@ -78,11 +81,20 @@ class EpisodeConfig:
     """phase_feedback: K_φ [1/s] of the differential phase loop, χ_d' = Δω_d - K_φ χ_d (angle
     mode). Body rates are tied to the differential phases (roll rate = (8 a k_T Ω / I_x) x
     roll-mode phase, docs/flight.md), so K_φ acts as rate damping toward the schedule."""
+    phase_trim: float = 1.0
+    """phase_trim: gain k [1/(rad s)] of the modulation trim (angle mode): each rotor's
+    modulation is scaled by 1 + g_i, g_i' = k χ_d,i (differential phase offset χ_d [rad],
+    g kept zero-mean and within ±MAX_TRIM). Second-order effects of the modulation leave
+    small DC moments that only a lasting speed difference, i.e. a growing phase offset,
+    could balance; the trim balances them with the rotors' own mean-square speed instead
+    (a 3 % amplitude change moves a rotor's mean thrust by ~6 % of its modulation's
+    ⟨φ'²⟩), so the offsets stay bounded. 0 disables it."""
     phase_tilt_rate: float = 0.05
     """phase_tilt_rate: largest turn rate of the commanded thrust direction in angle mode
     [rad/s] (replaces gains.tilt_rate_max there). 0.05 rad/s of roll rate needs 7 samples of
     roll-mode phase (0.58 rad/s per rad): the budget that keeps every rotor within 8 samples
-    of its schedule while manoeuvring."""
+    of its schedule while manoeuvring. The waypoint reference's jerk is kept to
+    g phase_tilt_rate / 2 in angle mode (so a far waypoint is approached more slowly)."""
 
 
 @dataclass
@@ -103,12 +115,17 @@ class EpisodeSpec:
     """seed: seed of the sensor's noise."""
 
 
-def _reference(start, waypoints, vmax):
-    """Minimum-jerk segments start -> waypoint_1 -> ...; returns a function t -> (x, v, a)."""
+def _reference(start, waypoints, vmax, jerk_max: float = np.inf):
+    """Minimum-jerk segments start -> waypoint_1 -> ...; returns a function t -> (x, v, a)
+    and the time the last waypoint is reached [s]. A segment of length d and duration T
+    peaks at speed 1.875 d / T and jerk 60 d / T³: T is the shortest that keeps both within
+    vmax [m/s] and jerk_max [m/s³] (and at least 1 s)."""
     pts = [np.asarray(start, dtype=float)] + [np.asarray(w, dtype=float) for w in waypoints]
     times = [0.0]
     for a, b in zip(pts[:-1], pts[1:]):
-        times.append(times[-1] + max(1.0, 1.875 * np.linalg.norm(b - a) / vmax))
+        dist = float(np.linalg.norm(b - a))
+        T = max(1.0, 1.875 * dist / vmax, (60.0 * dist / jerk_max) ** (1.0 / 3.0))
+        times.append(times[-1] + T)
 
     def ref(t: float):
         for k in range(len(pts) - 1):
@@ -318,6 +335,8 @@ def _validate_config(config: EpisodeConfig) -> int:
         raise ValueError(f"phase control must be one of {choices}, got {config.phase_control!r}")
     if not (np.isfinite(config.phase_feedback) and config.phase_feedback >= 0):
         raise ValueError(f"phase feedback must be >= 0 [1/s], got {config.phase_feedback}")
+    if not (np.isfinite(config.phase_trim) and config.phase_trim >= 0):
+        raise ValueError(f"phase trim must be >= 0 [1/(rad s)], got {config.phase_trim}")
     if not (np.isfinite(config.phase_tilt_rate) and config.phase_tilt_rate > 0):
         raise ValueError(f"phase tilt rate must be > 0 [rad/s], got {config.phase_tilt_rate}")
     return nsub
@@ -439,7 +458,16 @@ class Episode:
         self.sensors = [make_sensor(s.sensor) for s in specs]
         for sen, sp in zip(self.sensors, specs):
             sen.reset(sp.seed)
-        self.refs = [_reference(sp.start, sp.waypoints, config.vmax)[0] for sp in specs]
+        # Angle mode: tilt rate ~ jerk / g, and roll/pitch rate is tied to the rotors'
+        # differential phase, so the reference's jerk is kept to half the tilt-rate budget.
+        g = quad.params.gravity
+        self.refs = [
+            _reference(
+                sp.start, sp.waypoints, config.vmax,
+                0.5 * g * config.phase_tilt_rate if a else np.inf,
+            )[0]
+            for sp, a in zip(specs, self.angle)
+        ]  # fmt: skip
         self.yaw_d = [float(sp.yaw) for sp in specs]
         if not (np.diff(quad.rotor_body_ids) == 1).all():
             raise ValueError("rotor bodies must be consecutive")
@@ -476,6 +504,7 @@ class Episode:
         self.log_qvel = np.empty((B, n1, m.nv))
         self.log_chi = np.empty((B, n1, NROTOR))
         self.log_phi = np.empty((B, n1, NROTOR))
+        self.log_raw = np.empty((B, n1, NROTOR))
         self.log_clock = np.empty((B, n1))
         self.log_tau = np.empty((B, self.nstep, NROTOR))
         self.log_hi = np.empty((B, self.nstep, NROTOR))
@@ -510,7 +539,9 @@ class Episode:
         self.ff_prev = S * np.stack([d.act.copy() for d in self.datas])
         self.chibar = np.zeros(B)
         self.phi_prev = phim
-        self.phi_int = None  # (B, nsub + 1, 4): φ on the clock at steps k0 .. k0 + nsub
+        self.phi_int = None  # (B, nsub + 1, 4): φ (trimmed) on the clock, steps k0 .. k0 + nsub
+        self.raw_int = None  # (B, nsub + 1, 4): the schedule's φ there, untrimmed
+        self.trim = np.zeros((B, NROTOR))  # modulation trim g (angle mode)
         self.cb_int = None  # (B, nsub + 1): chibar at those steps
         self.k0 = 0
         self.k = 0
@@ -553,6 +584,8 @@ class Episode:
                 tau = t + self.chibar[b] / OMEGA
                 sch = self.schedules[b]
                 ph = sch.phase([tau - dt, tau])
+                if ffm.mean is not None:
+                    ph = ph + self.trim[b][:, None] * (ph - ffm.mean[:, None])
                 isum = None if self.phi_int is None else self.phi_int[b, :nsub].sum(axis=0)
                 w_w, a_w = ffm.update(ph[:, 0], ph[:, 1], isum, dt, nsub * dt)
                 R = _dewobble(R, a_w)
@@ -585,9 +618,22 @@ class Episode:
             cb[:, j + 1] = acc
         cb[~self.angle] = 0.0
         ts = (k + np.arange(nsub + 1)) * dt
-        self.phi_int = np.stack(
+        raw = np.stack(
             [sch.phase(ts + cb[b] / OMEGA).T for b, sch in enumerate(self.schedules)]
         )  # (B, nsub + 1, 4)
+        phi = raw.copy()
+        u = np.arange(nsub + 1)[:, None] / nsub
+        for b, ffm in enumerate(self.ff_models):
+            if ffm is None or cfg.phase_trim == 0 or not cfg.flight_control:
+                continue
+            # Trim: g' = k χ_d, ramped over the interval like the speed correction.
+            chi_d = self.chi[b] - self.chi[b].mean()
+            g_new = self.trim[b] + cfg.phase_trim * chi_d * (nsub * dt)
+            g_new = np.clip(g_new - g_new.mean(), -MAX_TRIM, MAX_TRIM)
+            g = self.trim[b][None, :] + u * (g_new - self.trim[b])[None, :]
+            phi[b] = raw[b] + g * (raw[b] - ffm.mean[None, :])
+            self.trim[b] = g_new
+        self.phi_int, self.raw_int = phi, raw
         self.cb_int = cb
         self.k0 = k
 
@@ -629,6 +675,7 @@ class Episode:
             phk, phk1 = self.phi_int[:, j], self.phi_int[:, j + 1]
             self.log_chi[:, k] = self.chi
             self.log_phi[:, k] = phk
+            self.log_raw[:, k] = self.raw_int[:, j]
             self.log_clock[:, k] = chibar
             v_k = OMEGA + (phk - self.phi_prev) / dt + self.corr_prev
             v_k1 = OMEGA + (phk1 - phk) / dt + corr
@@ -679,8 +726,9 @@ class Episode:
         rows = [[0.0] * 6 for _ in r4]
         lq, lv = self.log_qpos[0], self.log_qvel[0]
         lchi, lphi, lclk = self.log_chi[0], self.log_phi[0], self.log_clock[0]
+        lraw = self.log_raw[0]
         ltau, lhi = self.log_tau[0], self.log_hi[0]
-        phi_l = cb_l = None
+        phi_l = cb_l = raw_l = None
         k = self.k
         while k <= k_end:
             qpos, qvel = d.qpos, d.qvel
@@ -695,12 +743,15 @@ class Episode:
                 self._control(k)
                 dwr = self.dwr[0].tolist()
                 phi_l, cb_l = self.phi_int[0].tolist(), self.cb_int[0].tolist()
+                raw_l = self.raw_int[0].tolist()
             elif phi_l is None:
                 phi_l, cb_l = self.phi_int[0].tolist(), self.cb_int[0].tolist()
+                raw_l = self.raw_int[0].tolist()
             j = k - self.k0
             phk, phk1, chibar = phi_l[j], phi_l[j + 1], cb_l[j]
             lchi[k] = chi
             lphi[k] = phk
+            lraw[k] = raw_l[j]
             lclk[k] = chibar
             Q = qpos[q0 : q0 + 4].tolist()
             W = qvel[v0 : v0 + 4].tolist()
@@ -752,12 +803,14 @@ class Episode:
         if self.cb_int is None:
             self.log_chi[:, k] = self.chi
             self.log_phi[:, k] = self.phi_prev if k == 0 else self.log_phi[:, k - 1]
+            self.log_raw[:, k] = self.log_phi[:, k]
             self.log_clock[:, k] = 0.0
             return
         j = k - self.k0
         self.log_chi[:, k] = self.chi
         if j <= self.nsub:
             self.log_phi[:, k] = self.phi_int[:, j]
+            self.log_raw[:, k] = self.raw_int[:, j]
             self.log_clock[:, k] = self.cb_int[:, j]
 
     @property
@@ -777,7 +830,8 @@ class Episode:
         out = []
         for b in range(self.B):
             clock = self.log_clock[b, :n1].copy()
-            sched = S * (OMEGA * t_all[:, None] + clock[:, None] + self.log_phi[b, :n1])
+            sched = S * (OMEGA * t_all[:, None] + clock[:, None] + self.log_raw[b, :n1])
+            trim = S * (self.log_phi[b, :n1] - self.log_raw[b, :n1])
             out.append(
                 EpisodeLog(
                     t=t_all,
@@ -786,7 +840,7 @@ class Episode:
                     vel=self.log_qvel[b, :n1, 0:3].copy(),
                     shaft_angle=self.log_qpos[b, :n1, self.qs].copy(),
                     shaft_speed=self.log_qvel[b, :n1, self.vs].copy(),
-                    ref_angle=sched + S * (self.log_chi[b, :n1] - clock[:, None]),
+                    ref_angle=sched + trim + S * (self.log_chi[b, :n1] - clock[:, None]),
                     schedule_angle=sched,
                     torque=tau[b].copy(),
                     saturated=sat[b].copy(),
