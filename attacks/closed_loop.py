@@ -40,13 +40,13 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from dronesim.constants import FS, WINDOW, P
+from dronesim.constants import FS, OMEGA, WINDOW, P
 from dronesim.sensors import Measurement, Sensor
 
 WINDOW_S = WINDOW / FS
@@ -282,15 +282,24 @@ def encoder_window_start(log, s0: int) -> int:
     return s0 - back if s0 - back >= 0 else s0
 
 
-def _period_poses(log, s0: int) -> np.ndarray:
-    """Mean logged (x, y, yaw) over each of the three periods of the window at s0 (3, 3)."""
+def _period_poses(log, s0: int, clock: bool = False) -> np.ndarray:
+    """Mean logged (x, y, yaw) over each of the three periods of the window at sample s0
+    (3, 3); `clock`: s0 counts samples of the drone's clock (`EpisodeLog.clock_time`)."""
     yaw = log.yaw()
+    tc = log.clock_time() if clock else log.t
     out = []
     for p in range(3):
         a, b = (s0 + p * P) / FS, (s0 + (p + 1) * P) / FS
-        m = (log.t >= a - 1e-12) & (log.t <= b + 1e-12)
+        m = (tc >= a - 1e-12) & (tc <= b + 1e-12)
         out.append([log.pos[m, 0].mean(), log.pos[m, 1].mean(), yaw[m].mean()])
     return np.array(out)
+
+
+def _real_time(log, n: float, clock: bool) -> float:
+    """Real time [s] at which sample n of the window clock falls (the drone's clock or t)."""
+    if not clock:
+        return n / FS
+    return float(np.interp(n / FS, log.clock_time(), log.t))
 
 
 def fly_acoustic(
@@ -306,24 +315,38 @@ def fly_acoustic(
     settle_windows: int = 0,
     timing: str = "clock",
     angles: str = "flown",
+    rerun: bool = False,
 ) -> ClosedLoopResult:
     """Fly an episode on the localizer's fixes (see the module docstring).
 
+    The episode is advanced window by window (`dronesim.episode.Episode`, linear in the
+    number of windows): at the first control step after window k has been flown (+
+    `fix_latency`) it pauses, window k is synthesized from the log so far and localized, and
+    the fix is handed to the sensor, which the controller reads at that same step.
+    `rerun=True` instead flies the episode afresh up to each such step, as the first closed
+    loop did (quadratic; kept as the reference the stepped loop is tested against: they are
+    bit-identical).
+
     settle_windows: the first windows give no fix (the modulation's fade-in,
     `Schedule.ramped`; the drone holds on its IMU meanwhile). timing: "clock" takes window k
-    at samples [k·WINDOW, (k+1)·WINDOW); "encoder" moves its start back by less than a
-    period so that the rotors' mean shaft angle is where the schedule has it at a period
-    start (`encoder_window_start`), as a drone timing its windows by its shaft encoders
-    would, removing the rotors' common drift to within half a sample; "encoder-period"
-    times each of the window's three periods so (the drift within a window is several
-    samples). angles: "flown"
-    synthesizes each window from the simulated shaft angles; "commanded" from the
-    schedule's (`commanded_shaft_angles`) at the flown poses: the paper's assumption that
-    the drone realizes its modulation exactly, which flight does not grant
-    (docs/closed-loop.md) but which isolates what the attack and the defense do."""
-    from dronesim.episode import EpisodeConfig, run_episode
+    at samples [k·WINDOW, (k+1)·WINDOW) of the drone's clock: with phase-locked rotors
+    (`EpisodeConfig.phase_control` "angle", the default for a modulation) the clock the
+    rotors are locked to, on which the drone samples its microphones
+    (`EpisodeLog.shaft_angles_on_clock`), so its own sound is periodic in P samples whatever
+    the thrust loop does to the common rotor speed; with speed-only control, real time.
+    "encoder" (speed control) moves a window's start back by less than a period so that the
+    rotors' mean shaft angle is where the schedule has it at a period start
+    (`encoder_window_start`); "encoder-period" times each of the window's three periods so.
+    angles: "flown" synthesizes each window from the simulated shaft angles; "commanded"
+    from the schedule's (`commanded_shaft_angles`) at the flown poses, on real time: the
+    paper's assumption that the drone realizes its modulation exactly, which isolates what
+    the attack and the defense do."""
+    from dronesim.episode import Episode, EpisodeConfig, EpisodeSpec, resolve_phase_control
+    from dronesim.schedule import commanded_shaft_angles, load_schedule
 
     cfg = config or EpisodeConfig(duration=duration)
+    if abs(cfg.duration - duration) > 1e-12:
+        cfg = replace(cfg, duration=float(duration))
     if not (np.isfinite(fix_latency) and fix_latency >= 0):
         raise ValueError(f"fix latency must be finite and >= 0 s, got {fix_latency}")
     if timing not in ("clock", "encoder", "encoder-period"):
@@ -337,53 +360,87 @@ def fly_acoustic(
     nwin = int(math.floor(duration / WINDOW_S + 1e-9))
     if nwin < 1:
         raise ValueError(f"duration {duration} s is shorter than one window ({WINDOW_S} s)")
-    steps_per_win = WINDOW_S / cfg.dt
-    if abs(steps_per_win - round(steps_per_win)) > 1e-9:
-        raise ValueError(f"dt {cfg.dt} s must divide the window {WINDOW_S} s")
+    if settle_windows >= nwin:
+        raise ValueError(f"{settle_windows} settle windows leave none of the {nwin} for fixes")
+    sched = load_schedule(schedule)
+    on_clock = angles == "flown" and resolve_phase_control(cfg, sched) == "angle"
     sensor = ReplaySensor(
         {
             "defense": localizer.defense,
             "attack": localizer.attack.path if localizer.attack else None,
         }
     )
+    spec = EpisodeSpec(
+        schedule=sched, sensor=sensor, start=tuple(start), waypoints=tuple(waypoints),
+        yaw=yaw, seed=seed,
+    )  # fmt: skip
+    nsub = int(round(1.0 / (cfg.dt * cfg.control_rate)))
+    ep = Episode([spec], cfg)
     fixes, runs = [], []
 
-    def episode(T: float):
-        return run_episode(
-            schedule, duration=T, sensor=sensor, start=start, waypoints=waypoints, yaw=yaw,
-            seed=seed, config=cfg,
-        )  # fmt: skip
-
-    if settle_windows >= nwin:
-        raise ValueError(f"{settle_windows} settle windows leave none of the {nwin} for fixes")
-    for k in range(settle_windows, nwin):
-        t_end = (k + 1) * WINDOW_S
-        log = episode(t_end)
+    def flown_to(k_stop: int):
+        """The log up to step k_stop: the stepped episode, or a fresh one (rerun)."""
+        if not rerun:
+            ep.advance(k_stop)
+            return ep.logs()[0]
+        fresh = Episode([spec], replace(cfg, duration=k_stop * cfg.dt))
+        fresh.advance()
+        log = fresh.logs()[0]
         runs.append(log.pos.copy())
-        ts, theta = log.shaft_angles_at_fs()
-        if angles == "commanded":
-            from dronesim.schedule import commanded_shaft_angles, load_schedule
+        return log
 
-            theta = commanded_shaft_angles(load_schedule(schedule), ts)
+    def clock_at(log) -> float:
+        """The window clock at the log's last step [s]."""
+        return float(log.clock_time()[-1] if on_clock else log.t[-1])
+
+    for k in range(settle_windows, nwin):
+        # Pause at the first control step at or after the window's end on the window clock
+        # (+ latency). First find the first control step by which the clock has passed the
+        # end (the clock is within milliseconds of real time), then the fix's step.
+        n_end = (k + 1) * WINDOW
+        if rerun:
+            kk = max(nsub, (int(n_end / FS / cfg.dt) // nsub - 2) * nsub)
+            while kk < ep.nstep and clock_at(flown_to(kk)) < n_end / FS:
+                kk += nsub
+            log = flown_to(min(kk, ep.nstep))
+        else:
+            while ep.k < ep.nstep and ep.k * cfg.dt + ep.log_clock[0, ep.k] / OMEGA < n_end / FS:
+                ep.advance(min(ep.k + nsub, ep.nstep))
+            log = ep.logs()[0]
+        if clock_at(log) < n_end / FS - 1e-12:
+            raise ValueError(f"window {k} was not flown to its end (episode too short)")
+        t_end = _real_time(log, n_end, on_clock)
+        k_stop = int(math.ceil((t_end + fix_latency) / (cfg.dt * nsub) - 1e-9)) * nsub
+        k_stop = min(max(k_stop, log.t.size - 1), ep.nstep)
+        if k_stop != log.t.size - 1:
+            log = flown_to(k_stop)
+        if on_clock:
+            ts, theta = log.shaft_angles_on_clock()
+        else:
+            ts, theta = log.shaft_angles_at_fs()
+            if angles == "commanded":
+                theta = commanded_shaft_angles(sched, ts)
         s0 = k * WINDOW
         starts = None
         if timing == "encoder":
             s0 = encoder_window_start(log, s0)
         elif timing == "encoder-period":
             starts = [encoder_window_start(log, s0 + p * P) for p in range(3)]
-        poses = _period_poses(log, s0)
+        poses = _period_poses(log, s0, clock=on_clock)
         xy, info = localizer.fix(theta, s0, poses, starts)
         info["clock_start"] = k * WINDOW
-        t_mid = (k + 0.5) * WINDOW_S
+        t_mid = _real_time(log, s0 + WINDOW / 2, on_clock)
         z = float(np.interp(t_mid, log.t, log.pos[:, 2]))
         truth = np.array([np.interp(t_mid, log.t, log.pos[:, i]) for i in range(2)])
         # The steady-state model (and the delineation) needs the drone's sound periodic:
         # how far the rotor phases moved against the schedule over the window's last period.
         sd = log.schedule_deviation_samples()
-        ta, tb = (s0 + 2 * P) / FS, (s0 + 3 * P) / FS
+        ta, tb = (_real_time(log, s0 + (2 + q) * P, on_clock) for q in (0, 1))
         drift = [float(np.interp(tb, log.t, sd[:, r]) - np.interp(ta, log.t, sd[:, r]))
                  for r in range(sd.shape[1])]  # fmt: skip
         info["period_drift_samples"] = float(np.max(np.abs(drift)))
+        win = (log.t >= _real_time(log, s0, on_clock)) & (log.t <= t_end)
+        info["phase_error_max_samples"] = float(np.abs(sd[win]).max())
         t_av = t_end + fix_latency
         sensor.fixes.append((t_av, Measurement(np.array([xy[0], xy[1], z]), time=t_mid)))
         fixes.append(
@@ -397,8 +454,15 @@ def fly_acoustic(
                 **{key: v for key, v in info.items() if key not in ("fix",)},
             }
         )
-    log = episode(duration)
-    diff = max(float(np.abs(log.pos[: len(r)] - r).max()) for r in runs)
+    if rerun:
+        fresh = Episode([spec], cfg)
+        fresh.advance()
+        log = fresh.logs()[0]
+        diff = max((float(np.abs(log.pos[: len(r)] - r).max()) for r in runs), default=0.0)
+    else:
+        ep.advance()
+        log = ep.logs()[0]
+        diff = 0.0
     return ClosedLoopResult(log, fixes, diff)
 
 

@@ -65,6 +65,33 @@ def test_exact_fixes_hold_the_reference_path_and_reruns_repeat(room):
         assert f["error_m"] < HOVER_TOL_M
 
 
+@pytest.mark.parametrize("latency", [0.0, 0.05])
+def test_the_stepped_closed_loop_equals_the_reflown_one(room, latency):
+    """The closed loop advances one episode window by window (O(K)); flying it afresh up to
+    each fix's step (the first implementation, O(K²)) gives the same fixes and flight bit for
+    bit: phase-locked rotors, windows on the drone's clock, a localizer whose fixes depend
+    on what it hears, a fix latency that does not fall on a control step."""
+    from dronesim.schedule import SineSchedule
+
+    torch.manual_seed(1)
+    model = Localizer(LocalizerConfig.small()).eval()
+    A = np.random.default_rng(2).normal(size=(4, 10))
+    sch = SineSchedule(0.3 * A / np.linalg.norm(A, axis=1, keepdims=True)).ramped(WINDOW / 12000)
+    T = 3 * WINDOW / 12000
+    runs = []
+    for rerun in (False, True):
+        loc = WindowLocalizer(room, model, bbox_of(room), ORDER)
+        runs.append(fly_acoustic(loc, sch, T, START, settle_windows=1, fix_latency=latency,
+                                 rerun=rerun))  # fmt: skip
+    a, b = runs
+    assert len(a.fixes) == 2 and b.prefix_max_diff == 0.0
+    for fa, fb in zip(a.fixes, b.fixes):
+        assert fa["fix"] == fb["fix"] and fa["t_available"] == fb["t_available"]
+    for key in ("pos", "shaft_angle", "clock", "pos_est"):
+        np.testing.assert_array_equal(getattr(a.log, key), getattr(b.log, key), err_msg=key)
+    assert a.log.meta["phase_control"] == "angle"
+
+
 def test_a_biased_localizer_drags_the_drone_the_other_way(room):
     """The fix says 0.3 m east of the truth: the drone flies west (sign and scale of the
     localizer's output through the bbox and the estimator)."""
