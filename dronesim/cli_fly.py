@@ -66,9 +66,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )  # fmt: skip
     parser.add_argument(
         "--window-timing", choices=("encoder", "encoder-period", "clock"), default=None,
-        help="acoustic: cut each window (encoder) or each of its periods (encoder-period, the "
-        "default with flown angles) where the rotors' mean shaft angle is at a schedule period "
-        "start, or by the clock (default, and the only choice, with commanded angles)",
+        help="acoustic: cut windows by the clock: with phase-locked rotors the drone's clock "
+        "they are locked to (the default then), else real time (the only choice with commanded "
+        "angles); or, with speed-only control, cut each window (encoder) or each of its "
+        "periods (encoder-period, the default there) where the rotors' mean shaft angle is "
+        "at a schedule period start",
+    )  # fmt: skip
+    parser.add_argument(
+        "--phase-control", choices=("auto", "angle", "speed"), default="auto",
+        help="rotor control: angle = phase-locked rotors on the drone's clock (default for "
+        "any modulation: auto), speed = speed corrections integrate into the phases (the "
+        "earlier controller; docs/flight.md)",
     )  # fmt: skip
     parser.add_argument("--start", default=None, help="start position x,y,z [m]")
     parser.add_argument(
@@ -180,7 +188,10 @@ def run(args: argparse.Namespace) -> int:
                 raise CLIError(f"{name} {p} is outside the room {room.name!r}")
     if not (np.isfinite(args.dt) and 0 < args.dt <= 0.01):
         raise CLIError(f"--dt must be in (0, 0.01] s, got {args.dt}")
-    cfg = EpisodeConfig(duration=args.duration, dt=args.dt, control_rate=args.control_rate)
+    cfg = EpisodeConfig(
+        duration=args.duration, dt=args.dt, control_rate=args.control_rate,
+        phase_control=args.phase_control,
+    )  # fmt: skip
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     log = run_episode(
@@ -248,7 +259,7 @@ def _run_acoustic(args: argparse.Namespace) -> int:
         plot_comparison,
     )
     from attacks.train import default_mic_array
-    from dronesim.episode import EpisodeConfig, run_episode
+    from dronesim.episode import EpisodeConfig, resolve_phase_control, run_episode
     from dronesim.schedule import SineSchedule, load_schedule
 
     if not Path(args.model).is_file():
@@ -269,12 +280,17 @@ def _run_acoustic(args: argparse.Namespace) -> int:
         )
     if args.ramp_windows:
         sched = sched.ramped(args.ramp_windows * WINDOW_S)
+    start, wps = _start_and_waypoints(args, room)
+    cfg = EpisodeConfig(
+        duration=args.duration, dt=args.dt, control_rate=args.control_rate,
+        phase_control=args.phase_control,
+    )  # fmt: skip
+    locked = resolve_phase_control(cfg, sched) == "angle"
     if args.window_timing is None:
-        args.window_timing = "encoder-period" if args.rotor_angles == "flown" else "clock"
+        flown = args.rotor_angles == "flown"
+        args.window_timing = "encoder-period" if flown and not locked else "clock"
     if args.rotor_angles == "commanded" and args.window_timing != "clock":
         raise CLIError("--window-timing encoder reads the flown angles; commanded ones need clock")
-    start, wps = _start_and_waypoints(args, room)
-    cfg = EpisodeConfig(duration=args.duration, dt=args.dt, control_rate=args.control_rate)
     attack = load_attack(args.attack) if args.attack else None
     bbox = tuple(meta.bbox)
     target_m = None
@@ -315,6 +331,10 @@ def _run_acoustic(args: argparse.Namespace) -> int:
         res = fly_acoustic(loc, **common)
         runs[name] = res
         summary[name] = compare(res, ref, bbox, target_m=target_m)
+        ls = res.log.summary()
+        for key in ("schedule_deviation_rms_samples", "schedule_deviation_max_samples",
+                    "clock_offset_end_samples", "position_rms_error_m"):  # fmt: skip
+            summary[name][key if key != "position_rms_error_m" else "tracking_rms_m"] = ls[key]
         summary[name]["fixes"] = res.fixes
     last = runs[variants[-1][0]]
     last.log.save(out / "log.npz")
@@ -328,6 +348,7 @@ def _run_acoustic(args: argparse.Namespace) -> int:
         "fix_latency": args.fix_latency, "synthesis": args.synthesis,
         "ramp_windows": args.ramp_windows, "window_timing": args.window_timing,
         "rotor_angles": args.rotor_angles, "drag_target": args.drag_target,
+        "phase_control": resolve_phase_control(cfg, sched),
     }  # fmt: skip
     if attack is not None:
         summary["speaker"] = attack.speaker.tolist()
@@ -345,7 +366,8 @@ def _run_acoustic(args: argparse.Namespace) -> int:
         print(
             f"{name}: position RMS vs truth-sensor path {s['position_rms_vs_reference_m']:.4f} m, "
             f"max deviation {s['max_deviation_m']:.4f} m, fix error RMS "
-            f"{s['fix_error_rms_m']:.4f} m{extra}"
+            f"{s['fix_error_rms_m']:.4f} m (max {s['fix_error_max_m']:.4f} m), rotor phase "
+            f"error max {max(s['schedule_deviation_max_samples']):.2f} samples{extra}"
         )
     print(f"wrote {out}")
     return 0
