@@ -62,6 +62,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="per-pose random per-rotor delays in [-D, D] samples (robust to flight's phase drift)",
     )
     p.add_argument(
+        "--init-from",
+        default="",
+        metavar="CKPT",
+        help="start from this localizer checkpoint's weights and modulation (fine-tuning)",
+    )
+    p.add_argument(
         "--balanced-modulation",
         action="store_true",
         help="keep the rows of A at equal norms (equal mean-square rotor speed modulation)",
@@ -107,6 +113,7 @@ def training_setup(args: argparse.Namespace, device: str):
         "time_jitter": getattr(args, "time_jitter", 0.0),
         "flown_modulation": getattr(args, "flown_modulation", False),
         "balanced_modulation": getattr(args, "balanced_modulation", False),
+        "init_from": getattr(args, "init_from", "") or "",
         "rate_limit": getattr(args, "rate_limit", DEFAULT_RATE_LIMIT),
         "accel_limit": getattr(args, "accel_limit", DEFAULT_ACCEL_LIMIT),
     }

@@ -54,6 +54,10 @@ WINDOW_S = WINDOW / FS
 
 DEFENSES = (None, "fast", "paper")
 
+CLOCK_MARGIN_S = 0.2
+"""Extra flight [s] past an acoustic episode's duration, so that its last window on the
+drone's clock (which lags real time by χ̄/Ω: 4 ms after 8 s in hover) can end."""
+
 
 @dataclass(frozen=True)
 class Attack:
@@ -95,6 +99,25 @@ def load_attack(path: str | Path) -> Attack:
         raise ValueError(f"{d}/summary.json: speaker must be x,y,z, got {summ.get('speaker')}")
     tgt = summ.get("target_scaled")
     return Attack(vec(amp["a"]), vec(amp.get("b")), spk, tuple(tgt) if tgt else None, str(d))
+
+
+def acoustic_episode_config(**overrides):
+    """The flight settings of an acoustic closed loop: `EpisodeConfig` with the fixes'
+    corrections blended in over 1 s (not 0.1 s) and a 0.2 Hz position loop (not 0.4 Hz).
+
+    Why: with phase-locked rotors, roll and pitch rates are tied to the rotors' differential
+    phases (0.58 rad/s per rad, docs/flight.md), so every manoeuvre costs phase. A fix once
+    per 1.024 s window, 0.1-0.2 m off, stepped into the estimate within 0.1 s, made the
+    position loop tilt the drone by 2-4 degrees and moved rotors 10-19 samples off the
+    schedule (measured, `room` model, hover at (2.5, 2.5)); blended over 1 s into a 0.2 Hz
+    loop the same fixes cost 1-5 samples, and the fixes were no worse (docs/closed-loop.md).
+    """
+    from dronesim.controller import LeeGains
+    from dronesim.episode import EpisodeConfig
+
+    kw = {"fix_blend": 1.0, "gains": LeeGains(pos_bandwidth=0.2)}
+    kw.update(overrides)
+    return EpisodeConfig(**kw)
 
 
 class ReplaySensor(Sensor):
@@ -341,12 +364,13 @@ def fly_acoustic(
     from the schedule's (`commanded_shaft_angles`) at the flown poses, on real time: the
     paper's assumption that the drone realizes its modulation exactly, which isolates what
     the attack and the defense do."""
-    from dronesim.episode import Episode, EpisodeConfig, EpisodeSpec, resolve_phase_control
+    from dronesim.episode import Episode, EpisodeSpec, resolve_phase_control
     from dronesim.schedule import commanded_shaft_angles, load_schedule
 
-    cfg = config or EpisodeConfig(duration=duration)
-    if abs(cfg.duration - duration) > 1e-12:
-        cfg = replace(cfg, duration=float(duration))
+    cfg = config or acoustic_episode_config(duration=duration)
+    # The drone's clock runs a few ms off real time (the thrust loop's common corrections):
+    # fly a little past `duration` so that the last window on the clock can end.
+    cfg = replace(cfg, duration=float(duration) + CLOCK_MARGIN_S)
     if not (np.isfinite(fix_latency) and fix_latency >= 0):
         raise ValueError(f"fix latency must be finite and >= 0 s, got {fix_latency}")
     if timing not in ("clock", "encoder", "encoder-period"):

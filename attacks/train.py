@@ -121,6 +121,12 @@ class TrainConfig:
     every step (`balance_rows`), so every rotor's ⟨φ_i'²⟩ is the same: in hover the rotors
     then drift together rather than apart (docs/closed-loop.md: ±1.5 instead of ±4 samples
     per window for the shipped room model's A)."""
+    init_from: str = ""
+    """init_from: a localizer checkpoint (model.pt or checkpoint.pt of the same localizer
+    size) whose weights and modulation A start the training instead of a random init (A
+    then balanced and projected as the options below say): fine-tuning a trained model for a
+    changed modulation, e.g. the balanced rows phase-locked flight needs, costs a fraction
+    of training it afresh. "" trains from scratch."""
     seed: int = 0
     """seed: seeds model init, A init, batch order (torch, numpy and python RNGs)."""
     split_seed: int = 0
@@ -167,6 +173,7 @@ class TrainConfig:
         d.setdefault("time_jitter", 0.0)
         d.setdefault("flown_modulation", False)
         d.setdefault("balanced_modulation", False)
+        d.setdefault("init_from", "")
         d["split"] = tuple(d["split"])
         return TrainConfig(**d)
 
@@ -586,6 +593,17 @@ def train(
             init = balance_rows(init)
     else:
         init = torch.zeros(NROTOR, NMOD, dtype=torch.float64)
+    if cfg.init_from:
+        src = read_checkpoint(cfg.init_from)
+        if src.get("config") != loc_cfg.to_dict():
+            raise ValueError(f"--init-from {cfg.init_from}: localizer size differs from this run")
+        model.load_state_dict(src["state_dict"])
+        model.to(device=device, dtype=dtype)
+        init = src["amplitudes"].to(torch.float64)
+        if cfg.collective_modulation:
+            init = init.mean(0, keepdim=True).expand(NROTOR, NMOD).clone()
+        if cfg.balanced_modulation:
+            init = balance_rows(init)
     amplitudes = torch.nn.Parameter(init.to(device=device, dtype=dtype))
     amplitudes.requires_grad_(cfg.train_modulation)
     opt_loc = torch.optim.Adam(model.parameters(), lr=cfg.lr_localizer)

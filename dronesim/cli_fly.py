@@ -253,13 +253,14 @@ def _run_acoustic(args: argparse.Namespace) -> int:
     from attacks.closed_loop import (
         WINDOW_S,
         WindowLocalizer,
+        acoustic_episode_config,
         compare,
         fly_acoustic,
         load_attack,
         plot_comparison,
     )
     from attacks.train import default_mic_array
-    from dronesim.episode import EpisodeConfig, resolve_phase_control, run_episode
+    from dronesim.episode import resolve_phase_control, run_episode
     from dronesim.schedule import SineSchedule, load_schedule
 
     if not Path(args.model).is_file():
@@ -281,7 +282,7 @@ def _run_acoustic(args: argparse.Namespace) -> int:
     if args.ramp_windows:
         sched = sched.ramped(args.ramp_windows * WINDOW_S)
     start, wps = _start_and_waypoints(args, room)
-    cfg = EpisodeConfig(
+    cfg = acoustic_episode_config(
         duration=args.duration, dt=args.dt, control_rate=args.control_rate,
         phase_control=args.phase_control,
     )  # fmt: skip

@@ -89,6 +89,9 @@ class EpisodeConfig:
     could balance; the trim balances them with the rotors' own mean-square speed instead
     (a 3 % amplitude change moves a rotor's mean thrust by ~6 % of its modulation's
     ⟨φ'²⟩), so the offsets stay bounded. 0 disables it."""
+    fix_blend: float = 0.1
+    """fix_blend: time constant [s] over which the estimator blends in a position fix's
+    correction (`AlphaBetaEstimator.tau_blend`); longer is gentler on the attitude loop."""
     phase_tilt_rate: float = 0.05
     """phase_tilt_rate: largest turn rate of the commanded thrust direction in angle mode
     [rad/s] (replaces gains.tilt_rate_max there). 0.05 rad/s of roll rate needs 7 samples of
@@ -335,6 +338,8 @@ def _validate_config(config: EpisodeConfig) -> int:
         raise ValueError(f"phase control must be one of {choices}, got {config.phase_control!r}")
     if not (np.isfinite(config.phase_feedback) and config.phase_feedback >= 0):
         raise ValueError(f"phase feedback must be >= 0 [1/s], got {config.phase_feedback}")
+    if not (np.isfinite(config.fix_blend) and config.fix_blend > 0):
+        raise ValueError(f"fix blend must be > 0 s, got {config.fix_blend}")
     if not (np.isfinite(config.phase_trim) and config.phase_trim >= 0):
         raise ValueError(f"phase trim must be >= 0 [1/(rad s)], got {config.phase_trim}")
     if not (np.isfinite(config.phase_tilt_rate) and config.phase_tilt_rate > 0):
@@ -514,7 +519,9 @@ class Episode:
         self.log_pe = np.empty((B, nctrl, 3))
         self.ic = 0
 
-        self.est = AlphaBetaEstimator(np.array([sp.start for sp in specs], dtype=float))
+        self.est = AlphaBetaEstimator(
+            np.array([sp.start for sp in specs], dtype=float), tau_blend=config.fix_blend
+        )
         self.all_truth = all(isinstance(sen, GroundTruthSensor) for sen in self.sensors)
         self.imu = [None, None]
         self.ctl = ScalarLee(p, config.gains, config.control_rate)
