@@ -592,7 +592,8 @@ class Episode:
                 sch = self.schedules[b]
                 ph = sch.phase([tau - dt, tau])
                 if ffm.mean is not None:
-                    ph = ph + self.trim[b][:, None] * (ph - ffm.mean[:, None])
+                    pt = ph - ffm.mean[:, None]
+                    ph = ph + self.trim[b][:, None] * (pt - pt.mean(axis=0, keepdims=True))
                 isum = None if self.phi_int is None else self.phi_int[b, :nsub].sum(axis=0)
                 w_w, a_w = ffm.update(ph[:, 0], ph[:, 1], isum, dt, nsub * dt)
                 R = _dewobble(R, a_w)
@@ -638,7 +639,10 @@ class Episode:
             g_new = self.trim[b] + cfg.phase_trim * chi_d * (nsub * dt)
             g_new = np.clip(g_new - g_new.mean(), -MAX_TRIM, MAX_TRIM)
             g = self.trim[b][None, :] + u * (g_new - self.trim[b])[None, :]
-            phi[b] = raw[b] + g * (raw[b] - ffm.mean[None, :])
+            # Only the differential part of the modulation is scaled: a collective step (a
+            # defense's shift) must stay collective.
+            pt = raw[b] - ffm.mean[None, :]
+            phi[b] = raw[b] + g * (pt - pt.mean(axis=1, keepdims=True))
             self.trim[b] = g_new
         self.phi_int, self.raw_int = phi, raw
         self.cb_int = cb
