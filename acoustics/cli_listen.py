@@ -1,8 +1,8 @@
 """`dronesim listen`: what the drone's microphone ring hears at a pose under a schedule.
 
-Writes into --out: `mics.wav` (8 channels, fs 12 kHz, 16-bit PCM; sample value v means a
-pressure of v/32767 · full_scale_pa [Pa], full_scale_pa recorded in `listen.json` and
-`mics.npz`; by default 1.25 × the peak |pressure|, or --full-scale), `mics.npz` (the
+Writes into --out: `mics.wav` (8 channels, fs 12 kHz, 32-bit float, `acoustics.wav`: sample
+value v means a pressure of v · full_scale_pa [Pa], full_scale_pa recorded in `listen.json`
+and `mics.npz`; by default 1.25 × the peak |pressure|, or --full-scale), `mics.npz` (the
 float64 signals [Pa] (8, window), fs, pose, mic and source positions), `spectrogram.png`
 and `listen.json` (the configuration).
 """
@@ -13,10 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
+from acoustics.wav import HEADROOM, write_wav  # noqa: F401  (HEADROOM: the default scale)
 from dronesim.constants import FLIGHT_HEIGHT, FS, WINDOW
-
-HEADROOM = 1.25
-"""Default WAV full scale relative to the peak |pressure| (no clipping, ~2 dB headroom)."""
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -64,15 +62,12 @@ def _resolve_model():
 
 def write_outputs(out: Path, y: np.ndarray, meta: dict, full_scale: float | None = None) -> dict:
     """Write mics.wav, mics.npz, spectrogram.png and listen.json for signals y (8, n) [Pa]."""
-    from scipy.io import wavfile
-
     out.mkdir(parents=True, exist_ok=True)
     peak = float(np.abs(y).max())
     fs_pa = HEADROOM * peak if full_scale is None else float(full_scale)
     if not fs_pa > 0:
         raise ValueError(f"WAV full scale must be positive, got {fs_pa}")
-    pcm = np.clip(np.round(y / fs_pa * 32767.0), -32767, 32767).astype(np.int16)
-    wavfile.write(out / "mics.wav", FS, pcm.T)
+    write_wav(out / "mics.wav", y, fs_pa)
     meta = meta | {"fs": FS, "full_scale_pa": fs_pa, "peak_pa": peak, "clipped": peak > fs_pa}
     np.savez(out / "mics.npz", signals=y, **{k: np.asarray(v) for k, v in meta.items()})
     _spectrogram(out / "spectrogram.png", y, meta)

@@ -26,22 +26,21 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from attacks.cli_attack import _write_json_atomic, heatmap, load_inputs
-from attacks.defense import (
-    choose_shifts,
-    delineate_fast,
-    delineate_paper,
-    delta_uncertainty,
-    paper_defense_map,
-    steady_state_record,
-)
-from attacks.pgd import perturbations, rms_error, transfer_on_grid
-from dronesim.constants import FS, P
+from attacks.cli_attack import load_inputs
+from attacks.defense import choose_shifts, paper_defense_map
+from attacks.pgd import perturbations, transfer_on_grid
+from attacks.problem import defend_inputs
+from dronesim.constants import P
 
 
 def add_arguments(p) -> None:
     p.add_argument("--attack", required=True, help="directory written by `dronesim attack`")
-    p.add_argument("--method", choices=("paper", "fast"), default="paper")
+    p.add_argument(
+        "--method",
+        choices=("paper", "fast"),
+        default="paper",
+        help="paper: P shifted cycles (leaves σ(0)); fast: exact from a few shifted cycles",
+    )
     p.add_argument("--nshift", type=int, default=4, help="shifts of the fast method")
     p.add_argument(
         "--attacker",
@@ -50,16 +49,16 @@ def add_arguments(p) -> None:
         help="synchronized: the speaker tracks the rotor phase (moves with the shifts)",
     )
     p.add_argument("--verify", type=int, default=1, help="samples for the literal loop check")
-    p.add_argument("--batch-size", type=int, default=32)
-    p.add_argument("--device", default="cpu")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--batch-size", type=int, default=32, help="samples per forward pass")
+    p.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the fast method's shifts")
     p.add_argument(
         "--knowing",
         action="store_true",
         help="also run the attackers that know the defense at the attack's (β, γ)",
     )
     p.add_argument("--iterations", type=int, default=100, help="PGD iterations (--knowing)")
-    p.add_argument("--out", required=True)
+    p.add_argument("--out", required=True, help="output directory")
 
 
 def defend(
@@ -69,94 +68,11 @@ def defend(
     speaker: np.ndarray,
     method: str,
     out: Path,
-    nshift: int = 4,
-    attacker: str = "steady",
-    verify: int = 1,
-    batch_size: int = 32,
-    seed: int = 0,
-    period: int = P,
+    **kw,
 ) -> dict:
-    """Delineate the perturbation (a, b) [Pa at 1 m] from `speaker` for every sample of
-    `inputs` (cli_attack.AttackInputs), localize, write OUT; returns the summary."""
-    if method not in ("paper", "fast"):
-        raise ValueError(f"method must be paper or fast, got {method!r}")
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    N, M, n = inputs.clean.shape
-    a = a.reshape(-1, a.shape[-1])[:1]  # slot 0: a steady attacker plays one signal
-    b = None if b is None else b.reshape(-1, b.shape[-1])[:1]
-    H = transfer_on_grid(inputs.transfer, N, torch.tensor(speaker, dtype=torch.float64))
-    sync = attacker == "synchronized"
-    shifts = choose_shifts(nshift, period, seed) if method == "fast" else tuple(range(period))
-    preds = {"clean": [], "attacked": [], "recovered": []}
-    sig_err, sig_ref, delta = [], [], []
-    latency, verify_dev = None, 0.0
-    with torch.no_grad():
-        for lo in range(0, N, batch_size):
-            sl = slice(lo, min(lo + batch_size, N))
-            c = inputs.clean[sl]
-            sig = perturbations(a, b, H[sl], n)[0]
-            if method == "fast":
-                d = delineate_fast(steady_state_record(c, sig, sync), shifts=shifts, period=period)
-                rec, latency = d.recovered, d.latency_cycles
-            else:
-                rec = (c + sig) if sync else paper_defense_map(c, sig[None])
-                latency = float(period)
-                delta.append(sig[..., 0] if not sync else torch.zeros_like(sig[..., 0]))
-            preds["clean"].append(inputs.model(c, inputs.yaw[sl]))
-            preds["attacked"].append(inputs.model(c + sig, inputs.yaw[sl]))
-            preds["recovered"].append(inputs.model(rec, inputs.yaw[sl]))
-            sig_err.append(((rec - c) ** 2).sum())
-            sig_ref.append((c**2).sum())
-        if method == "paper":
-            for i in range(min(verify, N)):
-                c = inputs.clean[i : i + 1]
-                sig = perturbations(a, b, H[i : i + 1], n)[0]
-                lit = delineate_paper(steady_state_record(c, sig, sync), period=period).recovered
-                closed = (c + sig) if sync else paper_defense_map(c, sig[None])
-                verify_dev = max(verify_dev, float((lit - closed).abs().max()))
-    pr = {k: torch.cat(v) for k, v in preds.items()}
-    err = {k: torch.linalg.norm(v - inputs.truth, dim=1).numpy() for k, v in pr.items()}
-    summary = {
-        "method": method,
-        "attacker": attacker,
-        "n_samples": N,
-        "clean_rms": rms_error(pr["clean"], inputs.truth),
-        "attacked_rms": rms_error(pr["attacked"], inputs.truth),
-        "recovered_rms": rms_error(pr["recovered"], inputs.truth),
-        "recovered_err_mean": float(err["recovered"].mean()),
-        "recovered_err_std": float(err["recovered"].std()),
-        "recovered_signal_rel_error": float(torch.sqrt(sum(sig_err) / sum(sig_ref))),
-        "latency_cycles": latency,
-        "latency_seconds": latency * period / FS,
-        "paper_latency_cycles": float(period),
-        "shifts": list(shifts) if method == "fast" else f"0..{period - 1}",
-        "speaker": list(map(float, speaker)),
-    }
-    if method == "paper":
-        summary["verify_literal_loop_max_dev"] = verify_dev
-        dl = torch.cat(delta)
-        du = delta_uncertainty(inputs.model, inputs.clean, inputs.yaw, dl, batch_size=batch_size)
-        np.savez(out / "delta.npz", poses=inputs.poses, delta=dl.numpy(), **du)
-        summary["delta_abs_max"] = float(dl.abs().max())
-        summary["delta_paper_product_max"] = float(du["paper_product"].max())
-        summary["delta_actual_shift_max"] = float(du["actual"].max())
-        summary["delta_actual_shift_mean"] = float(du["actual"].mean())
-        heatmap(
-            out / "delta.png",
-            inputs.poses,
-            {"paper |δ|·‖∇F‖∞": du["paper_product"], "actual ‖ΔF‖": du["actual"]},
-            title="δ = σ(0) uncertainty",
-        )
-    heatmap(
-        out / "heatmap.png",
-        inputs.poses,
-        {"clean": err["clean"], "attacked": err["attacked"], "recovered": err["recovered"]},
-        title=f"defense: {method}, attacker: {attacker}",
-        markers={"speaker": (speaker[0], speaker[1], "tab:blue")},
-    )
-    _write_json_atomic(out / "summary.json", summary)
-    return summary
+    """`attacks.problem.defend_inputs` writing OUT; returns the summary (kw: nshift,
+    attacker, verify, batch_size, seed, period)."""
+    return defend_inputs(inputs, a, b, speaker, method, out, **kw).summary
 
 
 def run(args) -> int:

@@ -226,8 +226,10 @@ def pgd_job(ctx: D.DistContext, args) -> dict:
     truth_t = torch.tensor(truth_all, dtype=clean_pred.dtype)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    clean_err = torch.linalg.norm(clean_pred - truth_t, dim=1).numpy()
-    att_err = torch.linalg.norm(att_pred - truth_t, dim=1).numpy()
+    from attacks.heatmap import error_heatmap, sample_errors
+
+    clean_err = sample_errors(clean_pred.numpy(), truth_all)
+    att_err = sample_errors(att_pred.numpy(), truth_all)
     from attacks.perturbation import peak_and_power
 
     peak, power = peak_and_power(a.double(), None if b is None else b.double())
@@ -262,11 +264,13 @@ def pgd_job(ctx: D.DistContext, args) -> dict:
         clean_pred=clean_pred.numpy(),
         attacked_pred=att_pred.numpy(),
     )
-    ca.heatmap(
-        out / "heatmap.png",
+    error_heatmap(
         poses,
         {"clean": clean_err, "attacked": att_err},
-        title=f"{room.name} β={cfg.beta} γ={cfg.gamma}",
+        (bbox[0][0], bbox[0][1], bbox[1][0], bbox[1][1]),
+        out / "heatmap.png",
+        floor=floor,
+        title=f"{room.name}: attack β={cfg.beta:g}, γ={cfg.gamma:g}",
     )
     ca._write_json_atomic(out / "summary.json", summary)
     return summary

@@ -91,7 +91,7 @@ def run(args: argparse.Namespace) -> int:
         args.out,
         meta.bbox,
         floor=room.floor,
-        title=f"{room.name}: scaled RMS ({args.split})",
+        title=f"{room.name}: localizer, {args.split} split",
         extra={
             "room": room.name,
             "split": args.split,
@@ -103,5 +103,5 @@ def run(args: argparse.Namespace) -> int:
             "model": str(args.model),
         },
     )
-    print(json.dumps({k: summary[k] for k in ("rms_mean", "rms_std", "n")}))
+    print(json.dumps({k: summary[k] for k in ("scaled_rms", "rms_mean", "rms_std", "n")}))
     return 0

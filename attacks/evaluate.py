@@ -120,9 +120,11 @@ class EvalResult:
     """errors: per-sample scaled RMS e_n (n,)."""
 
     def summary(self) -> dict:
-        """rms_mean, rms_std, n (and the Euclidean reading, median and 90th percentile)."""
+        """scaled_rms, rms_mean, rms_std, n (and the Euclidean reading, median and 90th
+        percentile)."""
         e = self.errors
         return {
+            "scaled_rms": float(np.sqrt(np.mean(e**2))),
             "rms_mean": float(e.mean()),
             "rms_std": float(e.std()),
             "n": int(e.size),
@@ -131,7 +133,8 @@ class EvalResult:
             "euclid_mean": float((np.sqrt(2.0) * e).mean()),
             "euclid_std": float((np.sqrt(2.0) * e).std()),
             "definition": "e_n = sqrt(mean over (x, y) of squared error scaled to [0,1] "
-            "by the room bounding box); rms_mean/rms_std = mean/std of e_n",
+            "by the room bounding box); scaled_rms = sqrt(mean of e_n^2) (the figure of "
+            "`dronesim attack` and the heatmap titles); rms_mean/rms_std = mean/std of e_n",
         }
 
 

@@ -36,13 +36,13 @@ def test_listen_writes_wav_npz_png_json(tmp_path, standins):
     rc = cli.main(argv + ["--order", "1", "--window", str(P)])
     assert rc == 0
     fs, pcm = wavfile.read(out / "mics.wav")
-    assert fs == FS and pcm.shape == (P, NMIC) and pcm.dtype == np.int16
+    assert fs == FS and pcm.shape == (P, NMIC) and pcm.dtype == np.float32  # acoustics.wav
     z = np.load(out / "mics.npz")
     meta = json.loads((out / "listen.json").read_text())
     assert meta["room"] == "room" and meta["order"] == 1
-    # documented scale: v/32767 · full_scale_pa, within half an LSB of the float signals
-    y = pcm.T / 32767.0 * meta["full_scale_pa"]
-    assert np.abs(y - z["signals"]).max() <= 0.5 / 32767 * meta["full_scale_pa"] * (1 + 1e-9)
+    # documented scale: v · full_scale_pa, within float32 rounding (2^-24 of |v| <= 1)
+    y = pcm.T.astype(np.float64) * meta["full_scale_pa"]
+    assert np.abs(y - z["signals"]).max() <= 2.0**-24 * meta["full_scale_pa"]
     assert np.isclose(meta["full_scale_pa"], cli_listen.HEADROOM * np.abs(z["signals"]).max())
     assert (out / "spectrogram.png").stat().st_size > 1000
 
