@@ -18,16 +18,27 @@ from dronesim.constants import FLIGHT_HEIGHT, FS, WINDOW
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--room", required=True, help="built-in room name or room file")
+    from acoustics.rooms import room_help
+
+    p.add_argument("--room", required=True, help=room_help())
     p.add_argument("--pose", required=True, help="x,y,yaw [m, m, rad]")
-    p.add_argument("--schedule", default="none", help="none | sines | shift:J | file")
+    p.add_argument(
+        "--schedule",
+        default="none",
+        help="phase modulation: none, sines, shift:J, nshift:J (J samples) or a schedule file",
+    )
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--order", type=int, default=6, help="image-source order")
     p.add_argument("--noise", type=float, default=0.0, help="white noise σ relative to std")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seed of the noise")
     p.add_argument("--height", type=float, default=FLIGHT_HEIGHT, help="flight height [m]")
     p.add_argument("--window", type=int, default=WINDOW, help="samples")
-    p.add_argument("--full-scale", type=float, default=None, help="WAV full scale [Pa]")
+    p.add_argument(
+        "--full-scale",
+        type=float,
+        default=None,
+        help="WAV full scale [Pa] (default: 1.25 x the peak |pressure|)",
+    )
     p.add_argument("--device", default="cpu", help="Warp device (cpu, cuda)")
 
 

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from acoustics.rooms import room_help
 from dronesim.constants import C_SOUND, FS
 
 
@@ -28,12 +29,17 @@ def _point(text: str) -> np.ndarray:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the options of `dronesim rir`."""
-    parser.add_argument("--room", default="room", help="built-in room name or JSON file")
+    parser.add_argument("--room", default="room", help=room_help())
     parser.add_argument("--src", type=_point, required=True, help="source x,y,z [m]")
     parser.add_argument("--mic", type=_point, required=True, help="microphone x,y,z [m]")
     parser.add_argument("--order", type=int, default=6, help="max total reflections")
     parser.add_argument("--fs", type=float, default=FS, help="sample rate [Hz]")
-    parser.add_argument("--n", type=int, default=None, help="RIR length [samples]")
+    parser.add_argument(
+        "--n",
+        type=int,
+        default=None,
+        help="RIR length [samples] (default: the last arrival plus the filter half length)",
+    )
     parser.add_argument("--c", type=float, default=C_SOUND, help="speed of sound [m/s]")
     parser.add_argument("--device", default="cpu", help="Warp device (cpu, cuda:0)")
     parser.add_argument("--out", type=Path, required=True, help="output .npy file")

@@ -15,7 +15,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     rec.add_argument("--seed", type=int, default=0, help="microphone-noise seed (default 0)")
     rec.add_argument("--spin", type=int, choices=(1, -1), default=1, help="rotor spin sign")
     rec.add_argument("--noise", type=float, default=None, help="mic noise [Pa rms]")
-    rec.add_argument("--format", choices=("float32", "int16"), default="float32")
+    rec.add_argument(
+        "--format", choices=("float32", "int16"), default="float32", help="mics.wav sample type"
+    )
     rec.add_argument("--naz", type=int, default=24, help="microphones per ring (default 24)")
     fit = sub.add_parser("fit", help="fit the point-source model to a recording (L-BFGS)")
     fit.add_argument("--recording", required=True, help="recording directory")

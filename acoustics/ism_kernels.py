@@ -5,7 +5,9 @@ Complex numbers are wp.vec2d (re, im). All arithmetic is float64.
 
 import warp as wp
 
-wp.init()
+from acoustics.warp_init import init_warp
+
+init_warp()
 
 # The gradients are analytic (_tf_grad), so no adjoint kernels are generated.
 wp.set_module_options({"enable_backward": False})

@@ -18,9 +18,10 @@ import warp as wp
 
 from acoustics import propagate_kernels as _k
 from acoustics.parallel import launch_blocks
+from acoustics.warp_init import init_warp
 from dronesim.constants import C_SOUND, FS, WINDOW, P
 
-wp.init()
+init_warp()
 
 DEFAULT_ENERGY_FRACTION = 1e-10
 """Default energy left out by `select_bins`: the dropped bins hold at most this fraction of

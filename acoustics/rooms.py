@@ -199,6 +199,11 @@ def room_from_dict(d: dict, name: str = "room") -> Room:
     return validate_room(room)
 
 
+def room_help() -> str:
+    """--help text of a --room option: the built-in names (assets/rooms) or a plan file."""
+    return f"built-in room ({', '.join(BUILTIN_ROOMS)}) or a room plan JSON file"
+
+
 def load_room(name_or_path: str | Path) -> Room:
     """Load a built-in room by name ("room", "office", "apartment") or a user's JSON file."""
     if isinstance(name_or_path, Room):

@@ -22,6 +22,7 @@ from acoustics import propagate_kernels as _pk
 from acoustics import synthesis_kernels as _sk
 from acoustics.parallel import launch_blocks
 from acoustics.sources import RotorSourceModel
+from acoustics.warp_init import init_warp
 from dronesim.constants import (
     C_SOUND,
     FLIGHT_HEIGHT,
@@ -37,7 +38,7 @@ from dronesim.constants import (
     P,
 )
 
-wp.init()
+init_warp()
 
 
 def _wp(t: torch.Tensor, grad: torch.Tensor | None = None) -> wp.array:

@@ -12,9 +12,10 @@ import warp as wp
 
 from acoustics import synthesis_kernels as _k
 from acoustics.sources import RotorSourceModel
+from acoustics.warp_init import init_warp
 from dronesim.constants import FS, NMOD, NROTOR, OMEGA, ROTOR_SPIN, P
 
-wp.init()
+init_warp()
 
 
 def validate_source_model(model: RotorSourceModel) -> None:

@@ -1,1 +1,47 @@
-"""attacks: the localizer, universal PGD attacks, the phase-modulation defense, studies."""
+"""attacks: the localizer, universal PGD attacks, the phase-modulation defense, studies.
+
+Public API (docs/api.md), imported on first use (torch loads with the first name used):
+
+- `load_localizer(checkpoint, room=None, device="cpu")` -> TrainedLocalizer: frozen model,
+  meta (room, bbox, pose grid), learned modulation; `.locate(windows, yaw)` -> (b, 2) [m];
+- `AttackProblem.from_checkpoint(checkpoint, split="test", max_samples=0, ...)`: the
+  localizer and the clean windows of its room's split (MicSynth);
+  `.attack(PGDConfig(beta=..., gamma=...), out=None)` -> AttackResult (clean_rms,
+  attacked_rms, amplitudes a/b [Pa at 1 m], speaker [m], per-sample errors);
+  `.defend(result, method="fast"|"paper", out=None)` -> DefenseResult (recovered_rms, ...);
+- `PGDConfig`: the attack's settings (β, γ, basis, target, iterations, ...);
+- `AttackInputs`, `run_attack`: the same attack on windows/model/transfer of your own;
+- `TrainConfig`, `train`: joint localizer + modulation training (`dronesim train`);
+- `error_heatmap`, `sample_errors`: the per-position scaled-RMS map and its metric.
+
+Errors are scaled RMS: positions scaled to [0, 1] by the room's bounding box, sqrt of the
+mean over samples and (x, y) of the squared error (attacks.heatmap).
+"""
+
+_EXPORTS = {
+    "load_localizer": ("attacks.problem", "load_localizer"),
+    "TrainedLocalizer": ("attacks.problem", "TrainedLocalizer"),
+    "AttackProblem": ("attacks.problem", "AttackProblem"),
+    "AttackResult": ("attacks.problem", "AttackResult"),
+    "DefenseResult": ("attacks.problem", "DefenseResult"),
+    "AttackInputs": ("attacks.problem", "AttackInputs"),
+    "run_attack": ("attacks.problem", "run_attack"),
+    "PGDConfig": ("attacks.pgd", "PGDConfig"),
+    "TrainConfig": ("attacks.train", "TrainConfig"),
+    "train": ("attacks.train", "train"),
+    "error_heatmap": ("attacks.heatmap", "error_heatmap"),
+    "sample_errors": ("attacks.heatmap", "sample_errors"),
+}
+
+__all__ = list(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        import importlib
+
+        module, attr = _EXPORTS[name]
+        value = getattr(importlib.import_module(module), attr)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'attacks' has no attribute {name!r}")

@@ -18,6 +18,7 @@ import json
 import math
 from pathlib import Path
 
+from acoustics.rooms import room_help
 from attacks.pgd import SPEAKER_HEIGHT, PGDConfig
 from attacks.problem import (  # noqa: F401  (re-exported: the grid, defend, distributed, tests)
     AttackInputs,
@@ -34,28 +35,24 @@ from attacks.problem import (  # noqa: F401  (re-exported: the grid, defend, dis
 _write_json_atomic = write_json_atomic
 
 
-def room_help() -> str:
-    """Help text of --room: the built-in names (assets/rooms) or a plan file."""
-    from acoustics.rooms import BUILTIN_ROOMS
-
-    return f"built-in room ({', '.join(BUILTIN_ROOMS)}) or a room plan JSON file"
-
-
 def add_data_arguments(p) -> None:
     """Arguments that pick the model, room and test split (shared with grid and defend)."""
     p.add_argument("--model", required=True, help="trained localizer checkpoint")
     p.add_argument("--room", required=True, help=room_help())
     p.add_argument(
-        "--order", type=int, default=None, help="image-source order (None: the checkpoint's)"
+        "--order", type=int, default=None, help="image-source order (default: the checkpoint's)"
     )
     p.add_argument(
-        "--spacing", type=float, default=None, help="pose grid spacing [m] (None: the checkpoint's)"
+        "--spacing",
+        type=float,
+        default=None,
+        help="pose grid spacing [m] (default: the checkpoint's)",
     )
     p.add_argument(
         "--norient",
         type=int,
         default=None,
-        help="orientations per position (None: the checkpoint's)",
+        help="orientations per position (default: the checkpoint's)",
     )
     p.add_argument(
         "--split",
@@ -90,7 +87,10 @@ def add_attack_arguments(p) -> None:
     p.add_argument("--batch-size", type=int, default=64, help="samples per forward pass")
     p.add_argument("--seed", type=int, default=0, help="seed of the PGD start and the noise")
     p.add_argument(
-        "--speaker-height", type=float, default=SPEAKER_HEIGHT, help="speaker height [m]"
+        "--speaker-height",
+        type=float,
+        default=SPEAKER_HEIGHT,
+        help="speaker height above the floor [m] (fixed; at the room centre unless optimized)",
     )
 
 

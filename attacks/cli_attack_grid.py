@@ -47,12 +47,18 @@ def _floats(text: str) -> tuple[float, ...]:
 def add_arguments(p) -> None:
     add_data_arguments(p)
     add_attack_arguments(p)
-    p.add_argument("--betas", type=_floats, default=BETAS)
-    p.add_argument("--gammas", type=_floats, default=GAMMAS)
-    p.add_argument("--locations", default="fixed,optimized", help="fixed,optimized or one")
+    p.add_argument(
+        "--betas", type=_floats, default=BETAS, help="amplitude bounds β, comma-separated"
+    )
+    p.add_argument("--gammas", type=_floats, default=GAMMAS, help="power bounds γ, comma-separated")
+    p.add_argument(
+        "--locations",
+        default="fixed,optimized",
+        help="speaker modes: fixed, optimized or both (comma-separated)",
+    )
     p.add_argument("--defend", action="store_true", help="also evaluate the paper's defense")
     p.add_argument("--noise-table", action="store_true", help="also the Table 2 noise grid")
-    p.add_argument("--out", required=True)
+    p.add_argument("--out", required=True, help="output directory (resumable)")
 
 
 def cell_key(location: str, beta: float, gamma: float, noise: float) -> str:
@@ -91,23 +97,47 @@ def warm_start_for(cell: tuple, out: Path, targeted: bool = False) -> Path | Non
 
 
 def run_cells(
-    cells: Iterable[tuple], run_cell: Callable[[tuple], dict], out: Path, log=print
+    cells: Iterable[tuple],
+    run_cell: Callable[[tuple], dict],
+    out: Path,
+    log=print,
+    progress: bool = False,
 ) -> dict[str, dict]:
     """Run each cell not already finished; a cell is finished iff its JSON exists (written
-    atomically after the cell completes, so a crash mid-cell leaves no JSON)."""
+    atomically after the cell completes, so a crash mid-cell leaves no JSON). Logs
+    "cell k/N KEY: ..." per cell; with `progress`, a bar over the cells (ETA)."""
     cdir = Path(out) / "cells"
     cdir.mkdir(parents=True, exist_ok=True)
+    cells = list(cells)
     results = {}
-    for cell in cells:
+    bar = None
+    if progress:
+        from dronesim.progress import bar as progress_bar
+
+        bar = progress_bar(total=len(cells), desc="attack-grid", unit="cell")
+        if not bar.disable:
+            log = bar.write
+    for k, cell in enumerate(cells, 1):
         key = cell_key(*cell)
         path = cdir / f"{key}.json"
         if path.exists():
             results[key] = json.loads(path.read_text())
+            if bar is not None:
+                bar.update(1)
             continue
+        if bar is not None:
+            bar.set_postfix_str(key)
         summary = run_cell(cell) | {"cell": list(cell), "key": key}
         _write_json_atomic(path, summary)
         results[key] = summary
-        log(f"{key}: attacked_rms={summary.get('attacked_rms', float('nan')):.4f}")
+        log(
+            f"cell {k}/{len(cells)} {key}: "
+            f"attacked_rms={summary.get('attacked_rms', float('nan')):.4f}"
+        )
+        if bar is not None:
+            bar.update(1)
+    if bar is not None:
+        bar.close()
     return results
 
 
@@ -261,7 +291,7 @@ def run(args) -> int:
         )
 
     cells = grid_cells(args.betas, args.gammas, locations, args.noise_table, args.noise)
-    results = run_cells(cells, run_cell, out)
+    results = run_cells(cells, run_cell, out, progress=True)
     write_tables(results, out, args.betas, args.gammas, locations, args.noise)
     print(f"wrote {out / 'grid.md'}")
     return 0

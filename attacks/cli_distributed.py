@@ -45,11 +45,24 @@ def add_launch_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from acoustics.rooms import room_help
     from attacks.cli_attack import add_attack_arguments, add_data_arguments
+    from dronesim.cli import HelpFormatter
 
-    ap = argparse.ArgumentParser(prog="python -m attacks.distributed", description=__doc__)
-    sub = ap.add_subparsers(dest="job", required=True)
-    p = sub.add_parser("pgd", help="universal PGD, the test split sharded over ranks")
+    ap = argparse.ArgumentParser(
+        prog="python -m attacks.distributed",
+        description=__doc__.strip(),
+        formatter_class=HelpFormatter,
+    )
+    ap.add_argument(
+        "--verbose", action="store_true", help="show Warp's start-up banner and kernel loads"
+    )
+    sub = ap.add_subparsers(dest="job", required=True, metavar="JOB")
+
+    def job(name, help_):
+        return sub.add_parser(name, help=help_, description=help_, formatter_class=HelpFormatter)
+
+    p = job("pgd", "universal PGD, the test split sharded over ranks")
     add_data_arguments(p)
     p.add_argument("--beta", type=float, required=True, help="amplitude bound (β units)")
     p.add_argument("--gamma", type=float, required=True, help="power bound (γ units)")
@@ -57,8 +70,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output directory")
     add_launch_arguments(p)
 
-    p = sub.add_parser("dataset", help="synthesize the pose grid's windows, sharded by pose")
-    p.add_argument("--room", required=True, help="built-in room name or room file")
+    p = job("dataset", "synthesize the pose grid's windows, sharded by pose")
+    p.add_argument("--room", required=True, help=room_help())
     p.add_argument("--order", type=int, default=3, help="image-source order")
     p.add_argument("--spacing", type=float, default=0.25, help="pose grid spacing [m]")
     p.add_argument("--norient", type=int, default=8, help="orientations per position")
@@ -67,21 +80,29 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output directory")
     add_launch_arguments(p)
 
-    p = sub.add_parser("train", help="joint localizer + modulation training, data-parallel")
-    p.add_argument("--room", required=True)
-    p.add_argument("--size", choices=("small", "paper"), default="small")
-    p.add_argument("--out", required=True)
-    p.add_argument("--epochs", type=int, help="default: 80 paper, 20 small")
+    p = job("train", "joint localizer + modulation training, data-parallel")
+    p.add_argument("--room", required=True, help=room_help())
+    p.add_argument("--size", choices=("small", "paper"), default="small", help="model size")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--epochs", type=int, help="epochs (default: 80 paper, 20 small)")
     p.add_argument("--batch", type=int, default=128, help="global batch (poses per step)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--split-seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="training seed")
+    p.add_argument("--split-seed", type=int, default=0, help="seed of the fixed data split")
     p.add_argument("--lr-localizer", type=float, help="default: 1e-5 paper, 1e-3 small")
-    p.add_argument("--lr-modulation", type=float, default=0.05)
-    p.add_argument("--freeze-modulation", action="store_true")
-    p.add_argument("--modulation-warmup", type=int, default=0, metavar="EPOCHS")
-    p.add_argument("--order", type=int, default=3)
-    p.add_argument("--spacing", type=float, default=0.05)
-    p.add_argument("--norient", type=int, default=32)
+    p.add_argument(
+        "--lr-modulation", type=float, default=0.05, help="Adam step of the modulation A"
+    )
+    p.add_argument("--freeze-modulation", action="store_true", help="keep A = 0 (baseline)")
+    p.add_argument(
+        "--modulation-warmup",
+        type=int,
+        default=0,
+        metavar="EPOCHS",
+        help="first EPOCHS epochs train the localizer on the frozen initial A",
+    )
+    p.add_argument("--order", type=int, default=3, help="image-source order")
+    p.add_argument("--spacing", type=float, default=0.05, help="pose grid spacing [m]")
+    p.add_argument("--norient", type=int, default=32, help="orientations per position")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
     add_launch_arguments(p)
     return ap
@@ -341,6 +362,9 @@ def run(args) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point: parse, run, and print ValueError / RuntimeError as one line (exit 2)."""
+    from dronesim.cli import _take_verbose
+
+    argv = _take_verbose(list(sys.argv[1:] if argv is None else argv))
     args = build_parser().parse_args(argv)
     try:
         return run(args)

@@ -14,6 +14,7 @@ import json
 import numpy as np
 import torch
 
+from acoustics.rooms import room_help
 from attacks.checkpoint import check_meta, load_checkpoint, pose_digest, read_checkpoint
 from attacks.evaluate import evaluate, write_evaluation
 from attacks.train import (
@@ -30,11 +31,16 @@ from attacks.train import (
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", required=True, help="checkpoint (model.pt or checkpoint.pt)")
-    p.add_argument("--room", required=True, help="room the model must have been trained for")
+    p.add_argument("--room", required=True, help="the model's room: " + room_help())
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--device", default="cpu", help="torch device")
-    p.add_argument("--batch", type=int, default=128)
-    p.add_argument("--split", choices=("test", "val", "train", "all"), default="test")
+    p.add_argument("--batch", type=int, default=128, help="poses per forward pass")
+    p.add_argument(
+        "--split",
+        choices=("test", "val", "train", "all"),
+        default="test",
+        help="which split of the checkpoint's pose grid",
+    )
     p.add_argument("--limit", type=int, help="evaluate only the first N poses of the split")
     p.add_argument(
         "--phase-jitter",

@@ -5,9 +5,9 @@ dronesim train --room room --size small --out runs/room-small [--device cuda] [-
 """
 
 import argparse
-import json
 from pathlib import Path
 
+from acoustics.rooms import room_help
 from attacks.checkpoint import CheckpointMeta, pose_digest
 from attacks.evaluate import room_bbox
 from attacks.localizer import LocalizerConfig
@@ -30,7 +30,7 @@ first two reflection orders carry most of the position information of a small ro
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--room", required=True, help="built-in room name or room plan path")
+    p.add_argument("--room", required=True, help=room_help())
     p.add_argument("--size", choices=("small", "paper"), default="small", help="model size")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
@@ -40,7 +40,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="training seed")
     p.add_argument("--split-seed", type=int, default=0, help="seed of the fixed data split")
     p.add_argument("--lr-localizer", type=float, help="default: 1e-5 paper, 1e-3 small")
-    p.add_argument("--lr-modulation", type=float, default=0.05)
+    p.add_argument(
+        "--lr-modulation", type=float, default=0.05, help="Adam step of the modulation A"
+    )
     p.add_argument("--freeze-modulation", action="store_true", help="keep A = 0 (baseline)")
     p.add_argument(
         "--modulation-warmup",
@@ -150,7 +152,14 @@ def run(args: argparse.Namespace) -> int:
         resume=args.resume,
         device=args.device,
         time_budget_s=args.time_budget,
+        progress=True,
     )
-    keys = ("epochs_done", "complete", "val_rms_mean", "flight_check")
-    print(json.dumps({k: result.report[k] for k in keys}))
+    r = result.report
+    val = "n/a" if r["val_rms_mean"] is None else f"{r['val_rms_mean']:.4f}"
+    print(
+        f"wrote {out}/model.pt: {r['epochs_done']}/{r['epochs']} epochs "
+        f"({'complete' if r['complete'] else 'incomplete: --resume continues'}), "
+        f"val scaled RMS (mean of e) {val}, flight check {r['flight_check']['status']} "
+        f"(report.json)"
+    )
     return 0

@@ -466,8 +466,20 @@ def generate_dataset(
     lo, hi = shard_range(len(poses), ctx.rank, ctx.world_size)
     pt = torch.as_tensor(poses[lo:hi], dtype=torch.float64, device=ctx.device)
     amps = amplitudes.detach().to(ctx.device)
-    with torch.no_grad():
-        parts = [synth(pt[i : i + batch], amps).float().cpu() for i in range(0, hi - lo, batch)]
+    from dronesim.progress import bar as progress_bar
+
+    starts = range(0, hi - lo, batch)
+    parts = []
+    # One bar, on rank 0 (its shard is the largest: shard_range gives the remainder first).
+    with (
+        torch.no_grad(),
+        progress_bar(total=hi - lo, desc=f"dataset (rank 0 of {ctx.world_size})", unit="pose")
+        if ctx.is_main
+        else _nullbar() as bar,
+    ):
+        for i in starts:
+            parts.append(synth(pt[i : i + batch], amps).float().cpu())
+            bar.update(min(batch, hi - lo - i))
     mic = torch.cat(parts).numpy() if parts else np.zeros((0, 0, 0), np.float32)
     path = out / SHARD_NAME.format(rank=ctx.rank, world=ctx.world_size)
     tmp = path.with_suffix(".tmp.npz")
@@ -479,6 +491,19 @@ def generate_dataset(
         manifest = {"world": ctx.world_size, "n": len(poses), "config": config or {}}
         (out / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
     return path
+
+
+class _nullbar:
+    """A do-nothing stand-in for a progress bar (ranks other than 0)."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+    def update(self, n: int = 1) -> None:
+        pass
 
 
 def load_dataset(out_dir: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:

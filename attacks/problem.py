@@ -135,6 +135,13 @@ class TrainedLocalizer:
     def __call__(self, windows: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:
         return self.model(windows, yaw)
 
+    def modulation_schedule(self):
+        """The learned modulation as a flight schedule: dronesim SineSchedule(A), A (4, 10)
+        [rad] (what `acoustics.listen` and `dronesim fly` take)."""
+        from dronesim.schedule import SineSchedule
+
+        return SineSchedule(self.amplitudes.detach().cpu().numpy().astype(np.float64))
+
     def locate(self, windows, yaw) -> np.ndarray:
         """Positions [m] (b, 2) from windows (b, 8, n) [Pa] and yaw (b,) [rad]."""
         with torch.no_grad():

@@ -539,6 +539,7 @@ def train(
     log: Callable[[str], None] | None = print,
     fly_check: Callable[[np.ndarray], dict] | None = fly_learned_schedule,
     time_budget_s: float | None = None,
+    progress: bool = False,
 ) -> TrainResult:
     """Train the localizer jointly with the modulation on the pose grid `poses` (n, 3).
 
@@ -548,6 +549,8 @@ def train(
     same result as an uninterrupted run; `cfg.epochs` may grow, nothing else may change.
     With `time_budget_s`, stops after the first epoch that ends past the budget (a device
     call with a wall-clock limit then ends on a checkpoint; `--resume` goes on from it).
+    With `progress`, a bar over the epochs (steps within the epoch, ETA; dronesim.progress)
+    replaces the per-step log lines; the per-epoch lines are printed above it.
     """
     t_start = time.perf_counter()
     out = Path(out_dir)
@@ -629,6 +632,15 @@ def train(
     if cfg.flown_modulation and not hasattr(synth, "set_theta_offset"):
         raise ValueError("flown_modulation needs a signal source with set_theta_offset (MicSynth)")
     ripple_key = None
+    bar = None
+    if progress:
+        from dronesim.progress import bar as progress_bar
+
+        bar = progress_bar(
+            total=(cfg.epochs - start_epoch) * steps, desc="train", unit="step", leave=True
+        )
+        if not bar.disable:
+            say = bar.write  # epoch lines above the bar, not through it
     for epoch in range(start_epoch, cfg.epochs):
         t0 = time.perf_counter()
         key = amplitudes.detach().cpu().numpy().tobytes()
@@ -669,7 +681,10 @@ def train(
                         amplitudes.copy_(balance_rows(amplitudes))
             sum_mse += mse.item() * idx.numel()
             sum_pen += pen.item() * idx.numel()
-            if log and (step + 1) % max(1, steps // 10) == 0 and steps > 1:
+            if bar is not None:
+                bar.set_postfix(epoch=f"{epoch + 1}/{cfg.epochs}", mse=f"{mse.item():.2e}")
+                bar.update(1)
+            elif log and (step + 1) % max(1, steps // 10) == 0 and steps > 1:
                 say(
                     f"  epoch {epoch + 1}/{cfg.epochs} step {step + 1}/{steps} mse {mse.item():.3e}"
                 )
@@ -715,6 +730,9 @@ def train(
             break
     if tb is not None:
         tb.close()
+    if bar is not None:
+        bar.close()
+        say = log or (lambda _s: None)
 
     model.eval()
     amp = amplitudes.detach().to("cpu", torch.float64)

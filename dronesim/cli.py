@@ -8,6 +8,7 @@ module exposes `add_arguments(parser)` and `run(args) -> int`.
 import argparse
 import importlib
 import importlib.util
+import os
 import sys
 
 # name -> (module, one-line help). Modules are imported lazily.
@@ -30,6 +31,44 @@ class CLIError(Exception):
     """A user-facing error: printed as one line, exit status 2."""
 
 
+class HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """--help of every command: the description as written (the module docstring, with its
+    synopsis), and each option's default appended as "(default: X)" unless its help already
+    gives one or it has none (None, False); choices show in the usage as {a,b}."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        d = action.default
+        if "default" in text.lower() or d is None or d is False or d is argparse.SUPPRESS:
+            return text
+        if action.option_strings or action.nargs in (argparse.OPTIONAL, argparse.ZERO_OR_MORE):
+            if isinstance(d, tuple | list):
+                d = ",".join(f"{v:g}" if isinstance(v, float) else str(v) for v in d)
+            elif isinstance(d, float):
+                d = f"{d:.6g}"
+            text = f"{text} (default: {d})" if text else f"(default: {d})"
+        return text
+
+
+VERBOSE_FLAG = "--verbose"
+"""Anywhere on the command line: show Warp's start-up banner and module loads
+(DRONESIM_VERBOSE=1, inherited by spawned workers; acoustics.warp_init)."""
+
+
+def _take_verbose(argv: list[str]) -> list[str]:
+    """Remove --verbose from argv, setting DRONESIM_VERBOSE=1 when it was there."""
+    if VERBOSE_FLAG in argv:
+        os.environ["DRONESIM_VERBOSE"] = "1"
+        argv = [a for a in argv if a != VERBOSE_FLAG]
+    return argv
+
+
+def _add_verbose(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        VERBOSE_FLAG, action="store_true", help="show Warp's start-up banner and kernel loads"
+    )
+
+
 def _available() -> dict[str, tuple[str, str]]:
     out = {}
     for name, (mod, help_) in SUBCOMMANDS.items():
@@ -39,15 +78,28 @@ def _available() -> dict[str, tuple[str, str]]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
+    argv = _take_verbose(list(sys.argv[1:] if argv is None else argv))
     cmds = _available()
-    parser = argparse.ArgumentParser(prog="dronesim", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="dronesim", description=__doc__.splitlines()[0], formatter_class=HelpFormatter
+    )
+    _add_verbose(parser)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     if argv and argv[0] in cmds:
         name = argv[0]
         module = importlib.import_module(cmds[name][0])
-        p = sub.add_parser(name, help=cmds[name][1], description=cmds[name][1])
+        p = sub.add_parser(
+            name,
+            help=cmds[name][1],
+            description=(module.__doc__ or cmds[name][1]).strip(),
+            formatter_class=HelpFormatter,
+        )
         module.add_arguments(p)
+        _add_verbose(p)
+        for action in p._actions:  # nested commands (schedule check, rotor fit) too
+            if isinstance(action, argparse._SubParsersAction):
+                for child in action.choices.values():
+                    child.formatter_class = HelpFormatter
         args = parser.parse_args(argv)
         try:
             return int(module.run(args) or 0)

@@ -17,7 +17,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     c.add_argument("--no-sim", action="store_true", help="analytic bounds only")
     c.add_argument("--json", action="store_true", help="print the full result as JSON")
     s = sub.add_parser("show", help="print the schedule as JSON")
-    s.add_argument("schedule")
+    s.add_argument(
+        "schedule", help="built-in name (none, sines, shift:J, nshift:J) or schedule file"
+    )
     s.add_argument("--save", default=None, help="also write it to this JSON file")
 
 
