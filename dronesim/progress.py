@@ -42,9 +42,9 @@ class PGDProgress:
         power = rec.get("power_gamma_units")
         post = {"mse": f"{rec.get('mse', float('nan')):.3g}"}
         if peak is not None:
-            post["peak/β"] = f"{max(peak) if isinstance(peak, list) else peak:.2f}"
+            post["peak"] = f"{max(peak) if isinstance(peak, list) else peak:.2f}β"
         if power is not None:
-            post["power/γ"] = f"{max(power) if isinstance(power, list) else power:.2f}"
+            post["power"] = f"{max(power) if isinstance(power, list) else power:.2f}γ"
         self._bar.set_postfix(post, refresh=False)
         self._bar.update(1)
 
