@@ -1,8 +1,9 @@
 """Source signals -> microphone signals: steady-state periodic mode and linear convolution.
 
-Steady state (DESIGN.md, "Steady-state periodic acoustics"): every source signal repeats
-with period P, so after the room's reverberation has built up each microphone hears the
-circular convolution of one period with the RIR folded modulo P, i.e. per bin k
+Steady state (docs/architecture.md, "Steady state: one product per frequency bin"): every
+source signal repeats with period P, so after the room's reverberation has built up each
+microphone hears the circular convolution of one period with the RIR folded modulo P,
+i.e. per bin k
     Y_m[k] = Σ_s H_sm(k·fs/P) · X_s[k],
 X_s the rFFT of one period. One period of y is the irFFT, and the window is that period
 tiled. This is exact in steady state, not an approximation.

@@ -8,7 +8,7 @@ A recording is a directory holding
   (``"int16"``; ``scale_pa`` is the pressure of digital full scale).
 - ``encoder.npy`` (float64) or ``encoder.wav`` (float32/float64 WAV, one channel): the
   shaft-encoder angle θ(t) [rad], unwrapped, one sample per audio sample. θ is the signed
-  shaft angle, so it decreases for a clockwise rotor (θ = s·ψ, DESIGN.md).
+  shaft angle, so it decreases for a clockwise rotor (θ = s·ψ, docs/architecture.md).
 - ``meta.json``: ``{"fs": 12000, "spin": +1 or -1, "positions": [[x, y, z], ...] (nmic, 3),
   "mic_format": "float32" | "int16", "scale_pa": float, "units": {...}}`` with microphone
   positions relative to the hub in the rotor frame [m] (rotor plane z = 0, spin axis +z,

@@ -113,10 +113,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _room_parts(name: str):
-    from attacks.train import _require
+    from acoustics.rooms import load_room
 
-    room = _require("acoustics.rooms", "load_room")(name)
-    return room
+    return load_room(name)
 
 
 def _mic_synth(room, order: int, window: int, device: str):

@@ -174,17 +174,3 @@ class Localizer(nn.Module):
     def num_parameters(self) -> int:
         """Number of trainable parameters."""
         return sum(p.numel() for p in self.parameters() if p.requires_grad)
-
-
-def save_checkpoint(path, model: Localizer, meta, amplitudes: torch.Tensor, extra=None) -> None:
-    """Write a checkpoint (see `attacks.checkpoint.save_checkpoint`)."""
-    from attacks.checkpoint import save_checkpoint as _save
-
-    _save(path, model, meta, amplitudes, extra)
-
-
-def load_checkpoint(path, *, room=None, mic_array=None, window=None, device: str = "cpu"):
-    """Load and check a checkpoint (see `attacks.checkpoint.load_checkpoint`)."""
-    from attacks.checkpoint import load_checkpoint as _load
-
-    return _load(path, room=room, mic_array=mic_array, window=window, device=device)

@@ -11,7 +11,7 @@ k = 8h (REVS_PER_PERIOD · h). Two bases:
   phase per harmonic (strictly stronger: ``sine`` is the special case b = 0).
 
 Propagation. In steady state the sound at microphone m is the circular convolution of one
-period of s_p with the speaker→mic RIR folded modulo P (DESIGN.md), which for a sum of
+period of s_p with the speaker→mic RIR folded modulo P (docs/architecture.md), which for a sum of
 harmonics is one complex gain per basis frequency:
 
     σ_m(t) = Σ_h |H_mh| (α_h sin(2π f_h t + ∠H_mh) + b_h cos(2π f_h t + ∠H_mh))

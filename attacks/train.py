@@ -11,7 +11,6 @@ window)` differentiable in the amplitudes; `build_signal_source` makes the real 
 """
 
 import csv
-import importlib
 import json
 import math
 import os
@@ -32,10 +31,9 @@ from attacks.checkpoint import (
 )
 from attacks.evaluate import SignalSource, forward_poses, scale_xy, scaled_rms
 from attacks.localizer import Localizer, LocalizerConfig
-from dronesim.constants import FS, MIC_RADIUS, NMIC, NMOD, NROTOR, OMEGA, WINDOW, P
-
-THRUST_RIPPLE_MAX = 0.25
-"""Largest relative thrust deviation per rotor, as in dronesim.feasibility (thrust ∝ speed²)."""
+from dronesim.constants import FS, NMOD, NROTOR, OMEGA, WINDOW, P
+from dronesim.feasibility import THRUST_RIPPLE_MAX, TORQUE_MARGIN
+from dronesim.model import load_quadrotor
 
 LIMIT_MARGIN = 0.9
 """The soft penalty starts at this fraction of an analytic limit: a soft penalty lets the
@@ -45,22 +43,19 @@ DEFAULT_RATE_LIMIT = LIMIT_MARGIN * (math.sqrt(1.0 + THRUST_RIPPLE_MAX) - 1.0) *
 """Default peak |φ'| [rad/s] = 15.7: speed Ω + φ' keeps thrust (∝ speed²) within +25 % of
 hover (the tighter side of ±25 %: φ' ≤ 0.118 Ω = 17.4 rad/s), with LIMIT_MARGIN."""
 
-ROTOR_INERTIA = 8.38e-4
-"""Rotor moment of inertia about its shaft [kg m²] (assets/quadrotor.xml: blades + bell)."""
 
-MOTOR_TORQUE_MAX = 2.5
-"""Motor peak torque [N m] (assets/quadrotor.xml), of which dronesim.feasibility lets a
-schedule use 90 %."""
+def _accel_limit() -> float:
+    """LIMIT_MARGIN × the largest φ'' [rad/s²] whose torque J φ'' + k_Q ψ'² stays inside
+    TORQUE_MARGIN of the motor's peak torque at the fastest allowed speed; J, k_Q and the
+    peak torque are read from the quadrotor model (assets/quadrotor.xml)."""
+    p = load_quadrotor().params
+    speed = (1.0 + DEFAULT_RATE_LIMIT / OMEGA) * OMEGA
+    J = float(np.max(p.J_rotor))
+    return LIMIT_MARGIN * (TORQUE_MARGIN * p.tau_max - p.k_Q * speed**2) / J
 
-K_Q = 3.94628e-6
-"""Rotor drag-torque coefficient [N m/(rad/s)²] (assets/quadrotor.xml)."""
 
-DEFAULT_ACCEL_LIMIT = LIMIT_MARGIN * (
-    (0.9 * MOTOR_TORQUE_MAX - K_Q * ((1.0 + DEFAULT_RATE_LIMIT / OMEGA) * OMEGA) ** 2)
-    / ROTOR_INERTIA
-)
-"""Default peak |φ''| [rad/s²] ≈ 2.3e3: the torque J φ'' + k_Q ψ'² stays inside 90 % of the
-motor's peak torque at the fastest allowed speed, with LIMIT_MARGIN. The real bounds are
+DEFAULT_ACCEL_LIMIT = _accel_limit()
+"""Default peak |φ''| [rad/s²] ≈ 2.3e3 (`_accel_limit`). The real bounds are
 dronesim.feasibility's (speed, torque with the motor lag, thrust ripple); these defaults
 only keep the optimizer near them, and the final flight check decides."""
 
@@ -260,47 +255,32 @@ def split_indices(
 
 def default_mic_array() -> np.ndarray:
     """Microphone positions in the body frame (nmic, 3) [m]: `acoustics.mics.mic_positions`
-    at the origin when that module exists, else the ring of DESIGN.md (NMIC mics on radius
-    MIC_RADIUS at angles 2πk/NMIC, in the rotor plane)."""
-    try:
-        mics = importlib.import_module("acoustics.mics")
-    except ModuleNotFoundError:
-        ang = 2.0 * np.pi * np.arange(NMIC) / NMIC
-        return np.stack([MIC_RADIUS * np.cos(ang), MIC_RADIUS * np.sin(ang), 0 * ang], 1)
-    return np.asarray(mics.mic_positions(np.zeros(3), 0.0), dtype=np.float64)
+    of a drone at the origin, in the rotor plane."""
+    from acoustics.mics import mic_positions
 
-
-def _require(module: str, name: str):
-    """`module.name`, or a ValueError saying it is not in this checkout (the acoustics
-    pipeline is optional at import time: only training and evaluation need it)."""
-    try:
-        mod = importlib.import_module(module)
-    except ModuleNotFoundError as exc:
-        raise ValueError(
-            f"{module}.{name} is not available in this checkout (needed for the microphone "
-            f"signals: missing module {exc.name})"
-        ) from exc
-    if not hasattr(mod, name):
-        raise ValueError(f"{module}.{name} is not available in this checkout")
-    return getattr(mod, name)
+    return np.asarray(mic_positions(np.zeros(3), 0.0), dtype=np.float64)
 
 
 def load_room(name_or_path: str):
     """The `Room` for a built-in name or plan path (`acoustics.rooms.load_room`)."""
-    return _require("acoustics.rooms", "load_room")(name_or_path)
+    from acoustics.rooms import load_room as _load_room
+
+    return _load_room(name_or_path)
 
 
 def build_signal_source(room, order: int, window: int, device: str = "cpu") -> SignalSource:
     """The real signal source for a room: `acoustics.synth_torch.MicSynth` with the default
     rotor source model."""
-    source_model = _require("acoustics.sources", "load_default_source_model")()
-    mic_synth = _require("acoustics.synth_torch", "MicSynth")
-    return mic_synth(room, source_model, order, window=window, device=device)
+    from acoustics.sources import load_default_source_model
+    from acoustics.synth_torch import MicSynth
+
+    return MicSynth(room, load_default_source_model(), order, window=window, device=device)
 
 
 def build_poses(room, spacing: float, norient: int) -> np.ndarray:
     """The room's training pose grid (n, 3) [x, y, yaw] (`acoustics.rooms.pose_grid`)."""
-    pose_grid = _require("acoustics.rooms", "pose_grid")
+    from acoustics.rooms import pose_grid
+
     return np.asarray(pose_grid(room, spacing=spacing, norient=norient), dtype=np.float64)
 
 
@@ -311,16 +291,12 @@ def build_poses(room, spacing: float, norient: int) -> np.ndarray:
 def fly_learned_schedule(amplitudes: np.ndarray) -> dict:
     """Check the learned schedule with the flight core: `dronesim.feasibility.check(
     SineSchedule(A))` runs the analytic limits and, if they hold, flies the schedule in
-    MuJoCo while hovering. Returns {"status": "passed" | "failed" | "not run", "detail": ...}
-    ("not run" when the flight core is not in this checkout)."""
-    try:
-        feas = importlib.import_module("dronesim.feasibility")
-        sched = importlib.import_module("dronesim.schedule")
-    except ModuleNotFoundError as exc:
-        return {"status": "not run", "detail": f"{exc.name} not available in this checkout"}
-    if not hasattr(feas, "check") or not hasattr(sched, "SineSchedule"):
-        return {"status": "not run", "detail": "dronesim.feasibility.check not available"}
-    result = feas.check(sched.SineSchedule(np.asarray(amplitudes, dtype=np.float64)))
+    MuJoCo while hovering. Returns {"status": "passed" | "failed", "flown": ..., "detail": ...}
+    (train() reports "not run" when it is given no fly_check)."""
+    from dronesim.feasibility import check
+    from dronesim.schedule import SineSchedule
+
+    result = check(SineSchedule(np.asarray(amplitudes, dtype=np.float64)))
     simulated = result.get("simulated")
     if simulated is None:  # the analytic check failed, so the flight was not attempted
         return {"status": "failed", "flown": False, "detail": result}

@@ -1,8 +1,9 @@
-"""Physical and signal defaults shared by every package (DESIGN.md, "Physical defaults").
+"""Physical and signal defaults shared by every package (docs/architecture.md, "Physical
+defaults", gives the reason for each).
 
 Plain module constants (immutable values, no mutable globals). Sources:
 Serussi et al. 2024 (arXiv 2402.17289) and its public code EARS_code, as summarized in
-DESIGN.md. Change one only with the reason written next to it.
+docs/architecture.md. Change one only with the reason written next to it.
 """
 
 import math

@@ -558,18 +558,6 @@ def test_cli_train_then_evaluate(tmp_path, fixture_cli, capsys):
     assert "trained for room 'box', not 'office'" in capsys.readouterr().err
 
 
-def test_cli_names_the_missing_acoustics_module(tmp_path, capsys):
-    import importlib.util
-
-    if importlib.util.find_spec("acoustics.synth_torch") is not None:
-        pytest.skip("acoustics.synth_torch is present: the real pipeline would run")
-    from dronesim.cli import main
-
-    rc = main(["train", "--room", "room", "--out", str(tmp_path), "--epochs", "1"])
-    assert rc == 2
-    assert "not available" in capsys.readouterr().err
-
-
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 def test_training_runs_on_cuda_and_agrees_with_cpu_evaluation(tmp_path):
     poses = _poses()

@@ -53,7 +53,7 @@ def test_source_positions_mirror_and_yaw():
 
 def test_free_field_mic_signals_equal_delayed_closed_form():
     """Free field: y_m(t) = Σ_s x_s(t − d_sm/c)/(4π d_sm) with x_s evaluated in closed form
-    at the fractional emission times (DESIGN.md: 1/(4πd) amplitude, d/c delay)."""
+    at the fractional emission times (docs/architecture.md: 1/(4πd) amplitude, d/c delay)."""
     rng = np.random.default_rng(1)
     model = _model(rng)
     amp = rng.normal(size=(4, 10)) * 0.02
