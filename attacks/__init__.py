@@ -9,6 +9,8 @@ Public API (docs/api.md), imported on first use (torch loads with the first name
   `.attack(PGDConfig(beta=..., gamma=...), out=None)` -> AttackResult (clean_rms,
   attacked_rms, amplitudes a/b [Pa at 1 m], speaker [m], per-sample errors);
   `.defend(result, method="fast"|"paper", out=None)` -> DefenseResult (recovered_rms, ...);
+- `AttackResult`, `DefenseResult`: what `attack` and `defend` return (figures, amplitudes,
+  per-sample errors, the summary written to summary.json);
 - `PGDConfig`: the attack's settings (β, γ, basis, target, iterations, ...);
 - `AttackInputs`, `run_attack`: the same attack on windows/model/transfer of your own;
 - `TrainConfig`, `train`: joint localizer + modulation training (`dronesim train`);

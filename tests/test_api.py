@@ -39,8 +39,8 @@ def test_quickstart_runs_within_a_minute_and_reports_the_three_errors():
     assert time.perf_counter() - t0 < 60
     # The README's first code block is the quick start itself.
     readme = (ROOT / "README.md").read_text()
-    first = readme.split("```python\n", 1)[1].split("```", 1)[0]
-    assert first.strip() == text.strip()
+    first = readme.split("```", 2)[1]
+    assert first.startswith("python\n") and first[len("python\n") :].strip() == text.strip()
 
 
 def test_import_dronesim_is_light_and_its_api_imports_no_torch():
@@ -66,7 +66,8 @@ def test_each_package_exports_its_documented_api(package, names):
     for name in names:
         assert name in mod.__all__ and getattr(mod, name) is not None, (package, name)
         assert f"`{name}" in mod.__doc__, f"{package}.__doc__ does not document {name}"
-    assert all(f"`{package}.{n}`" in (ROOT / "docs" / "api.md").read_text() for n in names)
+    api_md = (ROOT / "docs" / "api.md").read_text()
+    assert all(f"`{package}.{n}" in api_md for n in names), package
     with pytest.raises(AttributeError):
         mod.no_such_name  # noqa: B018
 
