@@ -123,18 +123,12 @@ def mic_signals(
 
 
 def _check_inside(room, pts: np.ndarray) -> None:
-    """ValueError if any point is outside the room (by the room's SDF when available)."""
+    """ValueError if any point is outside the room (by the room's SDF)."""
     if room is None:
         return
-    try:
-        from acoustics.rooms import room_sdf
-    except ImportError:
-        floor = np.asarray(room.floor)
-        lo, hi = floor.min(axis=0), floor.max(axis=0)
-        bad = np.any((pts[:, :2] <= lo) | (pts[:, :2] >= hi), axis=1)
-        bad |= (pts[:, 2] <= 0) | (pts[:, 2] >= room.height)
-    else:
-        bad = np.asarray(room_sdf(room, pts)) >= 0
+    from acoustics.rooms import room_sdf
+
+    bad = np.asarray(room_sdf(room, pts)) >= 0
     if np.any(bad):
         raise ValueError(
             f"{int(bad.sum())} drone source/microphone points lie outside room {room.name!r}"

@@ -428,26 +428,11 @@ def room_transfer(
 ) -> np.ndarray:
     """Room transfer functions complex128 (S, M, F) at `freqs` [Hz]: the one hook.
 
-    `room=None` is the free field. Otherwise the project's image-source model
-    `acoustics.ism.transfer_functions` (the rooms contract) is used; while that module is
-    absent, an axis-aligned rectangular room falls back to this module's shoebox images
-    (the same model for a shoebox) and any other room raises ValueError.
+    `room=None` is the free field; a room goes through the project's image-source model
+    `acoustics.ism.transfer_functions` (shoebox and polygon rooms alike).
     """
     if room is None:
         return free_field_transfer(src, mic, freqs, c)
-    try:
-        from acoustics import ism  # lazy: the rooms package is built in parallel
-    except ImportError:
-        ism = None
-    if ism is not None and hasattr(ism, "transfer_functions"):
-        return np.asarray(ism.transfer_functions(room, src, mic, freqs, order, c=c, device=device))
-    src = np.asarray(src, dtype=np.float64).reshape(-1, 3)
-    mic = np.asarray(mic, dtype=np.float64).reshape(-1, 3)
-    pos, gains = shoebox_images(room, src, order)  # raises ValueError for polygon rooms
-    d = np.linalg.norm(pos[:, :, None, :] - mic[None, None], axis=-1)  # (S, I, M)
-    f = np.asarray(freqs, dtype=np.float64)
-    out = np.zeros((src.shape[0], mic.shape[0], f.size), dtype=np.complex128)
-    for i in range(gains.size):  # per image keeps memory at (S, M, F)
-        di = d[:, i, :, None]
-        out += gains[i] * np.exp(-2j * np.pi * f * di / c) / (4.0 * np.pi * di)
-    return out
+    from acoustics import ism
+
+    return np.asarray(ism.transfer_functions(room, src, mic, freqs, order, c=c, device=device))

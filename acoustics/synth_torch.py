@@ -651,10 +651,8 @@ class MicSynth(torch.nn.Module):
         if self.room is None:
             h_re, h_im = FreeFieldTransferFn.apply(src, mic, f, C_SOUND)
             return torch.complex(h_re, h_im)
-        from acoustics import ism  # lazy: the rooms package is built in parallel
+        from acoustics import ism
 
-        if not hasattr(ism, "transfer_functions_torch"):
-            raise ValueError("pose gradients in a room need acoustics.ism.transfer_functions_torch")
         return torch.stack(
             [
                 ism.transfer_functions_torch(self.room, src[b], mic[b], f, self.order)

@@ -976,12 +976,9 @@ def launch(
         return torch.load(res, weights_only=False) if os.path.exists(res) else None
 
 
-def main(argv: list[str] | None = None) -> int:
-    """`python -m attacks.distributed pgd|dataset|train ...` (see attacks.cli_distributed)."""
-    from attacks.cli_distributed import main as cli_main
-
-    return cli_main(argv)
-
-
 if __name__ == "__main__":
+    # `python -m attacks.distributed ...`: the command line is attacks.cli_distributed, which
+    # imports this module; the library itself never imports its command line.
+    from attacks.cli_distributed import main
+
     raise SystemExit(main())
