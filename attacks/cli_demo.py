@@ -225,7 +225,7 @@ def run(args: argparse.Namespace) -> int:
         "when it has no more)",
     ):
         problem = AttackProblem.from_checkpoint(
-            model, room=room, split="test", max_samples=a["samples"]
+            model, room=args.room, split="test", max_samples=a["samples"]
         )
         e = problem.clean_errors()
         (out / "evaluate").mkdir(parents=True, exist_ok=True)
