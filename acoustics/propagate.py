@@ -1,8 +1,9 @@
 """Source signals -> microphone signals: steady-state periodic mode and linear convolution.
 
-Steady state (DESIGN.md, "Steady-state periodic acoustics"): every source signal repeats
-with period P, so after the room's reverberation has built up each microphone hears the
-circular convolution of one period with the RIR folded modulo P, i.e. per bin k
+Steady state (docs/architecture.md, "Steady state: one product per frequency bin"): every
+source signal repeats with period P, so after the room's reverberation has built up each
+microphone hears the circular convolution of one period with the RIR folded modulo P,
+i.e. per bin k
     Y_m[k] = Σ_s H_sm(k·fs/P) · X_s[k],
 X_s the rFFT of one period. One period of y is the irFFT, and the window is that period
 tiled. This is exact in steady state, not an approximation.
@@ -18,9 +19,10 @@ import warp as wp
 
 from acoustics import propagate_kernels as _k
 from acoustics.parallel import launch_blocks
+from acoustics.warp_init import init_warp
 from dronesim.constants import C_SOUND, FS, WINDOW, P
 
-wp.init()
+init_warp()
 
 DEFAULT_ENERGY_FRACTION = 1e-10
 """Default energy left out by `select_bins`: the dropped bins hold at most this fraction of
@@ -426,26 +428,11 @@ def room_transfer(
 ) -> np.ndarray:
     """Room transfer functions complex128 (S, M, F) at `freqs` [Hz]: the one hook.
 
-    `room=None` is the free field. Otherwise the project's image-source model
-    `acoustics.ism.transfer_functions` (the rooms contract) is used; while that module is
-    absent, an axis-aligned rectangular room falls back to this module's shoebox images
-    (the same model for a shoebox) and any other room raises ValueError.
+    `room=None` is the free field; a room goes through the project's image-source model
+    `acoustics.ism.transfer_functions` (shoebox and polygon rooms alike).
     """
     if room is None:
         return free_field_transfer(src, mic, freqs, c)
-    try:
-        from acoustics import ism  # lazy: the rooms package is built in parallel
-    except ImportError:
-        ism = None
-    if ism is not None and hasattr(ism, "transfer_functions"):
-        return np.asarray(ism.transfer_functions(room, src, mic, freqs, order, c=c, device=device))
-    src = np.asarray(src, dtype=np.float64).reshape(-1, 3)
-    mic = np.asarray(mic, dtype=np.float64).reshape(-1, 3)
-    pos, gains = shoebox_images(room, src, order)  # raises ValueError for polygon rooms
-    d = np.linalg.norm(pos[:, :, None, :] - mic[None, None], axis=-1)  # (S, I, M)
-    f = np.asarray(freqs, dtype=np.float64)
-    out = np.zeros((src.shape[0], mic.shape[0], f.size), dtype=np.complex128)
-    for i in range(gains.size):  # per image keeps memory at (S, M, F)
-        di = d[:, i, :, None]
-        out += gains[i] * np.exp(-2j * np.pi * f * di / c) / (4.0 * np.pi * di)
-    return out
+    from acoustics import ism
+
+    return np.asarray(ism.transfer_functions(room, src, mic, freqs, order, c=c, device=device))

@@ -22,6 +22,7 @@ from acoustics import propagate_kernels as _pk
 from acoustics import synthesis_kernels as _sk
 from acoustics.parallel import launch_blocks
 from acoustics.sources import RotorSourceModel
+from acoustics.warp_init import init_warp
 from dronesim.constants import (
     C_SOUND,
     FLIGHT_HEIGHT,
@@ -37,7 +38,7 @@ from dronesim.constants import (
     P,
 )
 
-wp.init()
+init_warp()
 
 
 def _wp(t: torch.Tensor, grad: torch.Tensor | None = None) -> wp.array:
@@ -650,10 +651,8 @@ class MicSynth(torch.nn.Module):
         if self.room is None:
             h_re, h_im = FreeFieldTransferFn.apply(src, mic, f, C_SOUND)
             return torch.complex(h_re, h_im)
-        from acoustics import ism  # lazy: the rooms package is built in parallel
+        from acoustics import ism
 
-        if not hasattr(ism, "transfer_functions_torch"):
-            raise ValueError("pose gradients in a room need acoustics.ism.transfer_functions_torch")
         return torch.stack(
             [
                 ism.transfer_functions_torch(self.room, src[b], mic[b], f, self.order)
