@@ -261,3 +261,35 @@ def test_commanded_angles_feed_the_schedule_and_settle_windows_give_no_fix(room)
         fly_acoustic(loc, sch, 2 * WINDOW / 12000, START, angles="commanded", timing="encoder")
     with pytest.raises(ValueError, match="leave none"):
         fly_acoustic(loc, sch, WINDOW / 12000, START, settle_windows=1)
+
+
+def test_shipped_model_holds_a_hover_on_flown_angles(room):
+    """Issue 12's CI check: the shipped room model, flown on the angles the phase-locked
+    rotors really fly (the default), localizes the hovering drone window after window:
+    fixes within HOVER_FIX_M and rotors within HOVER_PHASE_SAMPLES of the schedule on the
+    drone's clock. (Measured on the full 8.192 s hover: docs/closed-loop.md.)"""
+    from pathlib import Path
+
+    from attacks.checkpoint import load_checkpoint
+    from attacks.closed_loop import WINDOW_S
+    from attacks.train import default_mic_array
+    from dronesim.schedule import SineSchedule
+
+    ckpt = Path(__file__).resolve().parents[1] / "assets" / "models" / "room_small.pt"
+    model, meta, amps = load_checkpoint(ckpt, room="room", mic_array=default_mic_array())
+    sched = SineSchedule(amps.numpy()).ramped(WINDOW_S)
+    loc = WindowLocalizer(room, model, tuple(meta.bbox), meta.order)
+    res = fly_acoustic(loc, sched, 4 * WINDOW_S, START, settle_windows=1)
+    assert res.log.meta["phase_control"] == "angle"
+    err = np.array([f["error_m"] for f in res.fixes])
+    phase = np.array([f["phase_error_max_samples"] for f in res.fixes])
+    assert len(err) == 3
+    assert err.max() < HOVER_FIX_M, err
+    assert phase.max() < HOVER_PHASE_SAMPLES, phase
+
+
+HOVER_FIX_M = 0.3
+"""Largest fix error accepted in the CI hover [m] (the shipped model's hover fixes measured
+0.1-0.2 m; the truth-sensor drone would be lost past ~1 m)."""
+HOVER_PHASE_SAMPLES = 4.0
+"""Largest rotor deviation from the schedule accepted in the CI hover [samples]."""
