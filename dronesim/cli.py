@@ -23,6 +23,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "attack-grid": ("attacks.cli_attack_grid", "the paper's beta x gamma attack grid"),
     "defend": ("attacks.cli_defend", "phase-modulation delineation defense"),
     "demo": ("attacks.cli_demo", "end-to-end demo on a small built-in room"),
+    "study": ("dronesim.cli_study", "run a declared set of jobs resumably, locally or on Ray"),
 }
 
 
