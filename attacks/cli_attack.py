@@ -124,6 +124,12 @@ def add_attack_arguments(p) -> None:
     p.add_argument(
         "--speaker-height", type=float, default=SPEAKER_HEIGHT, help="speaker height [m]"
     )
+    p.add_argument(
+        "--precision",
+        choices=("fp32", "tf32", "bf16"),
+        default="fp32",
+        help="localizer arithmetic in PGD (attacks/precision.py; the evaluation is fp32)",
+    )
 
 
 def add_arguments(p) -> None:
@@ -271,6 +277,7 @@ def config_from_args(args, beta: float, gamma: float, inputs: AttackInputs, **ov
         batch_size=args.batch_size,
         seed=args.seed,
         optimize_location=args.optimize_location,
+        precision=getattr(args, "precision", "fp32"),
     )
     kw.update(over)
     return PGDConfig(**kw)

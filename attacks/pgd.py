@@ -36,6 +36,7 @@ from attacks.perturbation import (
     mic_perturbation,
     peak_and_power,
 )
+from attacks.precision import check_precision, with_precision
 from dronesim.constants import FS, P
 
 SPEAKER_HEIGHT = 0.3
@@ -90,6 +91,9 @@ class PGDConfig:
     """optimize_location: also optimize the speaker's (x, y) (height fixed)."""
     nslot: int = 1
     """nslot: independent perturbations per defense recording slot (EOT attacker), else 1."""
+    precision: str = "fp32"
+    """precision: of the localizer's forward/backward in PGD: fp32, tf32 or bf16
+    (`attacks.precision`; the perturbation stays float32, the evaluation is float32)."""
 
     def __post_init__(self):
         if self.basis not in BASES:
@@ -104,6 +108,7 @@ class PGDConfig:
             raise ValueError(f"noise must be >= 0, got {self.noise}")
         if self.target is not None and len(self.target) != 2:
             raise ValueError(f"target must be (x, y), got {self.target}")
+        check_precision(self.precision)
 
 
 @dataclass
@@ -264,6 +269,7 @@ def universal_pgd(
     """
     N, M, n = clean.shape
     N_split = N if n_total is None else int(n_total)
+    model = with_precision(model, cfg.precision, device)
     if yaw.shape != (N,) or truth.shape != (N, 2):
         raise ValueError(f"yaw {tuple(yaw.shape)} / truth {tuple(truth.shape)} do not match N={N}")
     if cfg.optimize_location and (callable(transfer) is False or sdf is None):
