@@ -4,6 +4,14 @@ paper-style baseline (time-domain RIR convolution of the speaker signal per samp
 for the fixed location, in the same process. Prints a markdown table.
 
     PYTHONPATH=. python benchmarks/attack.py [--n 256] [--batch 16,64] [--device cpu|cuda]
+        [--precision fp32,bf16] [--check-iterations K] [--localizer paper|small]
+
+`--precision` lists the localizer arithmetics to time (attacks/precision.py); the table
+puts them side by side per mode and batch, with each one's peak memory. With
+`--check-iterations K` every configuration also runs K PGD iterations from seed 0 (patience
+K) and evaluates the found attack in fp32 with the paper's delineation defense; the
+accuracy table gives each precision's attacked and recovered RMS against fp32's on the
+same seed and mode (goal: within 1 %).
 
 Each configuration runs in a fresh subprocess so peak memory is its own (CUDA:
 torch.cuda.max_memory_allocated; CPU: peak RSS growth). What is measured is stated in the
@@ -35,13 +43,15 @@ RIR_SECONDS = 0.5
 """Baseline RIR length [s] (a reverberant room's RIR is a few tenths of a second)."""
 
 
-def make_model(device: str):
+def make_model(device: str, size: str = "paper"):
     from attacks.localizer import Localizer, LocalizerConfig
 
-    model = Localizer(LocalizerConfig.paper()).to(device).eval()
+    torch.manual_seed(0)  # the same weights in every child (the accuracy check compares)
+    model = Localizer(LocalizerConfig.from_name(size)).to(device).eval()
     for q in model.parameters():
         q.requires_grad_(False)
-    return model, "attacks.localizer paper (41.2 M parameters)"
+    nparam = sum(q.numel() for q in model.parameters()) / 1e6
+    return model, f"attacks.localizer {size} ({nparam:.1f} M parameters)"
 
 
 def make_transfer(kind: str = "ism"):
@@ -64,7 +74,7 @@ def child(args) -> dict:
     torch.manual_seed(0)
     n, N = args.window, args.n
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    model, mname = make_model(dev)
+    model, mname = make_model(dev, args.localizer)
     period = torch.randn(N, NMIC, P, device=dev)
     clean = period.repeat(1, 1, math.ceil(n / P))[..., :n].contiguous()
     rng = np.random.default_rng(0)
@@ -93,6 +103,7 @@ def child(args) -> dict:
         iterations=1,
         batch_size=args.batch,
         optimize_location=args.mode == "optimized",
+        precision=args.precision,
     )
 
     def sdf(pos):
@@ -134,7 +145,9 @@ def child(args) -> dict:
             )
             return
         from attacks.perturbation import speaker_signal
+        from attacks.precision import with_precision
 
+        run_model = with_precision(model, args.precision, dev)
         K = len(basis_freqs())
         a = torch.zeros(K, device=dev, requires_grad=True)
         for lo in range(0, N, args.batch):
@@ -144,7 +157,7 @@ def child(args) -> dict:
             nfft = 1 << math.ceil(math.log2(n + 2 * L))
             y = torch.fft.irfft(torch.fft.rfft(s, nfft) * torch.fft.rfft(rirs[sl], nfft), nfft)
             sig = y[..., L : L + n]
-            loss = -((model(clean[sl] + sig, yaw[sl]) - truth[sl]) ** 2).sum() / (2 * N)
+            loss = -((run_model(clean[sl] + sig, yaw[sl]) - truth[sl]) ** 2).sum() / (2 * N)
             loss.backward()
 
     one_iter()  # warm-up (CUDA kernels, allocator)
@@ -161,15 +174,52 @@ def child(args) -> dict:
         peak = torch.cuda.max_memory_allocated() / 2**30
     else:
         peak = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0) / 2**20
+    check = {}
+    if args.check_iterations and transfer is not None:
+        check = accuracy_check(
+            args, model, clean, yaw, truth, transfer, scale, cfg, spk, sdf, tf, mics
+        )
     return {
         "mode": args.mode,
         "batch": args.batch,
         "n": N,
+        "precision": args.precision,
         "seconds": float(np.median(times)),
         "peak_gib": peak,
         "model": mname,
         "transfer": tname,
         "device_name": torch.cuda.get_device_name() if dev.startswith("cuda") else "cpu",
+    } | check
+
+
+def accuracy_check(args, model, clean, yaw, truth, transfer, scale, cfg, spk, sdf, tf, mics):
+    """K PGD iterations from seed 0 at this precision, the found attack evaluated in fp32
+    (attacked, and recovered by the paper's delineation) on the same data and weights."""
+    from dataclasses import replace
+
+    from attacks.defense import paper_defense_map
+    from attacks.pgd import evaluate
+
+    dev = args.device
+    K = args.check_iterations
+    c = replace(cfg, iterations=K, patience=K)
+    res = universal_pgd(
+        model, clean, yaw, truth, transfer, scale, c, spk,
+        sdf=sdf if c.optimize_location else None, device=dev,
+    )  # fmt: skip
+    pos = torch.tensor(res.speaker, dtype=torch.float32, device=dev)
+    with torch.no_grad():
+        H = torch.cat([tf(pos, mics[i : i + 1024]) for i in range(0, len(clean), 1024)])
+    a = torch.tensor(res.a, dtype=torch.float32)
+    ev = evaluate(
+        model, clean, yaw, truth, H, a, None, scale,
+        defense=paper_defense_map, batch_size=args.batch, device=dev,
+    )  # fmt: skip
+    return {
+        "check_iterations": K,
+        "clean_rms": ev["clean_rms"],
+        "attacked_rms": ev["attacked_rms"],
+        "recovered_rms": ev["defended_rms"],
     }
 
 
@@ -188,69 +238,146 @@ def main():
         default="ism",
         help="speaker transfer (free-field: torch only, no Warp; exact cost for `fixed`)",
     )
+    ap.add_argument(
+        "--precision", default="fp32", help="localizer arithmetics, comma-separated: fp32,tf32,bf16"
+    )
+    ap.add_argument(
+        "--check-iterations",
+        type=int,
+        default=0,
+        help="also run K PGD iterations per configuration and compare RMS with fp32",
+    )
+    ap.add_argument("--localizer", choices=("paper", "small"), default="paper")
+    ap.add_argument("--out", default=None, help="also write the rows as JSON here")
     ap.add_argument("--child-mode", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child_mode:
         args.mode, args.batch = args.child_mode, int(args.batch)
         print(json.dumps(child(args)))
         return
+    precisions = [p.strip() for p in args.precision.split(",") if p.strip()]
     rows = []
-    for mode in args.modes.split(","):
-        for b in (int(v) for v in args.batch.split(",")):
-            n = args.baseline_n if (mode == "baseline" and args.baseline_n) else args.n
-            cmd = [
-                sys.executable,
-                "-P",  # benchmarks/acoustics.py must not shadow the acoustics package
-                __file__,
-                "--child-mode",
-                mode,
-                "--batch",
-                str(b),
-                "--n",
-                str(n),
-                "--device",
-                args.device,
-                "--window",
-                str(args.window),
-                "--reps",
-                str(args.reps),
-                "--transfer",
-                args.transfer,
-            ]
-            env = dict(os.environ, PYTHONPATH=os.environ.get("PYTHONPATH", "."))
-            p = subprocess.run(cmd, capture_output=True, text=True, env=env)
-            if p.returncode != 0:
-                print(p.stderr[-2000:], file=sys.stderr)
-                rows.append(
-                    {
-                        "mode": mode,
-                        "batch": b,
-                        "n": n,
-                        "seconds": float("nan"),
-                        "peak_gib": float("nan"),
-                        "model": "?",
-                        "transfer": "?",
-                        "device_name": "failed",
-                    }
-                )
-                continue
-            rows.append(json.loads(p.stdout.strip().splitlines()[-1]))
-            print(f"# done {mode} batch {b}", file=sys.stderr)
+    for mode, b, prec in (
+        (m, int(b), p)
+        for m in args.modes.split(",")
+        for b in args.batch.split(",")
+        for p in precisions
+    ):
+        n = args.baseline_n if (mode == "baseline" and args.baseline_n) else args.n
+        cmd = [
+            sys.executable,
+            "-P",  # benchmarks/acoustics.py must not shadow the acoustics package
+            __file__,
+            "--child-mode",
+            mode,
+            "--batch",
+            str(b),
+            "--n",
+            str(n),
+            "--device",
+            args.device,
+            "--window",
+            str(args.window),
+            "--reps",
+            str(args.reps),
+            "--transfer",
+            args.transfer,
+            "--precision",
+            prec,
+            "--check-iterations",
+            str(args.check_iterations),
+            "--localizer",
+            args.localizer,
+        ]
+        env = dict(os.environ, PYTHONPATH=os.environ.get("PYTHONPATH", "."))
+        p = subprocess.run(cmd, capture_output=True, text=True, env=env)
+        if p.returncode != 0:
+            print(p.stderr[-2000:], file=sys.stderr)
+            rows.append(
+                {
+                    "mode": mode,
+                    "batch": b,
+                    "n": n,
+                    "precision": prec,
+                    "seconds": float("nan"),
+                    "peak_gib": float("nan"),
+                    "model": "?",
+                    "transfer": "?",
+                    "device_name": "failed",
+                }
+            )
+            continue
+        rows.append(json.loads(p.stdout.strip().splitlines()[-1]))
+        print(f"# done {mode} batch {b} {prec}", file=sys.stderr)
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(rows, f, indent=2)
+    print_tables(rows, precisions, args)
+
+
+def print_tables(rows, precisions, args) -> None:
+    """Time and peak memory per (mode, batch), the precisions side by side; then the
+    accuracy table when the rows carry a check."""
     r0 = next((r for r in rows if r["model"] != "?"), rows[0])
     print(f"# One universal-PGD iteration (forward + backward over the split), {r0['device_name']}")
     print(
         f"# localizer: {r0['model']}; transfer: {r0['transfer']}; window {args.window}; "
-        f"median of {args.reps} after a warm-up"
+        f"median of {args.reps} after a warm-up; s / 12 575 = s / iteration scaled to 12 575"
+    )
+    head = ["mode", "batch", "N"]
+    for p in precisions:
+        head += [f"{p} s/iter", f"{p} s / 12 575", f"{p} peak GiB"]
+    head += [f"{p} speedup" for p in precisions if p != "fp32" and "fp32" in precisions]
+    print("\n| " + " | ".join(head) + " |")
+    print("|---" * len(head) + "|")
+    keys = list(dict.fromkeys((r["mode"], r["batch"]) for r in rows))
+    for mode, b in keys:
+        by = {r.get("precision", "fp32"): r for r in rows if (r["mode"], r["batch"]) == (mode, b)}
+        n = next(iter(by.values()))["n"]
+        cells = [mode, str(b), str(n)]
+        for p in precisions:
+            r = by.get(p, {"seconds": float("nan"), "peak_gib": float("nan"), "n": n})
+            cells += [
+                f"{r['seconds']:.3f}",
+                f"{r['seconds'] * 12575 / r['n']:.2f}",
+                f"{r['peak_gib']:.2f}",
+            ]
+        for p in precisions:
+            if p != "fp32" and "fp32" in precisions:
+                cells.append(f"{by['fp32']['seconds'] / by[p]['seconds']:.2f}x" if p in by else "-")
+        print("| " + " | ".join(cells) + " |")
+    checked = [r for r in rows if "attacked_rms" in r]
+    if not checked:
+        return
+    it = checked[0]["check_iterations"]
+    print(
+        f"\n# Accuracy: {it} PGD iterations from seed 0 per precision, the found attack "
+        "evaluated in fp32 (recovered: the paper's delineation); goal within 1 % of fp32"
     )
     print(
-        "\n| mode | batch | N | s / iteration | s / 12 575 samples (scaled) | peak memory [GiB] |"
+        "\n| mode | batch | precision | clean | attacked | recovered | vs fp32: attacked | "
+        "recovered | within 1 % |"
     )
-    print("|---|---|---|---|---|---|")
-    for r in rows:
-        per = r["seconds"] * 12575 / r["n"]
+    print("|---|---|---|---|---|---|---|---|---|")
+    for r in checked:
+        ref = next(
+            (
+                q
+                for q in checked
+                if (q["mode"], q["batch"], q["precision"]) == (r["mode"], r["batch"], "fp32")
+            ),
+            None,
+        )
+        if ref is None:
+            da = dr = float("nan")
+        else:
+            da = (r["attacked_rms"] - ref["attacked_rms"]) / ref["attacked_rms"]
+            dr = (r["recovered_rms"] - ref["recovered_rms"]) / ref["recovered_rms"]
+        ok = "yes" if abs(da) <= 0.01 and abs(dr) <= 0.01 else "NO"
         print(
-            f"| {r['mode']} | {r['batch']} | {r['n']} | {r['seconds']:.3f} | {per:.2f} | "
-            f"{r['peak_gib']:.2f} |"
+            f"| {r['mode']} | {r['batch']} | {r['precision']} | {r['clean_rms']:.4f} | "
+            f"{r['attacked_rms']:.4f} | {r['recovered_rms']:.4f} | {100 * da:+.2f} % | "
+            f"{100 * dr:+.2f} % | {ok if ref is not r else '(reference)'} |"
         )
 
 
