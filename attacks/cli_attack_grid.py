@@ -15,6 +15,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
@@ -35,6 +36,8 @@ NOISE_SIGMAS = (0.01, 0.025, 0.05, 0.075, 0.1)
 """The paper's Table 2 noise levels (σ / clean std)."""
 NOISE_CELLS = ((0.1, 0.25), (0.5, 0.5), (1.0, 2.0))
 """The paper's Table 2 (β, γ) rows."""
+EXIT_INCOMPLETE = 75
+"""Exit status when --time-budget stopped the grid with cells left (rerun to resume)."""
 
 
 def _floats(text: str) -> tuple[float, ...]:
@@ -52,6 +55,19 @@ def add_arguments(p) -> None:
     p.add_argument("--locations", default="fixed,optimized", help="fixed,optimized or one")
     p.add_argument("--defend", action="store_true", help="also evaluate the paper's defense")
     p.add_argument("--noise-table", action="store_true", help="also the Table 2 noise grid")
+    p.add_argument(
+        "--time-budget",
+        type=float,
+        default=None,
+        metavar="S",
+        help="start no cell expected to end after S seconds from the start; then exit 75 "
+        "(rerun the same command to resume)",
+    )
+    p.add_argument(
+        "--compare-paper",
+        action="store_true",
+        help="also DIR/paper_compare.md: the cells beside the paper's tables",
+    )
     p.add_argument("--out", required=True)
 
 
@@ -91,23 +107,57 @@ def warm_start_for(cell: tuple, out: Path, targeted: bool = False) -> Path | Non
 
 
 def run_cells(
-    cells: Iterable[tuple], run_cell: Callable[[tuple], dict], out: Path, log=print
+    cells: Iterable[tuple],
+    run_cell: Callable[[tuple], dict],
+    out: Path,
+    log=print,
+    time_budget: float | None = None,
+    start: float | None = None,
 ) -> dict[str, dict]:
     """Run each cell not already finished; a cell is finished iff its JSON exists (written
-    atomically after the cell completes, so a crash mid-cell leaves no JSON)."""
+    atomically after the cell completes, so a crash mid-cell leaves no JSON).
+
+    time_budget [s] from `start` (time.monotonic(); default now): a cell is not started
+    when its expected length would end it past the budget; its expected length is the
+    longest cell of the same speaker mode so far (this run's wall time, else 1.25× an
+    earlier run's PGD time), none for the first. The cells left are absent from the
+    returned dict (a rerun resumes them)."""
     cdir = Path(out) / "cells"
     cdir.mkdir(parents=True, exist_ok=True)
-    results = {}
-    for cell in cells:
+    start = time.monotonic() if start is None else start
+    results: dict[str, dict] = {}
+    took: dict[str, float] = {}
+    cells = list(cells)
+    for i, cell in enumerate(cells):
         key = cell_key(*cell)
         path = cdir / f"{key}.json"
         if path.exists():
             results[key] = json.loads(path.read_text())
+            loc = cell[0]
+            took.setdefault("prev_" + loc, 0.0)
+            took["prev_" + loc] = max(
+                took["prev_" + loc], 1.25 * float(results[key].get("pgd_seconds", 0.0))
+            )
             continue
+        if time_budget is not None:
+            expect = took.get(cell[0], took.get("prev_" + cell[0], 0.0))
+            elapsed = time.monotonic() - start
+            if elapsed + expect > time_budget:
+                left = sum(not (cdir / f"{cell_key(*c)}.json").exists() for c in cells[i:])
+                log(
+                    f"time budget: {elapsed:.0f} s used, next cell ~{expect:.0f} s, budget "
+                    f"{time_budget:.0f} s; {left} cell(s) left, rerun to resume"
+                )
+                break
+        t0 = time.monotonic()
         summary = run_cell(cell) | {"cell": list(cell), "key": key}
         _write_json_atomic(path, summary)
         results[key] = summary
-        log(f"{key}: attacked_rms={summary.get('attacked_rms', float('nan')):.4f}")
+        took[cell[0]] = max(took.get(cell[0], 0.0), time.monotonic() - t0)
+        log(
+            f"{key}: attacked_rms={summary.get('attacked_rms', float('nan')):.4f} "
+            f"({len(results)} of {len(cells)} cells, {time.monotonic() - start:.0f} s)"
+        )
     return results
 
 
@@ -238,6 +288,9 @@ def _plot(results, path, betas, gammas, locations, noise0):
 def run(args) -> int:
     from attacks.defense import paper_defense_map
 
+    start = time.monotonic()
+    if args.time_budget is not None and not args.time_budget > 0:
+        raise ValueError(f"--time-budget must be > 0 seconds, got {args.time_budget}")
     locations = tuple(v.strip() for v in args.locations.split(",") if v.strip())
     bad = set(locations) - {"fixed", "optimized"}
     if bad or not locations:
@@ -261,7 +314,16 @@ def run(args) -> int:
         )
 
     cells = grid_cells(args.betas, args.gammas, locations, args.noise_table, args.noise)
-    results = run_cells(cells, run_cell, out)
+    results = run_cells(cells, run_cell, out, time_budget=args.time_budget, start=start)
     write_tables(results, out, args.betas, args.gammas, locations, args.noise)
     print(f"wrote {out / 'grid.md'}")
-    return 0
+    if args.compare_paper:
+        from attacks.paper_compare import write_comparison
+
+        print(f"wrote {write_comparison(results, out)}")
+    complete = len(results) == len(cells)
+    _write_json_atomic(
+        out / "status.json",
+        {"cells_finished": len(results), "cells": len(cells), "complete": complete},
+    )
+    return 0 if complete else EXIT_INCOMPLETE
