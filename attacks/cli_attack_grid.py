@@ -8,6 +8,10 @@ DIR/cells/<key>.json; a rerun skips cells whose JSON exists, so an interrupted g
 where it stopped. Then DIR/grid.csv, DIR/grid.md (attacked RMS tables, fixed and optimized
 side by side; with --defend the recovered table of the paper's appendix; with --noise-table
 the paper's Table 2) and DIR/grid.png (the paper's line plot: RMS against γ per β).
+
+--time-budget S starts no cell expected to end after S seconds (DIR/status.json, exit 75
+when cells are left: the same command resumes); --compare-paper writes
+DIR/paper_compare.md, the cells beside the paper's tables (attacks/paper_compare.py).
 """
 
 from __future__ import annotations

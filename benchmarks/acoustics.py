@@ -40,13 +40,21 @@ def _source_model(rng):
     return load_default_source_model(), "acoustics.sources.load_default_source_model()"
 
 
-def _room():
+def _room(name: str = "room"):
     from acoustics.rooms import load_room
 
-    return load_room("room"), "acoustics.rooms.load_room('room')"
+    return load_room(name), f"acoustics.rooms.load_room({name!r})"
 
 
 def _poses(room, n, rng):
+    from acoustics import propagate
+
+    if not propagate.is_shoebox(room):  # a polygon: positions from its valid pose grid
+        from acoustics.rooms import pose_grid
+
+        grid = pose_grid(room, 0.1, 1)
+        xy = grid[rng.choice(len(grid), size=n, replace=len(grid) < n), :2]
+        return np.c_[xy, rng.uniform(-np.pi, np.pi, n)]
     lo = np.asarray(room.floor).min(0) + MIC_RADIUS + 0.1
     hi = np.asarray(room.floor).max(0) - MIC_RADIUS - 0.1
     return np.c_[rng.uniform(lo, hi, size=(n, 2)), rng.uniform(-np.pi, np.pi, n)]
@@ -153,11 +161,17 @@ def main(argv=None) -> int:
     ap.add_argument("--no-pra", action="store_true", help="skip the pyroomacoustics row")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None, help="write the results as JSON")
+    ap.add_argument(
+        "--room",
+        default="room",
+        help="built-in room (a polygon room such as apartment: the dataset rows only; its "
+        "per-pose image trees are built on the CPU)",
+    )
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     rng = np.random.default_rng(args.seed)
     model, model_src = _source_model(rng)
-    room, room_src = _room()
+    room, room_src = _room(args.room)
     amps = rng.choice([-1.0, 1.0], size=(NROTOR, NMOD)) * args.mod
     mod_name = f"|A|={args.mod:g}"
     if args.sines:
@@ -184,9 +198,7 @@ def main(argv=None) -> int:
         )
 
     d_mod = ds(amps)
-    nimg = d_mod._shoebox.nimage
     rows = []
-    ops = op_count(S, NMIC, nimg, d_mod.bins)
     rows.append(
         (
             f"ours, selected bins, modulated {mod_name}",
@@ -194,6 +206,10 @@ def main(argv=None) -> int:
             time_dataset(d_mod, args.nbatch, args.device),
         )
     )
+    if d_mod._shoebox is None:  # a polygon room: no shoebox kernel rows, no op count
+        return _polygon_report(args, rows, room_src, model_src, ds, S)
+    nimg = d_mod._shoebox.nimage
+    ops = op_count(S, NMIC, nimg, d_mod.bins)
     # The transfer stage alone (poses -> H on the bins), to show where the time goes.
     pt = torch.tensor(poses[: args.batch], dtype=torch.float32, device=args.device)
     d_mod._transfer_parts(pt)
@@ -266,6 +282,28 @@ def main(argv=None) -> int:
                 f,
                 indent=2,
             )
+    return 0
+
+
+def _polygon_report(args, rows, room_src, model_src, ds, S) -> int:
+    d0 = ds(np.zeros((NROTOR, NMOD)))
+    rows.append(
+        ("ours, selected bins, unmodulated", d0.bins.size, time_dataset(d0, 1, args.device))
+    )
+    dev = torch.cuda.get_device_name() if args.device.startswith("cuda") else f"CPU x{args.threads}"
+    print(f"device: {dev}; room: {room_src} (polygon); model: {model_src}")
+    print(f"order {args.order}; {S} sources x {NMIC} mics; batch {args.batch}")
+    print(f"{'method':48s} {'bins':>6s} {'samples/s':>12s}")
+    for name, kb, sps in rows:
+        print(f"{name:48s} {str(kb):>6s} {sps:12.2f}")
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(
+                {"args": vars(args), "device": dev, "room": room_src, "model": model_src,
+                 "rows": rows},
+                f,
+                indent=2,
+            )  # fmt: skip
     return 0
 
 

@@ -1,24 +1,97 @@
 #!/usr/bin/env bash
-# Every GPU figure of docs/benchmarks.md in one device call (after ../shared/device/stage.sh
-# installed warp-lang, mujoco and pytest into /tmp/site):
-#   bash benchmarks/gpu_session.sh     # writes logs and JSON under $OUT
+# Every GPU figure of docs/benchmarks.md (issue 17) in one staged session, after
+# ../shared/device/stage.sh installed warp-lang, mujoco and pytest into /tmp/site. Each part
+# fits one device call (< 10 min); later parts run on the same warm machine:
+#   PART=1 bash benchmarks/gpu_session.sh  # synthesis (room order 6, apartment), PGD fp32/tf32/bf16
+#   PART=2 bash benchmarks/gpu_session.sh  # CUDA tests, trained-model precision check, CPU PGD, step
+#   PART=3 bash benchmarks/gpu_session.sh  # paper-size training alone on the GPU: epoch times
+#   bash benchmarks/gpu_session.sh         # all parts in one go (no per-call limit)
+# Results: $OUT/NAME.txt per run (+ JSON), $OUT/summary-partN.md. SKIP="a b" leaves runs out.
+# Dry run of every piece on the CPU with tiny sizes (minutes):
+#   TINY=1 DEVICE=cpu PY=.venv/bin/python OUT=/tmp/gs bash benchmarks/gpu_session.sh
 set -u
-export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
+export PYTHONPATH=/tmp/site:$PWD${PYTHONPATH:+:$PYTHONPATH} PYTHONUNBUFFERED=1
 OUT=${OUT:-out/gpu}
-mkdir -p "$OUT"
-nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
-python3 -c "import torch, warp; print('torch', torch.__version__, 'warp', warp.__version__)" | tee -a "$OUT/gpu.txt"
-SKIP=${SKIP:-}  # names of runs to leave out (e.g. SKIP=attack when an earlier call made it)
+PY=${PY:-python3}
+DEVICE=${DEVICE:-cuda}
+PART=${PART:-all}
+TINY=${TINY:-0}
+SKIP=${SKIP:-}  # names of runs to leave out (e.g. SKIP=pgd when an earlier call made it)
+RUNS=${RUNS:-/tmp/runs}
+STUDY_MODEL=${STUDY_MODEL:-}  # a paper-size checkpoint: also run the paper-scale grid (part 3)
+if [ "$TINY" = 1 ]; then  # every piece, tiny: the CPU dry run
+  N=16 PGD_BATCH=8 CHECK_IT=2 SYN_BATCH=2 SYN_NBATCH=1 SYN_ORDER=1 APT_BATCH=2 CPU_N=8
+  CPU_BATCH=8 PC_ARGS=(--max-samples 4 --iterations 2 --order 1 --betas 1 --gammas 2)
+  TRAIN_ARGS=(--size small --spacing 0.5 --norient 2 --order 1 --epochs 2 --batch 8)
+  STEP_ARGS=(--steps 1 --cpu-steps 1 --batch 4) GRID_ARGS=(--max-samples 4 --iterations 1 --order 1)
+  LOCALIZER=small  # bf16 on a CPU without bf16 units: the paper size takes minutes a child
+  T=4  # timeouts x4: the CPU is slow
+else
+  N=12575 PGD_BATCH=4096 CHECK_IT=5 SYN_BATCH=512 SYN_NBATCH=5 SYN_ORDER=6 APT_BATCH=64
+  CPU_N=64 CPU_BATCH=64 PC_ARGS=(--iterations 100)
+  TRAIN_ARGS=(--size paper --spacing 0.1 --norient 16 --order 2 --epochs 4)
+  STEP_ARGS=(--steps 20 --cpu-steps 1) GRID_ARGS=()
+  LOCALIZER=paper
+  T=1
+fi
+mkdir -p "$OUT" "$RUNS"
+SUMMARY="$OUT/summary-part$PART.md"
+: >"$SUMMARY"
+{ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv 2>/dev/null || echo "no nvidia-smi"
+  "$PY" -c "import torch, warp; print('torch', torch.__version__, 'warp', warp.__version__)"
+  git rev-parse --short HEAD 2>/dev/null; } | tee "$OUT/gpu.txt" >>"$SUMMARY"
 run() {  # run NAME SECONDS CMD...: one benchmark, its output in $OUT/NAME.txt
-  local name=$1 secs=$2; shift 2
+  local name=$1 secs=$(($2 * T)); shift 2
   case " $SKIP " in *" $name "*) echo "=== $name: skipped (SKIP)"; return ;; esac
   echo "=== $name: $*" | tee "$OUT/$name.txt"
+  local t0=$SECONDS
   timeout "$secs" "$@" 2>&1 | grep -v "^Module \|took .* ms" | tee -a "$OUT/$name.txt"
+  local rc=${PIPESTATUS[0]}
+  echo "=== $name: exit $rc after $((SECONDS - t0)) s (limit $secs s)" | tee -a "$OUT/$name.txt"
+  { echo; echo "## $name (exit $rc, $((SECONDS - t0)) s)"; echo; echo '```'
+    grep -v "^# done\|^===" "$OUT/$name.txt" | tail -n 40; echo '```'; } >>"$SUMMARY"
 }
-run tests 100 python3 -m pytest -q -p no:cacheprovider tests/test_synth_cuda.py \
-  tests/test_localizer_train.py -k "cuda or CUDA"
-run acoustics 75 python3 -P benchmarks/acoustics.py --device cuda --batch 512 --nbatch 5 --no-pra \
-  --out "$OUT/acoustics.json"
-run attack 140 python3 -P benchmarks/attack.py --device cuda --n 12575 --batch 1024,4096 \
-  --modes fixed,optimized --reps 2
-run localizer 40 python3 -P benchmarks/localizer_step.py --steps 20 --cpu-steps 1
+part() { [ "$PART" = all ] || [ "$PART" = "$1" ]; }
+
+if part 1; then
+  # dataset synthesis: room (shoebox kernel) at order 6, apartment (polygon: CPU image trees)
+  run synth_room 75 "$PY" -P benchmarks/acoustics.py --device "$DEVICE" --batch "$SYN_BATCH" \
+    --nbatch "$SYN_NBATCH" --order "$SYN_ORDER" --no-pra --out "$OUT/synth_room.json"
+  run synth_apartment 90 "$PY" -P benchmarks/acoustics.py --room apartment --device "$DEVICE" \
+    --batch "$APT_BATCH" --nbatch 2 --order "$SYN_ORDER" --no-pra --out "$OUT/synth_apartment.json"
+  # one PGD iteration over 12 575 samples, paper localizer: fp32 / tf32 / bf16 side by side with
+  # peak memory, and a 5-iteration accuracy check of each against fp32 (same seed)
+  run pgd 330 "$PY" -P benchmarks/attack.py --device "$DEVICE" --n "$N" --batch "$PGD_BATCH" \
+    --modes fixed,optimized --precision fp32,tf32,bf16 --check-iterations "$CHECK_IT" --reps 2 \
+    --localizer "$LOCALIZER" --out "$OUT/pgd.json"
+fi
+if part 2; then
+  run tests 100 "$PY" -m pytest -q -p no:cacheprovider tests/test_synth_cuda.py \
+    tests/test_localizer_train.py tests/test_attack_precision.py -k "cuda or CUDA or bf16"
+  # the same grid at fp32 and bf16 on a trained (shipped) localizer, 100 iterations, --defend
+  run precision_check 220 "$PY" -P benchmarks/precision_check.py \
+    --model assets/models/room_small.pt --room room --device "$DEVICE" --precision bf16 \
+    "${PC_ARGS[@]}" --out "$RUNS/precision_check"
+  # the CPU figure beside the GPU's (this host's CPU; scaled to 12 575 samples)
+  run pgd_cpu 90 "$PY" -P benchmarks/attack.py --device cpu --n "$CPU_N" --batch "$CPU_BATCH" \
+    --modes fixed,optimized --precision fp32 --reps 1 --localizer "$LOCALIZER" \
+    --out "$OUT/pgd_cpu.json"
+  run localizer 40 "$PY" -P benchmarks/localizer_step.py "${STEP_ARGS[@]}"
+fi
+if part 3; then
+  # the paper-size `room` localizer alone on the GPU: seconds per epoch (log.csv epoch_s)
+  d="$RUNS/paper_alone"
+  resume=(); [ -f "$d/checkpoint.pt" ] && resume=(--resume)
+  run train_paper 420 "$PY" -m dronesim train --room room "${TRAIN_ARGS[@]}" --device "$DEVICE" \
+    --time-budget $((300 * T)) --out "$d" "${resume[@]}"
+  [ -f "$d/log.csv" ] && { cp "$d/log.csv" "$OUT/train_paper_log.csv"
+    { echo; echo "train_paper log.csv:"; echo '```'; cat "$d/log.csv"; echo '```'; } >>"$SUMMARY"; }
+  # the paper's study on a paper-size model, resumable across calls (exit 75: rerun)
+  if [ -n "$STUDY_MODEL" ]; then
+    run study 540 "$PY" -m dronesim attack-grid --model "$STUDY_MODEL" --room room \
+      --device "$DEVICE" --defend --noise-table --precision bf16 --batch-size 1024 \
+      --time-budget $((500 * T)) --compare-paper "${GRID_ARGS[@]}" --out "$RUNS/study"
+    cp "$RUNS/study/"{grid.md,grid.csv,paper_compare.md,status.json} "$OUT/" 2>/dev/null
+  fi
+fi
+echo "wrote $SUMMARY"

@@ -1,0 +1,95 @@
+"""Accuracy of reduced-precision PGD on a trained localizer: the same attack grid (cells,
+seed, iterations) run at fp32 and at each other precision, through `dronesim attack-grid
+--defend`; prints every cell's attacked and recovered RMS (both evaluated in fp32) and
+their relative difference from fp32 (goal: within 1 %), and the PGD seconds per cell.
+
+    PYTHONPATH=. python benchmarks/precision_check.py --model assets/models/room_small.pt \\
+        --room room [--device cuda] [--precision bf16,tf32] [--betas 0.1,1] [--gammas 0.25,2]
+        [--locations fixed,optimized] [--max-samples 0] [--iterations 100] --out DIR
+
+Each precision's grid is DIR/<precision>/ (resumable like any attack grid); DIR/check.json
+holds the table's rows.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def main(argv=None) -> int:
+    from attacks.cli_attack_grid import cell_key, grid_cells
+    from dronesim.cli import main as dronesim
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--model", required=True)
+    ap.add_argument("--room", required=True)
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--precision", default="bf16", help="precisions compared with fp32")
+    ap.add_argument("--betas", default="0.1,1")
+    ap.add_argument("--gammas", default="0.25,2")
+    ap.add_argument("--locations", default="fixed,optimized")
+    ap.add_argument("--max-samples", default="0")
+    ap.add_argument("--iterations", default="100")
+    ap.add_argument("--order", default=None)
+    ap.add_argument("--batch-size", default="64")
+    ap.add_argument("--out", required=True)
+    args = ap.parse_args(argv)
+    out = Path(args.out)
+    precs = ["fp32"] + [p for p in args.precision.split(",") if p and p != "fp32"]
+    base = [
+        "attack-grid", "--model", args.model, "--room", args.room, "--device", args.device,
+        "--betas", args.betas, "--gammas", args.gammas, "--locations", args.locations,
+        "--max-samples", args.max_samples, "--iterations", args.iterations, "--defend",
+        "--batch-size", args.batch_size,
+    ] + (["--order", args.order] if args.order else [])  # fmt: skip
+    for p in precs:
+        rc = dronesim(base + ["--precision", p, "--out", str(out / p)])
+        if rc != 0:
+            print(f"precision_check: attack-grid --precision {p} exited {rc}", file=sys.stderr)
+            return rc
+    betas = [float(v) for v in args.betas.split(",")]
+    gammas = [float(v) for v in args.gammas.split(",")]
+    cells = grid_cells(betas, gammas, args.locations.split(","), False)
+    rows = []
+    for cell in cells:
+        key = cell_key(*cell)
+        got = {p: json.loads((out / p / "cells" / f"{key}.json").read_text()) for p in precs}
+        ref = got["fp32"]
+        for p in precs:
+            r = got[p]
+            da = (r["attacked_rms"] - ref["attacked_rms"]) / ref["attacked_rms"]
+            dr = (r["defended_rms"] - ref["defended_rms"]) / ref["defended_rms"]
+            rows.append(
+                dict(
+                    cell=key, precision=p, n=r["n_samples"], clean=r["clean_rms"],
+                    attacked=r["attacked_rms"], recovered=r["defended_rms"], d_attacked=da,
+                    d_recovered=dr, iterations=r["iterations_run"], pgd_s=r["pgd_seconds"],
+                )
+            )  # fmt: skip
+    (out / "check.json").write_text(json.dumps(rows, indent=2))
+    n = rows[0]["n"]
+    print(
+        f"# {args.model}, {args.room}, {n} samples, device {args.device}: the found attack "
+        "evaluated in fp32 (recovered: the paper's delineation); goal within 1 % of fp32"
+    )
+    print(
+        "\n| cell | precision | clean | attacked | recovered | Δ attacked | Δ recovered | "
+        "iterations | PGD s | within 1 % |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        ok = abs(r["d_attacked"]) <= 0.01 and abs(r["d_recovered"]) <= 0.01
+        print(
+            f"| {r['cell']} | {r['precision']} | {r['clean']:.4f} | {r['attacked']:.4f} | "
+            f"{r['recovered']:.4f} | {100 * r['d_attacked']:+.2f} % | "
+            f"{100 * r['d_recovered']:+.2f} % | {r['iterations']} | {r['pgd_s']:.2f} | "
+            f"{'(reference)' if r['precision'] == 'fp32' else 'yes' if ok else 'NO'} |"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
