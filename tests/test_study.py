@@ -225,3 +225,16 @@ def test_study_on_a_local_ray_cluster(tmp_path, capsys):
     # resumed locally: nothing left to run
     assert main(["study", str(spec), "--out", str(out), "--resume"]) == 0
     assert "4 finished before, 0 to run" in capsys.readouterr().out
+
+
+def test_shipped_example_spec_expands(tmp_path, capsys):
+    from pathlib import Path
+
+    spec = Path(__file__).resolve().parent.parent / "docs" / "examples" / "study_budgets.toml"
+    jobs = expand(load_spec(spec), tmp_path)
+    assert len(jobs) == 18 + 18 + 8
+    defend = [j for j in jobs if j.group == "defend"]
+    assert all(len(j.deps) == 1 and j.deps[0].startswith("attack_") for j in defend)
+    assert len({j.deps[0] for j in defend}) == 18  # each attack defended once
+    assert main(["study", str(spec), "--out", str(tmp_path / "s"), "--dry-run"]) == 0
+    assert len(capsys.readouterr().out.splitlines()) == 44
