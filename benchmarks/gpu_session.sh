@@ -24,6 +24,7 @@ if [ "$TINY" = 1 ]; then  # every piece, tiny: the CPU dry run
   CPU_BATCH=8 PC_ARGS=(--max-samples 4 --iterations 2 --order 1 --betas 1 --gammas 2)
   TRAIN_ARGS=(--size small --spacing 0.5 --norient 2 --order 1 --epochs 2 --batch 8)
   STEP_ARGS=(--steps 1 --cpu-steps 1 --batch 4) GRID_ARGS=(--max-samples 4 --iterations 1 --order 1)
+  STUDY_BUDGET=60  # a few cells, then exit 75 (rerun resumes)
   LOCALIZER=small  # bf16 on a CPU without bf16 units: the paper size takes minutes a child
   T=4  # timeouts x4: the CPU is slow
 else
@@ -31,7 +32,7 @@ else
   CPU_N=64 CPU_BATCH=64 PC_ARGS=(--iterations 100)
   TRAIN_ARGS=(--size paper --spacing 0.1 --norient 16 --order 2 --epochs 4)
   STEP_ARGS=(--steps 20 --cpu-steps 1) GRID_ARGS=()
-  LOCALIZER=paper
+  LOCALIZER=paper STUDY_BUDGET=500
   T=1
 fi
 mkdir -p "$OUT" "$RUNS"
@@ -45,7 +46,7 @@ run() {  # run NAME SECONDS CMD...: one benchmark, its output in $OUT/NAME.txt
   case " $SKIP " in *" $name "*) echo "=== $name: skipped (SKIP)"; return ;; esac
   echo "=== $name: $*" | tee "$OUT/$name.txt"
   local t0=$SECONDS
-  timeout "$secs" "$@" 2>&1 | grep -v "^Module \|took .* ms" | tee -a "$OUT/$name.txt"
+  timeout "$secs" "$@" 2>&1 | grep --line-buffered -v "^Module \|took .* ms" | tee -a "$OUT/$name.txt"
   local rc=${PIPESTATUS[0]}
   echo "=== $name: exit $rc after $((SECONDS - t0)) s (limit $secs s)" | tee -a "$OUT/$name.txt"
   { echo; echo "## $name (exit $rc, $((SECONDS - t0)) s)"; echo; echo '```'
@@ -67,7 +68,7 @@ if part 1; then
 fi
 if part 2; then
   run tests 100 "$PY" -m pytest -q -p no:cacheprovider tests/test_synth_cuda.py \
-    tests/test_localizer_train.py tests/test_attack_precision.py -k "cuda or CUDA or bf16"
+    tests/test_localizer_train.py tests/test_attack_precision.py -k "cuda or CUDA"
   # the same grid at fp32 and bf16 on a trained (shipped) localizer, 100 iterations, --defend
   run precision_check 220 "$PY" -P benchmarks/precision_check.py \
     --model assets/models/room_small.pt --room room --device "$DEVICE" --precision bf16 \
@@ -90,7 +91,7 @@ if part 3; then
   if [ -n "$STUDY_MODEL" ]; then
     run study 540 "$PY" -m dronesim attack-grid --model "$STUDY_MODEL" --room room \
       --device "$DEVICE" --defend --noise-table --precision bf16 --batch-size 1024 \
-      --time-budget $((500 * T)) --compare-paper "${GRID_ARGS[@]}" --out "$RUNS/study"
+      --time-budget "$STUDY_BUDGET" --compare-paper "${GRID_ARGS[@]}" --out "$RUNS/study"
     cp "$RUNS/study/"{grid.md,grid.csv,paper_compare.md,status.json} "$OUT/" 2>/dev/null
   fi
 fi

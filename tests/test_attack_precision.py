@@ -154,3 +154,19 @@ def test_attack_cli_takes_precision(tmp_path, capsys):
     import json
 
     assert json.loads((tmp_path / "a" / "config.json").read_text())["precision"] == "bf16"
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_bf16_and_tf32_on_cuda_track_fp32(setup):
+    model, clean, yaw, _, _ = setup
+    import copy
+
+    m = copy.deepcopy(model).to("cuda")
+    x, y = clean.to("cuda"), yaw.to("cuda")
+    ref = m(x, y)
+    for p, tol in (("tf32", 0.01), ("bf16", 0.02)):
+        xg = x.clone().requires_grad_(True)
+        out = with_precision(m, p, "cuda")(xg, y)
+        (g,) = torch.autograd.grad(out.sum(), xg)
+        assert out.dtype == torch.float32 and g.dtype == torch.float32
+        assert (out - ref).abs().max() <= tol * ref.abs().max(), p
