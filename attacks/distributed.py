@@ -60,6 +60,7 @@ from attacks.pgd import (
     perturbations,
     universal_pgd,
 )
+from attacks.precision import with_precision
 
 DEFAULT_TIMEOUT_S = 300.0
 """Process-group timeout [s]: a collective that waits longer than this for a peer fails
@@ -386,10 +387,12 @@ def distributed_universal_pgd(
     if not callable(transfer) and tuple(transfer.shape[:2]) != (Nr, M):
         raise ValueError(f"transfer {tuple(transfer.shape)} does not match clean {(Nr, M)}")
 
+    shard_model = with_precision(model, cfg.precision, ctx.device)  # attacks/precision.py
+
     def data_gradient(u, v, xy, z, A, ref, sign, sigma_noise, iteration):
         return shard_attack_gradient(
             ctx,
-            model,
+            shard_model,
             clean,
             yaw,
             ref,

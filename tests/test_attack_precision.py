@@ -170,3 +170,36 @@ def test_bf16_and_tf32_on_cuda_track_fp32(setup):
         (g,) = torch.autograd.grad(out.sum(), xg)
         assert out.dtype == torch.float32 and g.dtype == torch.float32
         assert (out - ref).abs().max() <= tol * ref.abs().max(), p
+
+
+def test_data_parallel_pgd_runs_the_localizer_at_the_precision():
+    """`attacks.distributed` passes --precision to each rank's shard (one process here)."""
+    from dataclasses import replace
+
+    import attacks.distributed as D
+    from tests.test_distributed_parallel import (
+        N_PGD,
+        PGD_CFG,
+        SPEAKER,
+        box_sdf,
+        free_field,
+        pgd_data,
+        pgd_model,
+    )
+
+    clean, yaw, truth, mics = pgd_data()  # float64: the flag is what is checked here
+    model = pgd_model()
+    seen = []
+
+    def spy(mic, yw):
+        seen.append(torch.is_autocast_enabled("cpu"))
+        return model(mic, yw)
+
+    for prec, expect in (("bf16", True), ("fp32", False)):
+        seen.clear()
+        cfg = replace(PGD_CFG, iterations=1, precision=prec)
+        D.distributed_universal_pgd(
+            D.single_process(), spy, clean, yaw, truth, free_field(mics),
+            budget_scale(clean), cfg, SPEAKER, n_total=N_PGD, offset=0, sdf=box_sdf,
+        )  # fmt: skip
+        assert seen and all(s == expect for s in seen), prec
