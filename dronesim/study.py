@@ -514,7 +514,13 @@ def run_ray(
                 kw["num_gpus"] = len(gpus)
             ray.init(include_dashboard=False, log_to_driver=False, **kw)
         else:
-            ray.init(address=address, log_to_driver=False)
+            try:
+                ray.init(address=address, log_to_driver=False)
+            except Exception as exc:  # unreachable head, version mismatch: one line
+                msg = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+                raise SpecError(
+                    f"--ray {address}: cannot join the cluster ({type(exc).__name__}: {msg})"
+                ) from exc
         started_here = True
     try:
         res = ray.cluster_resources()
