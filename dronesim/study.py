@@ -644,7 +644,8 @@ def write_results(study_dir: Path, spec: dict, jobs: list[Job]) -> tuple[Path, P
             continue
         lines += ["| " + " | ".join(cols) + " |", "|---" * len(cols) + "|"]
         for r in grows:
-            lines.append("| " + " | ".join(_cell(r.get(c)) for c in cols) + " |")
+            cells = [_cell(r.get(c)) for c in cols[:-1]] + [f"{r['seconds']:.1f}"]
+            lines.append("| " + " | ".join(cells) + " |")
         lines.append("")
     tmp = md_path.with_name("results.md.tmp")
     tmp.write_text("\n".join(lines))
