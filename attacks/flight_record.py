@@ -182,6 +182,11 @@ class FlightRecorder:
     energy_fraction: float | None = None
     """energy_fraction: bins left out of the re-synthesis (None: the synthesis default
     1e-10, ~1e-5 relative error per recording; 0 keeps every bin: exact comparisons)."""
+    phase_control: str = "auto"
+    """phase_control: the flight core's rotor control (`EpisodeConfig.phase_control`); with
+    phase-locked rotors ("angle", the default for a modulated base) the recordings are
+    sampled on the drone's clock (`EpisodeLog.shaft_angles_on_clock`), to which a speaker
+    that follows the drone's rotor rate is periodic."""
     records: dict = field(default_factory=dict)
     """records: j -> RecordInfo of every flown recording."""
 
@@ -215,11 +220,14 @@ class FlightRecorder:
 
         dur = float(np.ceil(n_end / FS / self.dt) * self.dt)
         x, y, yaw = (float(v) for v in self.pose)
-        cfg = EpisodeConfig(duration=dur, dt=self.dt, flight_control=self.mode == "hover")
+        cfg = EpisodeConfig(
+            duration=dur, dt=self.dt, flight_control=self.mode == "hover",
+            phase_control=self.phase_control,
+        )  # fmt: skip
         log = run_episode(
             self._schedule(j), duration=dur, start=(x, y, FLIGHT_HEIGHT), yaw=yaw, config=cfg
         )
-        _, theta = log.shaft_angles_at_fs()
+        _, theta = log.shaft_angles_on_clock()
         return log, theta
 
     def _pose(self, log, n0: int) -> np.ndarray:

@@ -38,23 +38,28 @@ def main() -> None:
     sig = speaker_window(room, (2.5, 2.5, 0.3), a, None, pose, args.order)
     ns = np.linalg.norm(sig[:, :P])
     print(
-        "| mode | schedule | realized shifts (mean) [samples] | max per-rotor spread | "
-        "σ error, commanded LS | σ error, realized LS | latency [cycles] | wall [s] |"
+        "| mode | schedule | rotor control | realized shifts (mean) [samples] | "
+        "max per-rotor spread | σ error, commanded LS | σ error, realized LS | "
+        "latency [cycles] | longest transition [s] | wall [s] |"
     )
-    print("|---|---|---|---|---|---|---|---|")
-    for mode in ("stand", "hover"):
-        for name in ("none", "sines"):
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    cases = [("stand", "none", "auto"), ("stand", "sines", "auto"), ("hover", "none", "speed")]
+    cases += [("hover", "sines", "speed"), ("hover", "sines", "angle")]
+    for mode, name, control in cases:
+        if True:
             t0 = time.perf_counter()
             rec = FlightRecorder(room, load_schedule(name), pose, order=args.order, sigma=sig,
-                                 mode=mode, energy_fraction=0.0)  # fmt: skip
+                                 mode=mode, energy_fraction=0.0,
+                                 phase_control=control)  # fmt: skip
             d = delineate_fast(rec, shifts=SHIFTS)
             e_c = float(np.linalg.norm(d.sigma.numpy() - sig[:, :P])) / ns
             s_r, _, jh = delineate_realized(rec, SHIFTS)
             e_r = float(np.linalg.norm(s_r - sig[:, :P])) / ns
             spread = max(float(np.ptp(rec.records[j].realized.mean(1))) for j in SHIFTS)
-            print(f"| {mode} | {name} | {', '.join(f'{x:.2f}' for x in jh)} | {spread:.3f} | "
-                  f"{e_c:.2e} | {e_r:.2e} | {rec.latency_cycles():.1f} | "
-                  f"{time.perf_counter() - t0:.1f} |")  # fmt: skip
+            trans = max(float(rec._schedule(j).duration) for j in SHIFTS if j)
+            print(f"| {mode} | {name} | {control} | {', '.join(f'{x:.2f}' for x in jh)} | "
+                  f"{spread:.3f} | {e_c:.2e} | {e_r:.2e} | {rec.latency_cycles():.1f} | "
+                  f"{trans:.1f} | {time.perf_counter() - t0:.1f} |")  # fmt: skip
 
 
 if __name__ == "__main__":
