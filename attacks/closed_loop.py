@@ -103,7 +103,8 @@ def load_attack(path: str | Path) -> Attack:
 
 def acoustic_episode_config(**overrides):
     """The flight settings of an acoustic closed loop: `EpisodeConfig` with the fixes'
-    corrections blended in over 1 s (not 0.1 s) and a 0.2 Hz position loop (not 0.4 Hz).
+    corrections blended in over 1 s (not 0.1 s), a 0.2 Hz position loop (not 0.4 Hz), and
+    the controller at 125 Hz (not 50 Hz; a flight controller's usual rate is higher still).
 
     Why: with phase-locked rotors, roll and pitch rates are tied to the rotors' differential
     phases (0.58 rad/s per rad, docs/flight.md), so every manoeuvre costs phase. A fix once
@@ -111,11 +112,14 @@ def acoustic_episode_config(**overrides):
     position loop tilt the drone by 2-4 degrees and moved rotors 10-19 samples off the
     schedule (measured, `room` model, hover at (2.5, 2.5)); blended over 1 s into a 0.2 Hz
     loop the same fixes cost 1-5 samples, and the fixes were no worse (docs/closed-loop.md).
+    At 125 Hz the controller samples the modulation's 29 Hz top term 4x per cycle instead
+    of 1.7x, and the hover's rotor deviations halve (max 2.3 -> 1.4 samples, truth sensor;
+    fix error RMS 0.209 -> 0.151 m in the closed-loop hover of docs/closed-loop.md).
     """
     from dronesim.controller import LeeGains
     from dronesim.episode import EpisodeConfig
 
-    kw = {"fix_blend": 1.0, "gains": LeeGains(pos_bandwidth=0.2)}
+    kw = {"fix_blend": 1.0, "gains": LeeGains(pos_bandwidth=0.2), "control_rate": 125.0}
     kw.update(overrides)
     return EpisodeConfig(**kw)
 

@@ -89,7 +89,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--dt", type=float, default=0.004, help="physics timestep [s] (0.002: finer, slower)"
     )
     parser.add_argument(
-        "--control-rate", type=float, default=50.0, help="controller rate [Hz], divides 1/dt"
+        "--control-rate",
+        type=float,
+        default=None,
+        help="controller rate [Hz], divides 1/dt (default 50; 125 with --sensor acoustic)",
     )
     parser.add_argument("--no-plots", action="store_true")
 
@@ -189,7 +192,7 @@ def run(args: argparse.Namespace) -> int:
     if not (np.isfinite(args.dt) and 0 < args.dt <= 0.01):
         raise CLIError(f"--dt must be in (0, 0.01] s, got {args.dt}")
     cfg = EpisodeConfig(
-        duration=args.duration, dt=args.dt, control_rate=args.control_rate,
+        duration=args.duration, dt=args.dt, control_rate=args.control_rate or 50.0,
         phase_control=args.phase_control,
     )  # fmt: skip
     out = Path(args.out)
@@ -282,9 +285,9 @@ def _run_acoustic(args: argparse.Namespace) -> int:
     if args.ramp_windows:
         sched = sched.ramped(args.ramp_windows * WINDOW_S)
     start, wps = _start_and_waypoints(args, room)
+    rate = {} if args.control_rate is None else {"control_rate": args.control_rate}
     cfg = acoustic_episode_config(
-        duration=args.duration, dt=args.dt, control_rate=args.control_rate,
-        phase_control=args.phase_control,
+        duration=args.duration, dt=args.dt, phase_control=args.phase_control, **rate
     )  # fmt: skip
     locked = resolve_phase_control(cfg, sched) == "angle"
     if args.window_timing is None:
@@ -344,7 +347,7 @@ def _run_acoustic(args: argparse.Namespace) -> int:
     summary["episode"] = last.log.summary()
     summary["config"] = {
         "duration": args.duration, "start": list(start), "waypoints": [list(w) for w in wps],
-        "yaw": args.yaw, "seed": args.seed, "dt": args.dt, "control_rate": args.control_rate,
+        "yaw": args.yaw, "seed": args.seed, "dt": args.dt, "control_rate": cfg.control_rate,
         "schedule": sched.to_dict(), "attack": args.attack, "defense": args.defense,
         "fix_latency": args.fix_latency, "synthesis": args.synthesis,
         "ramp_windows": args.ramp_windows, "window_timing": args.window_timing,
