@@ -103,7 +103,7 @@ def load_attack(path: str | Path) -> Attack:
 
 def acoustic_episode_config(**overrides):
     """The flight settings of an acoustic closed loop: `EpisodeConfig` with the fixes'
-    corrections blended in over 1 s (not 0.1 s), a 0.2 Hz position loop (not 0.4 Hz), and
+    corrections blended in over 2 s (not 0.1 s), a 0.2 Hz position loop (not 0.4 Hz), and
     the controller at 125 Hz (not 50 Hz; a flight controller's usual rate is higher still).
 
     Why: with phase-locked rotors, roll and pitch rates are tied to the rotors' differential
@@ -115,11 +115,13 @@ def acoustic_episode_config(**overrides):
     At 125 Hz the controller samples the modulation's 29 Hz top term 4x per cycle instead
     of 1.7x, and the hover's rotor deviations halve (max 2.3 -> 1.4 samples, truth sensor;
     fix error RMS 0.209 -> 0.151 m in the closed-loop hover of docs/closed-loop.md).
+    Blending over 2 s rather than 1 s brought the largest deviation there from 2.4 to 1.4
+    samples (fix RMS 0.151 -> 0.148 m; commanded angles 0.142 -> 0.140 m).
     """
     from dronesim.controller import LeeGains
     from dronesim.episode import EpisodeConfig
 
-    kw = {"fix_blend": 1.0, "gains": LeeGains(pos_bandwidth=0.2), "control_rate": 125.0}
+    kw = {"fix_blend": 2.0, "gains": LeeGains(pos_bandwidth=0.2), "control_rate": 125.0}
     kw.update(overrides)
     return EpisodeConfig(**kw)
 
