@@ -218,7 +218,9 @@ class FlightRecorder:
     def _fly(self, j: int, n_end: int):
         from dronesim.episode import EpisodeConfig, run_episode
 
-        dur = float(np.ceil(n_end / FS / self.dt) * self.dt)
+        # + 0.1 s: the drone's clock (on which the recording is sampled) lags real time by
+        # a few ms in angle mode
+        dur = float(np.ceil((n_end / FS + 0.1) / self.dt) * self.dt)
         x, y, yaw = (float(v) for v in self.pose)
         cfg = EpisodeConfig(
             duration=dur, dt=self.dt, flight_control=self.mode == "hover",
