@@ -5,6 +5,12 @@
 The RIR is sampled at --fs (default 12 kHz); sample 0 is the emission time and the direct
 path is a windowed sinc of amplitude 1/(4πd) at d·fs/c (acoustics/ism.py). A JSON file of
 the settings is written beside the output.
+
+    dronesim rir --acoustics naf:F.pt --room room --src 1,1,1.5 --mic 4,3,1.5 --out rir.npy
+
+takes the RIR from a neural acoustic field (acoustics/naf.py) fitted in that room: the same
+format (float64 (n,), sample 0 the emission time), n = the steady-state period P (the RIR
+folded modulo P, what the synthesis uses).
 """
 
 import argparse
@@ -37,6 +43,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--c", type=float, default=C_SOUND, help="speed of sound [m/s]")
     parser.add_argument("--device", default="cpu", help="Warp device (cpu, cuda:0)")
     parser.add_argument("--out", type=Path, required=True, help="output .npy file")
+    parser.add_argument("--acoustics", default="ism", help="ism | naf:FIELD.pt")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -51,9 +58,20 @@ def run(args: argparse.Namespace) -> int:
     room = load_room(args.room)
     check_inside(room, args.src, "source")
     check_inside(room, args.mic, "microphone")
-    h = rir(
-        room, args.src, args.mic, args.order, fs=args.fs, n=args.n, c=args.c, device=args.device
-    )
+    field = _field(args, room)
+    if field is not None:
+        h = field.rir(args.src, args.mic)
+    else:
+        h = rir(
+            room,
+            args.src,
+            args.mic,
+            args.order,
+            fs=args.fs,
+            n=args.n,
+            c=args.c,
+            device=args.device,
+        )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     np.save(args.out, h)
     cfg = {
@@ -66,7 +84,30 @@ def run(args: argparse.Namespace) -> int:
         "n": int(h.shape[0]),
         "first_sample": "emission time",
         "direct_path_amplitude": "1/(4 pi d)",
+        "acoustics": args.acoustics,
     }
+    if field is not None:
+        cfg["order"] = f"field (ISM order {field.geo_order} + learned residual)"
+        cfg["periodic"] = f"folded modulo {field.period} samples"
     args.out.with_suffix(".json").write_text(json.dumps(cfg, indent=2))
     print(f"wrote {args.out} ({h.shape[0]} samples at {args.fs:g} Hz, order {args.order})")
     return 0
+
+
+def _field(args: argparse.Namespace, room):
+    """The neural field of --acoustics naf:F.pt (checked against --room, --fs, --c), or None."""
+    if args.acoustics == "ism":
+        return None
+    if not args.acoustics.startswith("naf:") or len(args.acoustics) == 4:
+        raise ValueError(f"--acoustics must be ism or naf:FIELD.pt, got {args.acoustics!r}")
+    from acoustics.naf import load_field
+
+    field = load_field(args.acoustics[4:], room=room).double()
+    if abs(args.fs - field.fs) > 1e-9 or abs(args.c - field.c) > 1e-9:
+        raise ValueError(
+            f"--acoustics {args.acoustics}: the field has fs = {field.fs:g} Hz and "
+            f"c = {field.c:g} m/s, asked for --fs {args.fs:g} --c {args.c:g}"
+        )
+    if args.n is not None:
+        raise ValueError(f"--n: a field's RIR has its period's length ({field.period} samples)")
+    return field

@@ -251,6 +251,8 @@ def is_shoebox(room) -> bool:
     that `ShoeboxTransfer` handles."""
     if room is None:
         return True
+    if getattr(room, "field", None) is not None:  # acoustics.naf.FieldRoom
+        return False
     try:
         _rect_bounds(room)
     except ValueError:

@@ -200,10 +200,17 @@ def room_from_dict(d: dict, name: str = "room") -> Room:
 
 
 def load_room(name_or_path: str | Path) -> Room:
-    """Load a built-in room by name ("room", "office", "apartment") or a user's JSON file."""
+    """Load a built-in room by name ("room", "office", "apartment") or a user's JSON file.
+
+    "naf:F.pt" gives the room of the neural acoustic field F.pt whose transfer functions
+    come from the field (`acoustics.naf.FieldRoom`)."""
     if isinstance(name_or_path, Room):
         return name_or_path
     s = str(name_or_path)
+    if s.startswith("naf:"):  # a neural acoustic field's room (acoustics/naf.py)
+        from acoustics.naf import field_room
+
+        return field_room(s[4:])
     path = ROOMS_DIR / f"{s}.json" if s in BUILTIN_ROOMS else Path(s)
     if not path.is_file():
         raise ValueError(

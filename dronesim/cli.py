@@ -17,6 +17,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "rir": ("acoustics.cli_rir", "write an image-source room impulse response"),
     "rotor": ("acoustics.cli_rotor", "make a reference rotor recording or fit the source model"),
     "listen": ("acoustics.cli_listen", "synthesize what the microphone ring hears"),
+    "naf": ("acoustics.cli_naf", "fit a neural acoustic field (RIR backend) for a room"),
     "train": ("attacks.cli_train", "train the localizer jointly with the phase modulation"),
     "evaluate": ("attacks.cli_evaluate", "evaluate a trained localizer"),
     "attack": ("attacks.cli_attack", "universal PGD attack on a trained localizer"),
