@@ -46,7 +46,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--pra-ism-order", type=int, default=3, help="pra-hybrid: its ISM order")
     p.add_argument("--scattering", type=float, default=0.1, help="pra-hybrid: scattering")
-    p.add_argument("--geo-order", type=int, default=2, help="the field's ISM order")
+    p.add_argument("--geo-order", type=int, default=6, help="the field's ISM order")
+    p.add_argument(
+        "--fmax", type=float, default=2100.0, help="top of the residual's bins [Hz] (zero above)"
+    )
     p.add_argument("--train", type=_pair, default=(80, 80), help="train sources,mics")
     p.add_argument("--test", type=_pair, default=(40, 32), help="held-out sources,mics")
     p.add_argument("--steps", type=int, default=3000)
@@ -85,7 +88,7 @@ def make_data(args, room, kmax: int, log=print):
     from acoustics import naf_data as nd
 
     bins = np.arange(kmax + 1)
-    recipe = {"data": args.data, "seed": args.seed, "kmax": kmax}
+    recipe = {"data": args.data, "seed": args.seed, "kmax": kmax}  # data bins: 0..kmax
     if args.data == "ism":
         order = args.order if args.order is not None else nd.DATA_ORDER.get(room.name, 20)
         recipe.update(order=order, train=list(args.train), test=list(args.test))
@@ -172,11 +175,14 @@ def run(args: argparse.Namespace) -> int:
     from acoustics.naf import NeuralAcousticField, default_kmax, save_field
     from acoustics.naf_fit import band_errors, fit, geo_pairs, predict_pairs, summarize
     from acoustics.rooms import load_room
+    from dronesim.constants import FS
 
     _check(args)
     torch.set_num_threads(args.threads)
     room = load_room(args.room)
-    kmax = default_kmax()
+    if not 0 < args.fmax <= FS / 2:
+        raise ValueError(f"--fmax must be in (0, {FS / 2:g}] Hz, got {args.fmax}")
+    kmax = default_kmax(fmax=args.fmax)
     field = NeuralAcousticField(
         room,
         geo_order=args.geo_order,
@@ -189,7 +195,9 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
     ).to(args.device)
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    train, test, recipe = make_data(args, room, kmax)
+    # Data on bins 0..default_kmax() (through 2100 Hz) whatever the residual's --fmax, so
+    # the held-out figures cover the whole 50-2000 Hz band.
+    train, test, recipe = make_data(args, room, max(kmax, default_kmax()))
 
     def log(msg):
         print(msg, flush=True)
@@ -226,15 +234,16 @@ def run(args: argparse.Namespace) -> int:
     }
     recipe.update(
         geo_order=args.geo_order,
+        fmax=args.fmax,
         steps=args.steps,
         batch=args.batch,
         lr=args.lr,
         fit_seconds=round(info["seconds"], 1),
-        command="dronesim naf fit "
-        + " ".join(
-            f"--{k.replace('_', '-')} {v}"
-            for k, v in (("room", args.room), ("data", args.data), ("out", args.out))
-        ),
+        args={
+            k: (str(v) if isinstance(v, Path) else v)
+            for k, v in vars(args).items()
+            if k not in ("func",)
+        },
     )
     save_field(field, args.out, recipe=recipe, heldout=errs)
     kb = args.out.stat().st_size / 1024

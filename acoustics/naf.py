@@ -11,9 +11,11 @@ positions:
   so the phase is right by construction, and it is differentiable in both positions
   (`ism.transfer_functions_torch`, analytic backward).
 - H_res: a learned complex residual for the rest (the late reflections / tail) on the bins
-  0..kmax (above kmax it is zero): Fourier features of the normalised positions
-  (s, m) ∈ [0, 1]^6 → an MLP → R complex coefficients c_r(s, m), times a learned complex
-  basis W_r(k) over the bins: H_res = res_scale · Σ_r c_r W_r(k). Differentiable in the
+  0..kmax (above kmax it is zero), in modal form: a room's Green's function is
+  Σ_n ψ_n(s) ψ_n(m) A_n(f) (mode shapes ψ_n, resonance line shapes A_n), so
+  H_res = res_scale · Σ_r φ_r(s) φ_r(m) W_r(k), with learned real mode shapes
+  φ = MLP(Fourier features of the position normalised to the room's box) and a learned
+  complex basis W_r(k) over the bins. Reciprocal by construction; differentiable in the
   positions through autograd.
 
 Published NAFs (Luo et al. 2022) predict log-magnitude STFTs and put random phase on them;
@@ -133,7 +135,7 @@ class NeuralAcousticField(torch.nn.Module):
         self.register_buffer("lo", torch.tensor([lo[0], lo[1], 0.0], dtype=torch.float32))
         size = [hi[0] - lo[0], hi[1] - lo[1], room.height]
         self.register_buffer("size", torch.tensor(size, dtype=torch.float32))
-        self.register_buffer("ff", torch.randn(6, nfreq, generator=gen) * sigma)
+        self.register_buffer("ff", torch.randn(3, nfreq, generator=gen) * sigma)
         self.register_buffer("res_scale", torch.ones(()))
 
         layers: list[torch.nn.Module] = []
@@ -142,7 +144,7 @@ class NeuralAcousticField(torch.nn.Module):
             lin = torch.nn.Linear(n_in, width)
             layers += [lin, torch.nn.SiLU()]
             n_in = width
-        layers.append(torch.nn.Linear(n_in, 2 * rank))
+        layers.append(torch.nn.Linear(n_in, rank))
         self.mlp = torch.nn.Sequential(*layers)
         with torch.no_grad():
             for m in self.mlp:
@@ -157,16 +159,18 @@ class NeuralAcousticField(torch.nn.Module):
 
     # ---------------------------------------------------------------- residual
 
-    def coefficients(self, src: torch.Tensor, mic: torch.Tensor) -> torch.Tensor:
-        """Complex coefficients (..., R) for paired positions src, mic (..., 3) [m]."""
+    def modes(self, pos: torch.Tensor) -> torch.Tensor:
+        """Learned real mode shapes φ_r(x) (..., R) at positions (..., 3) [m]."""
         dt = self.basis.dtype
-        s = (src.to(dt) - self.lo.to(dt)) / self.size.to(dt)
-        m = (mic.to(dt) - self.lo.to(dt)) / self.size.to(dt)
-        x = torch.cat([s, m], dim=-1) @ self.ff.to(dt)
-        x = 2.0 * math.pi * x
-        out = self.mlp(torch.cat([torch.sin(x), torch.cos(x)], dim=-1))
-        r = self.arch["rank"]
-        return torch.complex(out[..., :r], out[..., r:])
+        u = (pos.to(dt) - self.lo.to(dt)) / self.size.to(dt)
+        x = 2.0 * math.pi * (u @ self.ff.to(dt))
+        return self.mlp(torch.cat([torch.sin(x), torch.cos(x)], dim=-1))
+
+    def coefficients(self, src: torch.Tensor, mic: torch.Tensor) -> torch.Tensor:
+        """Coefficients c_r = φ_r(src)·φ_r(mic) (..., R) for paired positions (..., 3) [m]:
+        a modal expansion H_res = Σ_r φ_r(s) φ_r(m) W_r(f), reciprocal (H(s,m) = H(m,s))
+        and separable, so every position informs the mode shapes through all its pairs."""
+        return self.modes(src) * self.modes(mic)
 
     def residual_pairs(self, src: torch.Tensor, mic: torch.Tensor, bins=None) -> torch.Tensor:
         """H_res complex (..., K) for paired src, mic (..., 3) at bins (K,) (default
@@ -184,8 +188,11 @@ class NeuralAcousticField(torch.nn.Module):
         return torch.complex(h.real, h.imag * keep)
 
     def _residual(self, src, mic, bins) -> torch.Tensor:
-        c = self.coefficients(src, mic)
+        return self._from_coefficients(self.coefficients(src, mic), bins)
+
+    def _from_coefficients(self, c: torch.Tensor, bins: np.ndarray) -> torch.Tensor:
         w = torch.complex(self.basis[0], self.basis[1])  # (R, kmax+1)
+        c = torch.complex(c, torch.zeros_like(c))
         if bins.size == self.kmax + 1 and np.array_equal(bins, np.arange(self.kmax + 1)):
             return (c @ w) * self.res_scale.to(self.basis.dtype)
         inside = bins <= self.kmax
@@ -197,11 +204,12 @@ class NeuralAcousticField(torch.nn.Module):
         return out
 
     def residual(self, src: torch.Tensor, mic: torch.Tensor, bins=None) -> torch.Tensor:
-        """H_res complex (S, M, K) for every pair of src (S, 3) and mic (M, 3)."""
-        S, M = src.shape[0], mic.shape[0]
-        s = src[:, None, :].expand(S, M, 3)
-        m = mic[None, :, :].expand(S, M, 3)
-        return self.residual_pairs(s, m, bins)
+        """H_res complex (..., S, M, K) for every pair of src (..., S, 3) and mic (..., M, 3)
+        (leading batch axes shared): the mode shapes are evaluated once per position and
+        multiplied out (S + M network evaluations, not S·M)."""
+        bins = np.arange(self.kmax + 1) if bins is None else np.asarray(bins, dtype=np.int64)
+        c = self.modes(src)[..., :, None, :] * self.modes(mic)[..., None, :, :]
+        return self._real_edges(self._from_coefficients(c, bins), bins)
 
     # ---------------------------------------------------------------- queries
 

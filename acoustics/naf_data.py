@@ -26,7 +26,7 @@ import numpy as np
 from acoustics.rooms import Room, room_sdf
 from dronesim.constants import C_SOUND, FS, P
 
-DATA_ORDER = {"room": 34, "office": 24, "apartment": 16}
+DATA_ORDER = {"room": 34, "office": 34, "apartment": 20}
 """Default image-source order of the `ism` training data per built-in room. `room`: the
 50–2000 Hz transfer functions change by < 2 % from ten orders more (measured:
 `python -m benchmarks.naf convergence`, docs/naf.md). office and apartment: the highest

@@ -3,7 +3,7 @@
 The geometric part (ISM at the field's geo_order) has no parameters: it is computed once per
 pair, and the residual is fitted to H - H_geo with the relative loss
 
-    L = mean over the batch of  Σ_k |Ĥ_res - (H - H_geo)|² / Σ_k |H|²
+    L = mean over the batch of  Σ_k |Ĥ_res - (H - H_geo)|² / Σ_k |H|²,   f_k >= 50 Hz
 
 (the square of the per-pair relative complex error the figures report). Adam with a
 linear warm-up and a cosine decay; the batches of epoch e are a permutation drawn from
@@ -94,20 +94,25 @@ def fit(
     log_every: int = 100,
     h_geo: np.ndarray | None = None,
 ) -> dict:
-    """Fit field's residual to `data` (bins must be 0..field.kmax); returns a summary.
+    """Fit field's residual to `data` (bins 0..K, K >= field.kmax); returns a summary.
 
     checkpoint: path of the resumable checkpoint (None: none). Resumes from it when its
     configuration (data digest, steps, batch, lr, seed, architecture) matches; otherwise
     ValueError (delete it to start over).
     """
     bins = np.asarray(data.bins)
-    if not np.array_equal(bins, np.arange(field.kmax + 1)):
-        raise ValueError(f"training data must be on bins 0..{field.kmax}")
+    if not np.array_equal(bins[: field.kmax + 1], np.arange(field.kmax + 1)):
+        raise ValueError(f"training data must be on bins 0..K with K >= {field.kmax}")
     if steps < 1 or batch < 1 or not lr > 0:
         raise ValueError(f"steps and batch must be >= 1 and lr > 0, got {steps}, {batch}, {lr}")
     h_geo = geo_pairs(field, data.src, data.mic, bins) if h_geo is None else h_geo
-    target = data.H - h_geo
-    norm = np.sum(np.abs(data.H) ** 2, axis=1)
+    # The loss counts the bins from BAND[0] up: below it the data's H is dominated by the
+    # DC sum of every image, which would swamp the band the figures and the drone use.
+    lossbins = (field.freqs_of(bins) >= BAND[0]) & (bins <= field.kmax)
+    if not lossbins.any():
+        raise ValueError(f"the field's bins 0..{field.kmax} do not reach {BAND[0]:g} Hz")
+    target = (data.H - h_geo)[:, lossbins]
+    norm = np.sum(np.abs(data.H[:, lossbins]) ** 2, axis=1)
     N = data.src.shape[0]
     config = {
         "data": _digest(data.H) + _digest(data.src) + _digest(data.mic),
@@ -117,6 +122,7 @@ def fit(
         "seed": seed,
         "arch": field.arch,
         "geo_order": field.geo_order,
+        "loss": "relative, f >= 50 Hz",
         "kmax": field.kmax,
     }
     dt = field.basis.dtype
@@ -149,6 +155,7 @@ def fit(
     ct = torch.complex64 if dt == torch.float32 else torch.complex128
     tgt_t = torch.as_tensor(target, dtype=ct, device=dev)
     w_t = torch.as_tensor(1.0 / norm, dtype=dt, device=dev)
+    resbins = bins[lossbins]
     per_epoch = max(1, N // batch)
     t0, t_last, loss_acc, n_acc = time.time(), time.time(), 0.0, 0
     for t in range(start, steps):
@@ -157,7 +164,7 @@ def fit(
         idx = torch.as_tensor(perm[j * batch : (j + 1) * batch], device=dev)
         for g in opt.param_groups:
             g["lr"] = lr_at(t)
-        pred = field.residual_pairs(src_t[idx], mic_t[idx])
+        pred = field.residual_pairs(src_t[idx], mic_t[idx], resbins)
         loss = ((pred - tgt_t[idx]).abs() ** 2).sum(dim=1).mul(w_t[idx]).mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()

@@ -1,6 +1,7 @@
 """Neural acoustic fields (acoustics/naf.py, naf_data.py, naf_fit.py, cli_naf.py)."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -305,3 +306,25 @@ def test_geo_pairs_matches_outer():
     hg = geo_pairs(f, data.src, data.mic, data.bins)
     ref = ism.transfer_functions(ROOM, data.src[:1], data.mic[:4], data.bins * FS / P, 2)[0]
     np.testing.assert_allclose(hg[:4], ref)
+
+
+SHIPPED = sorted((Path(__file__).resolve().parents[1] / "assets" / "naf").glob("*.pt"))
+
+
+@pytest.mark.parametrize("path", SHIPPED, ids=[p.stem for p in SHIPPED])
+def test_shipped_fields_reproduce_heldout_errors(path):
+    """Each shipped field is <= 2 MB and reproduces the per-pair held-out errors recorded
+    in its JSON (4 held-out sources x 8 mics, positions and ISM data regenerated from the
+    recipe; float32 weights and the NUFFT: 1e-4)."""
+    from benchmarks.naf import subset_errors
+
+    assert path.stat().st_size <= 2 * 1024 * 1024
+    field = naf.load_field(path)
+    sub = field.meta["heldout_subset"]
+    e = subset_errors(field, sub["sources"], sub["mics"])
+    np.testing.assert_allclose(e, sub["errors"], atol=1e-4, rtol=0)
+    assert np.median(e) <= field.meta["heldout"]["geometric_only"]["median"] * 1.2
+
+
+def test_shipped_fields_exist():
+    assert {p.stem for p in SHIPPED} >= {"room", "office", "apartment"}

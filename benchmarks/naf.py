@@ -1,0 +1,317 @@
+"""Neural acoustic fields: accuracy on held-out pairs, ISM convergence, throughput.
+
+    python -m benchmarks.naf convergence --room room --orders 30,34,36
+    python -m benchmarks.naf heldout --field assets/naf/room.pt
+    python -m benchmarks.naf noise-floor --room room
+    python -m benchmarks.naf throughput --field assets/naf/room.pt [--device cuda]
+
+`heldout` reads the held-out pairs the fit wrote (F.data.npz, positions no training pair
+uses; regenerated from the recipe in F.json if absent) and prints, in 50–2000 Hz, the
+per-pair relative complex error ||Ĥ - H|| / ||H|| (median, p90) of the field, of its
+geometric part alone, of the project's ISM at orders 1 and 2 (the shipped localizers'
+orders), and of a magnitude-only random-phase model given the exact magnitude (NAF as
+published, an oracle bound on any magnitude-only model), plus the direct-path arrival error.
+`noise-floor` measures how much two pyroomacoustics hybrid runs of the same pairs differ
+(its tail is a random Poisson sequence per run): no field can match held-out hybrid RIRs
+closer than that. `throughput` times transfer functions of one sample (64 sources × 8 mics
+of the drone at a pose, the bins MicSynth uses at |A| = 0.05 rad) for the field and ISM.
+"""
+
+import argparse
+import json
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from acoustics import ism, naf, naf_data
+from acoustics.naf_fit import band_errors, geo_pairs, predict_pairs, summarize
+from acoustics.rooms import load_room
+from dronesim.constants import C_SOUND, FS, P
+
+
+def _machine() -> str:
+    return f"{platform.processor() or platform.machine()}, torch {torch.__version__}"
+
+
+def convergence(args) -> None:
+    """Max/median change of the 50–2000 Hz transfer functions from order o to o + 10."""
+    room = load_room(args.room)
+    ns, nm = (int(v) for v in args.pairs.split(","))
+    rng = np.random.default_rng(args.seed)
+    pts = naf_data.sample_points(room, ns + nm, rng, margin=0.3)
+    src, mic = pts[:ns], pts[ns:]
+    f = naf.band_bins() * FS / P
+    orders = [int(o) for o in args.orders.split(",")]
+    print(f"## ISM convergence, room {room.name!r}, {ns}x{nm} pairs, 50-2000 Hz ({_machine()})")
+    print("| order | vs order+10: median | max | time of order+10 [s] |")
+    print("|---|---|---|---|")
+    for o in orders:
+        h0 = ism.transfer_functions(room, src, mic, f, o)
+        t = time.perf_counter()
+        h1 = ism.transfer_functions(room, src, mic, f, o + 10)
+        dt = time.perf_counter() - t
+        e = naf.relative_error(h0, h1).ravel()
+        print(f"| {o} | {np.median(e):.4f} | {e.max():.4f} | {dt:.1f} |")
+
+
+def _arrival(h: np.ndarray, d: np.ndarray, fs: float, period: int, up: int = 16) -> np.ndarray:
+    """Direct-path arrival [samples] from H on bins 0..K-1 (N, K): the peak of the
+    band-limited RIR (zero-padded irFFT, `up`× finer) within ±3 samples of d·fs/c, refined
+    by a parabola through the peak and its neighbours."""
+    n = period * up
+    out = np.empty(h.shape[0])
+    for a in range(0, h.shape[0], 32):
+        r = np.fft.irfft(h[a : a + 32], n=n, axis=-1)
+        for i in range(r.shape[0]):
+            t0 = d[a + i] * fs / C_SOUND
+            idx = np.arange(int((t0 - 3) * up), int((t0 + 3) * up) + 1)  # periodic: wrap
+            j = idx[int(np.argmax(r[i].take(idx, mode="wrap")))]
+            y0, y1, y2 = r[i].take([j - 1, j, j + 1], mode="wrap")
+            den = y0 - 2 * y1 + y2
+            out[a + i] = (j + (0.5 * (y0 - y2) / den if den != 0 else 0.0)) / up
+    return out
+
+
+def _test_set(path: Path, meta: dict, data: str | None):
+    """Held-out (src, mic, H): from `data` (an .npz the fit wrote, F.data.npz by default)
+    if it exists, else regenerated from the recipe (ISM data only)."""
+    cache = Path(data) if data else path.with_suffix(".data.npz")
+    if cache.is_file():
+        with np.load(cache, allow_pickle=False) as z:
+            return z["te_src"], z["te_mic"], z["te_H"]
+    r = meta["recipe"]
+    if r["data"] != "ism":
+        raise ValueError(f"{cache} is missing: only ISM held-out data can be regenerated")
+    room = naf.room_from_dict(meta["room"], name=meta["room"]["name"])
+    _, _, es, em = naf_data.split_points(room, tuple(r["train"]), tuple(r["test"]), r["seed"])
+    d = naf_data.ism_data(room, es, em, np.arange(r["kmax"] + 1), r["order"])
+    return d.src, d.mic, d.H
+
+
+def heldout(args) -> None:
+    """Accuracy table of a field on its held-out pairs."""
+    path = Path(args.field)
+    field = naf.load_field(path)
+    meta = field.meta
+    src, mic, H = _test_set(path, meta, args.data)
+    if args.pairs and args.pairs < src.shape[0]:
+        src, mic, H = src[: args.pairs], mic[: args.pairs], H[: args.pairs]
+    bins = np.arange(H.shape[1])
+    room = field.room
+    hg = geo_pairs(field, src, mic, bins)
+    hp = predict_pairs(field, src, mic, bins, h_geo=hg)
+    rows = [("field", hp), (f"its geometric part (ISM order {field.geo_order})", hg)]
+    for o in sorted({int(v) for v in args.ism_orders.split(",") if v}):
+        if o != field.geo_order:
+            rows.append(
+                (f"project ISM order {o}", geo_pairs(_with_order(field, o), src, mic, bins))
+            )
+    rows.append(
+        ("random phase, exact magnitude (NAF as published)", naf.random_phase_baseline(H, seed=0))
+    )
+    r = meta["recipe"]
+    what = f"ISM order {r.get('order')}" if r["data"] == "ism" else r["data"]
+    print(
+        f"## Held-out pairs: {path} vs its data ({what}), room {room.name!r}, "
+        f"{src.shape[0]} pairs, 50-2000 Hz ({_machine()})"
+    )
+    print("| model | median rel. error | p90 | max |")
+    print("|---|---|---|---|")
+    med = {}
+    for name, h in rows:
+        s = summarize(band_errors(h, H, bins, field.fs, field.period))
+        med[name] = s["median"]
+        print(f"| {name} | {s['median']:.4f} | {s['p90']:.4f} | {s['max']:.4f} |")
+    for name in list(med)[1:-1]:
+        print(f"factor {name} / field (medians): {med[name] / med['field']:.2f}")
+    d = np.linalg.norm(src - mic, axis=1)
+    ta = _arrival(H, d, field.fs, field.period)
+    tf = _arrival(hp, d, field.fs, field.period)
+    err = np.abs(tf - ta)
+    print(
+        f"direct-path arrival (peak of the 0-{field.kmax * field.fs / field.period:.0f} Hz "
+        f"RIR): |field - data| median {np.median(err):.4f}, p90 {np.percentile(err, 90):.4f}, "
+        f"max {err.max():.4f} samples; data vs d·fs/c median "
+        f"{np.median(np.abs(ta - d * field.fs / C_SOUND)):.4f} samples"
+    )
+
+
+def _with_order(field, order: int):
+    g = naf.NeuralAcousticField(field.room, geo_order=order, kmax=1, rank=1, width=1, nfreq=1)
+    return g
+
+
+def noise_floor(args) -> None:
+    """Relative difference between two pyroomacoustics hybrid runs of the same pairs."""
+    room = load_room(args.room)
+    ns, nm = (int(v) for v in args.pairs.split(","))
+    rng = np.random.default_rng(args.seed)
+    pts = naf_data.sample_points(room, ns + nm, rng)
+    src, mic = pts[:ns], pts[ns:]
+    bb = naf.band_bins()
+    a = naf_data.pra_hybrid_data(room, src, mic, bb, args.pra_ism_order, args.scattering, 1)
+    b = naf_data.pra_hybrid_data(room, src, mic, bb, args.pra_ism_order, args.scattering, 2)
+    e = naf.relative_error(a.H, b.H)
+    h_ism = ism.transfer_functions(room, src, mic, bb * FS / P, args.pra_ism_order)
+    e_ism = naf.relative_error(h_ism.reshape(-1, bb.size), a.H)
+    print(
+        f"## pyroomacoustics hybrid, room {room.name!r}, ISM order {args.pra_ism_order}, "
+        f"scattering {args.scattering}, {ns}x{nm} pairs, 50-2000 Hz"
+    )
+    print(
+        f"two seeds, same pairs: median {np.median(e):.4f}, p90 {np.percentile(e, 90):.4f} "
+        "(the tail is random per run: the floor for any model of held-out hybrid RIRs, "
+        f"times 1/√2 for the best deterministic one: {np.median(e) / np.sqrt(2):.4f})"
+    )
+    print(
+        f"its own ISM part alone (project ISM order {args.pra_ism_order}) vs hybrid: median "
+        f"{np.median(e_ism):.4f}"
+    )
+
+
+def throughput(args) -> None:
+    """Samples/s of transfer functions for one sample: 64 sources × 8 mics at a pose."""
+    from acoustics.sources import load_default_source_model
+    from acoustics.synth_torch import mic_positions_torch, modulation_bins, source_positions_torch
+
+    torch.set_num_threads(args.threads)
+    dev = torch.device(args.device)
+    wdev = "cpu" if dev.type == "cpu" else f"cuda:{dev.index or 0}"
+    field = naf.load_field(args.field, device=str(dev)).double()
+    room = field.room
+    model = load_default_source_model()
+    amps = np.random.default_rng(0).uniform(-0.05, 0.05, (4, 10))
+    bins = modulation_bins(model, amps)
+    freqs = bins * FS / P
+    lo, hi = room.bbox
+    rng = np.random.default_rng(1)
+    poses = []
+    while len(poses) < args.batch:
+        p = np.r_[rng.uniform(lo + 0.8, hi - 0.8), rng.uniform(0, 2 * np.pi)]
+        poses.append(p)
+    poses = torch.tensor(np.array(poses), dtype=torch.float64)
+    offsets = torch.tensor(np.asarray(model.offsets), dtype=torch.float64)
+    src = source_positions_torch(poses, offsets).to(dev)
+    mic = mic_positions_torch(poses).to(dev)
+    S, M = src.shape[1], mic.shape[1]
+    print(
+        f"## Throughput: one sample = {S} sources x {M} mics x {bins.size} bins, room "
+        f"{room.name!r}, device {args.device}, {args.threads} torch thread(s) ({_machine()})"
+    )
+    print("| model | samples/s |")
+    print("|---|---|")
+
+    def timed(fn) -> float:
+        fn()
+        if dev.type == "cuda":
+            torch.cuda.synchronize()
+        t = time.perf_counter()
+        for _ in range(args.reps):
+            fn()
+        if dev.type == "cuda":
+            torch.cuda.synchronize()
+        return args.reps * args.batch / (time.perf_counter() - t)
+
+    def field_all():
+        with torch.no_grad():
+            for b in range(args.batch):
+                field.geometric(src[b], mic[b], bins)
+            field.residual(src, mic, bins)
+
+    def residual_only():
+        with torch.no_grad():
+            field.residual(src, mic, bins)
+
+    print(f"| field (ISM order {field.geo_order} + residual) | {timed(field_all):.3g} |")
+    print(f"| its residual alone (batched) | {timed(residual_only):.3g} |")
+    s_np, m_np = src.cpu().numpy(), mic.cpu().numpy()
+    orders = sorted({1, field.geo_order, *[int(o) for o in args.ism_orders.split(",") if o]})
+    for o in orders:
+
+        def ism_all(o=o):
+            for b in range(args.batch):
+                ism.transfer_functions(room, s_np[b], m_np[b], freqs, o, device=wdev)
+
+        print(
+            f"| project ISM order {o} (acoustics.ism.transfer_functions) | {timed(ism_all):.3g} |"
+        )
+
+
+def subset_errors(field, ns: int = 4, nm: int = 8) -> np.ndarray:
+    """Per-pair 50–2000 Hz errors of an ISM-trained field on the first ns held-out sources ×
+    nm held-out mics of its recipe (positions regenerated from the recipe's seed)."""
+    r = field.meta["recipe"]
+    if r["data"] != "ism":
+        raise ValueError("the held-out subset is regenerated for ISM-trained fields only")
+    _, _, es, em = naf_data.split_points(field.room, tuple(r["train"]), tuple(r["test"]), r["seed"])
+    bins = np.arange(r["kmax"] + 1)
+    d = naf_data.ism_data(field.room, es[:ns], em[:nm], bins, r["order"])
+    hp = predict_pairs(field, d.src, d.mic, bins)
+    return band_errors(hp, d.H, bins, field.fs, field.period)
+
+
+def subset(args) -> None:
+    """Record the held-out subset's errors in F.json (the shipped-field tests redo them)."""
+    path = Path(args.field)
+    field = naf.load_field(path)
+    e = subset_errors(field, args.sources, args.mics)
+    meta = json.loads(path.with_suffix(".json").read_text())
+    meta["heldout_subset"] = {
+        "sources": args.sources,
+        "mics": args.mics,
+        "errors": [round(float(v), 6) for v in e],
+        "median": float(np.median(e)),
+        "command": f"python -m benchmarks.naf subset --field {path}",
+    }
+    path.with_suffix(".json").write_text(json.dumps(meta, indent=2) + "\n")
+    print(
+        f"{path}: subset of {e.size} held-out pairs, median {np.median(e):.4f} "
+        f"(all held-out: {meta['heldout']['field']['median']:.4f})"
+    )
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    p = sub.add_parser("convergence")
+    p.add_argument("--room", default="room")
+    p.add_argument("--orders", default="30,32,34,36")
+    p.add_argument("--pairs", default="4,4", help="sources,mics")
+    p.add_argument("--seed", type=int, default=0)
+    p = sub.add_parser("heldout")
+    p.add_argument("--field", required=True)
+    p.add_argument("--pairs", type=int, default=0, help="first N held-out pairs (0: all)")
+    p.add_argument("--ism-orders", default="1,2", help="project ISM orders to compare")
+    p.add_argument("--data", default=None, help="held-out data .npz (default F.data.npz)")
+    p = sub.add_parser("noise-floor")
+    p.add_argument("--room", default="room")
+    p.add_argument("--pairs", default="8,8")
+    p.add_argument("--pra-ism-order", type=int, default=3)
+    p.add_argument("--scattering", type=float, default=0.1)
+    p.add_argument("--seed", type=int, default=0)
+    p = sub.add_parser("throughput")
+    p.add_argument("--field", required=True)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--batch", type=int, default=8, help="samples per timed call")
+    p.add_argument("--reps", type=int, default=3)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--ism-orders", default="", help="more ISM orders to time, e.g. 6,34")
+    p = sub.add_parser("subset")
+    p.add_argument("--field", required=True)
+    p.add_argument("--sources", type=int, default=4)
+    p.add_argument("--mics", type=int, default=8)
+    args = ap.parse_args(argv)
+    {
+        "convergence": convergence,
+        "heldout": heldout,
+        "noise-floor": noise_floor,
+        "throughput": throughput,
+    }[args.cmd](args)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
