@@ -132,7 +132,7 @@ def heldout(args) -> None:
     tf = _arrival(hp, d, field.fs, field.period)
     err = np.abs(tf - ta)
     print(
-        f"direct-path arrival (peak of the 0-{field.kmax * field.fs / field.period:.0f} Hz "
+        f"direct-path arrival (peak of the 0-{(H.shape[1] - 1) * field.fs / field.period:.0f} Hz "
         f"RIR): |field - data| median {np.median(err):.4f}, p90 {np.percentile(err, 90):.4f}, "
         f"max {err.max():.4f} samples; data vs d·fs/c median "
         f"{np.median(np.abs(ta - d * field.fs / C_SOUND)):.4f} samples"
@@ -309,6 +309,7 @@ def main(argv=None) -> int:
         "heldout": heldout,
         "noise-floor": noise_floor,
         "throughput": throughput,
+        "subset": subset,
     }[args.cmd](args)
     return 0
 
