@@ -308,7 +308,11 @@ def test_geo_pairs_matches_outer():
     np.testing.assert_allclose(hg[:4], ref)
 
 
-SHIPPED = sorted((Path(__file__).resolve().parents[1] / "assets" / "naf").glob("*.pt"))
+SHIPPED = sorted(
+    p
+    for p in (Path(__file__).resolve().parents[1] / "assets" / "naf").glob("*.pt")
+    if not p.name.endswith(".ckpt.pt")  # a fit's checkpoint (not shipped)
+)
 
 
 @pytest.mark.parametrize("path", SHIPPED, ids=[p.stem for p in SHIPPED])
