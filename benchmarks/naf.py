@@ -155,8 +155,6 @@ def noise_floor(args) -> None:
     a = naf_data.pra_hybrid_data(room, src, mic, bb, args.pra_ism_order, args.scattering, 1)
     b = naf_data.pra_hybrid_data(room, src, mic, bb, args.pra_ism_order, args.scattering, 2)
     e = naf.relative_error(a.H, b.H)
-    h_ism = ism.transfer_functions(room, src, mic, bb * FS / P, args.pra_ism_order)
-    e_ism = naf.relative_error(h_ism.reshape(-1, bb.size), a.H)
     print(
         f"## pyroomacoustics hybrid, room {room.name!r}, ISM order {args.pra_ism_order}, "
         f"scattering {args.scattering}, {ns}x{nm} pairs, 50-2000 Hz"
@@ -166,10 +164,13 @@ def noise_floor(args) -> None:
         "(the tail is random per run: the floor for any model of held-out hybrid RIRs, "
         f"times 1/√2 for the best deterministic one: {np.median(e) / np.sqrt(2):.4f})"
     )
-    print(
-        f"its own ISM part alone (project ISM order {args.pra_ism_order}) vs hybrid: median "
-        f"{np.median(e_ism):.4f}"
-    )
+    for o in sorted({1, 2, args.pra_ism_order}):
+        h_ism = ism.transfer_functions(room, src, mic, bb * FS / P, o)
+        e_ism = naf.relative_error(h_ism.reshape(-1, bb.size), a.H)
+        print(
+            f"project ISM order {o} vs hybrid: median {np.median(e_ism):.4f}, "
+            f"p90 {np.percentile(e_ism, 90):.4f}"
+        )
 
 
 def throughput(args) -> None:
