@@ -101,7 +101,9 @@ def test_a_biased_localizer_drags_the_drone_the_other_way(room):
     res = fly_acoustic(loc, "none", T, START)
     ref = run_episode("none", duration=T, start=START)
     c = compare(res, ref, bbox_of(room), target_m=(START[0] - 0.3, START[1]))
-    d = res.log.pos[-1, :2] - np.array(START[:2])
+    # the closed loop flies CLOCK_MARGIN_S past T (its last window on the drone's clock);
+    # compare() measures over the common span
+    d = res.log.pos[len(ref.pos) - 1, :2] - np.array(START[:2])
     assert d[0] < -0.05 and abs(d[1]) < 0.02
     assert c["max_deviation_m"] >= abs(d[0]) - 1e-9
     # the "target" west of the start: pulled toward it by how much closer the drone ends
@@ -189,12 +191,13 @@ def test_cli_acoustic_attack_defense(room, tmp_path):
             "--out", str(out)]  # fmt: skip
     assert main(argv) == 0
     s = json.loads((out / "summary.json").read_text())
-    # The default fade-in takes window 0 (no fix); window 1's periods are encoder-timed.
+    # The default fade-in takes window 0 (no fix); window 1 is cut on the drone's clock
+    # (phase-locked rotors, the default for a modulation): its periods start at p P.
     assert [f["window"] for f in s["acoustic"]["fixes"]] == [1]
     assert s["config"]["ramp_windows"] == 1 and s["config"]["schedule"]["type"] == "ramp"
-    assert s["config"]["window_timing"] == "encoder-period"
+    assert s["config"]["window_timing"] == "clock" and s["config"]["phase_control"] == "angle"
     starts = s["acoustic"]["fixes"][0]["period_starts"]
-    assert all(WINDOW + (p - 1) * P < a <= WINDOW + p * P for p, a in enumerate(starts))
+    assert starts == [WINDOW + p * P for p in range(3)]
     assert set(s) >= {"acoustic", "attacked", "attacked + fast defense", "reference"}
     assert s["attacked"]["target_m"] == pytest.approx([1.2, 1.4])  # --drag-target, not (1, 1)
     assert s["acoustic"]["position_rms_vs_reference_m"] < HOVER_TOL_M
