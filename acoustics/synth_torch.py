@@ -411,6 +411,22 @@ def rotor_delay_factors(
     return torch.polar(torch.ones_like(angle), angle).repeat_interleave(nsrc, dim=1)
 
 
+TRANSFER_BLOCK = 256
+"""MicSynth computes transfer bins in aligned blocks of this many bins (a multiple of the
+Warp kernels' CHUNK): a bin's value is then a function of the pose and its block only."""
+
+
+def canonical_bins(bins: np.ndarray, block: int = TRANSFER_BLOCK) -> np.ndarray:
+    """Every bin of the aligned blocks [j·block, (j+1)·block) that `bins` touch, sorted
+    (int64). Computing transfers on these makes each bin's value independent of which other
+    bins were asked for (the kernels' recurrences start at a run's first bin)."""
+    bins = np.asarray(bins, dtype=np.int64)
+    if bins.size == 0:
+        return bins
+    starts = np.unique(bins // block) * block
+    return (starts[:, None] + np.arange(block)[None, :]).reshape(-1)
+
+
 DEFAULT_CACHE_BYTES = 2 << 30
 """Default cap of MicSynth's per-pose transfer cache [bytes] (2 GiB); the environment
 variable DRONESIM_SYNTH_CACHE_GB overrides it (a training grid whose transfers fit in
@@ -569,26 +585,29 @@ class MicSynth(torch.nn.Module):
                     entries[b] = cached
                     continue
             missing.append(b)
+        # Transfers are computed on whole aligned blocks of bins (`canonical_bins`): the
+        # fast paths (phasor recurrences from a run's first bin, the NUFFT's grid) give a
+        # bin a value that depends on which other bins are computed with it, so a pose's
+        # entry would depend on the history of the cache, and a training run resumed in a
+        # fresh process (empty cache) would drift from an uninterrupted one.
         if missing and self.transfer_path == "shoebox":
             # One batched kernel launch on this device for every pose not cached.
-            H = self._shoebox_transfer(src[missing].detach(), mic[missing].detach(), bins)
+            full = canonical_bins(bins)
+            H = self._shoebox_transfer(src[missing].detach(), mic[missing].detach(), full)
             for j, b in enumerate(missing):
-                entries[b] = (bins, H[j])
+                entries[b] = (full, H[j])
                 self._remember(keys[b], entries[b])
         elif missing:
             for b in missing:
-                # Only the bins not cached yet (the modulation's bins move a little with
+                # Only the blocks not cached yet (the modulation's bins move a little with
                 # every step of A), merged into the pose's entry in bin order.
                 cached = self._cache.get(keys[b])
-                new = bins if cached is None else np.setdiff1d(bins, cached[0])
+                new = canonical_bins(bins if cached is None else np.setdiff1d(bins, cached[0]))
+                if cached is not None:
+                    new = np.setdiff1d(new, cached[0])
                 H = torch.as_tensor(
-                    propagate.room_transfer(
-                        self.room,
-                        src[b].detach().cpu().numpy(),
-                        mic[b].detach().cpu().numpy(),
-                        propagate.bin_freqs(new),
-                        self.order,
-                        device=self._wp_device if self.room is not None else "cpu",
+                    self._room_blocks(
+                        src[b].detach().cpu().numpy(), mic[b].detach().cpu().numpy(), new
                     ),
                     dtype=torch.complex128,
                     device=self.device,
@@ -605,6 +624,17 @@ class MicSynth(torch.nn.Module):
             cols = torch.as_tensor(np.searchsorted(need, bins), device=self.device)
             out.append(H[..., cols])
         return torch.stack(out)
+
+    def _room_blocks(self, src: np.ndarray, mic: np.ndarray, bins: np.ndarray) -> np.ndarray:
+        """H complex128 (S, NMIC, len(bins)) for src (S, 3), mic (NMIC, 3) [m] on `bins`, a
+        union of whole TRANSFER_BLOCK blocks, one `room_transfer` grid per block: a bin's
+        value depends only on the pose and its block."""
+        device = self._wp_device if self.room is not None else "cpu"
+        out = []
+        for blk in np.split(bins, np.flatnonzero(np.diff(bins // TRANSFER_BLOCK)) + 1):
+            f = propagate.bin_freqs(blk)
+            out.append(propagate.room_transfer(self.room, src, mic, f, self.order, device=device))
+        return np.concatenate(out, axis=-1)
 
     def _shoebox_transfer(self, src: torch.Tensor, mic: torch.Tensor, bins: np.ndarray):
         """H complex128 (n, S, NMIC, Kb) of a shoebox (or the free field) for src (n, S, 3)

@@ -357,4 +357,22 @@ def test_transfer_cache_merges_new_bins_exactly():
     fresh = st.MicSynth(box_room(), m, 1, window=P).transfer(poses, b2)
     torch.testing.assert_close(got, fresh, rtol=0, atol=0)
     key = next(iter(syn._cache))
-    assert np.array_equal(syn._cache[key][0], np.union1d(b1, b2))
+    assert np.array_equal(syn._cache[key][0], st.canonical_bins(np.union1d(b1, b2)))
+
+
+def test_transfer_values_do_not_depend_on_the_cache_history():
+    """A pose's transfer on runs of consecutive bins (the phasor recurrence and NUFFT paths,
+    whose values depend on the grid a bin is computed in) is bit-identical whatever bins
+    were asked for before: a training run resumed in a fresh process (empty cache) then
+    synthesizes the same windows as an uninterrupted one. Before the transfers were
+    computed on aligned blocks, this differed by ~1e-9 relative."""
+    m = random_source_model(np.random.default_rng(7))
+    poses = _f64([[2.5, 2.4, 0.3]])
+    first, then = np.arange(3, 200), np.arange(150, 300)
+    syn = st.MicSynth(box_room(), m, 2, window=P)
+    syn.transfer(poses, first)
+    got = syn.transfer(poses, then)
+    fresh = st.MicSynth(box_room(), m, 2, window=P).transfer(poses, then)
+    assert torch.equal(got, fresh)
+    blocks = st.canonical_bins(np.array([5, 300]), block=256)
+    assert np.array_equal(blocks, np.arange(512))
