@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from attacks.localizer import Localizer, LocalizerConfig
+from dronesim.errors import CheckpointError, UserError
 
 FORMAT = "dronesim-localizer/1"
 """Checkpoint format tag; bumped when the layout changes."""
@@ -47,6 +48,10 @@ class CheckpointMeta:
     """norient: orientations per grid position."""
     pose_digest: str
     """pose_digest: sha256 of the float64 pose array (n, 3) the splits were drawn from."""
+    room_digest: str = ""
+    """room_digest: `room_digest` of the room (geometry and acoustics); "" in checkpoints
+    written before it existed (then the built-in room of that name is what they were
+    trained on, and `check_room` recomputes its digest)."""
 
     def to_dict(self) -> dict:
         """Plain dict (JSON and checkpoint safe)."""
@@ -60,6 +65,7 @@ class CheckpointMeta:
             "spacing": float(self.spacing),
             "norient": int(self.norient),
             "pose_digest": self.pose_digest,
+            "room_digest": self.room_digest,
         }
 
     @staticmethod
@@ -75,12 +81,60 @@ class CheckpointMeta:
             spacing=float(d["spacing"]),
             norient=int(d["norient"]),
             pose_digest=str(d["pose_digest"]),
+            room_digest=str(d.get("room_digest", "")),
         )
 
 
 def pose_digest(poses: np.ndarray) -> str:
     """sha256 of a pose array (n, 3) as contiguous float64 (identifies the pose grid)."""
     return hashlib.sha256(np.ascontiguousarray(poses, dtype=np.float64).tobytes()).hexdigest()
+
+
+def room_digest(room) -> str:
+    """sha256 of a room's geometry and acoustics: the floor polygon (V, 2) [m], the height
+    [m] and the three absorption coefficients, as float64 (the name is not part of it)."""
+    h = hashlib.sha256()
+    h.update(np.ascontiguousarray(room.floor, dtype=np.float64).tobytes())
+    acoustic = (room.height, room.absorption_walls, room.absorption_floor, room.absorption_ceiling)
+    h.update(np.asarray(acoustic, dtype=np.float64).tobytes())
+    return h.hexdigest()
+
+
+def trained_room_digest(meta: CheckpointMeta) -> str | None:
+    """The room digest a checkpoint was trained for: the stored one, or for a checkpoint
+    written before digests were stored, that of the built-in room of its name (the only
+    rooms such checkpoints were shipped for); None when neither is known."""
+    if meta.room_digest:
+        return meta.room_digest
+    from acoustics.rooms import BUILTIN_ROOMS, load_room
+
+    return room_digest(load_room(meta.room)) if meta.room in BUILTIN_ROOMS else None
+
+
+def check_room(meta: CheckpointMeta, room, path="checkpoint") -> None:
+    """Refuse a checkpoint trained for another room: name, geometry and acoustics
+    (`room_digest`), and the pose grid it was trained on (`pose_digest` of the room's grid
+    at the checkpoint's spacing and orientations)."""
+
+    if room.name != meta.room:
+        raise UserError(
+            f"{path} was trained for room {meta.room!r}, not {room.name!r}; "
+            f"train a model for {room.name!r} (dronesim train --room ...)"
+        )
+    want = trained_room_digest(meta)
+    if want is not None and room_digest(room) != want:
+        raise UserError(
+            f"{path} was trained for another room {meta.room!r} (its geometry or absorption "
+            f"differ from this room file's)"
+        )
+    from acoustics.rooms import pose_grid
+
+    poses = np.asarray(pose_grid(room, spacing=meta.spacing, norient=meta.norient))
+    if pose_digest(poses) != meta.pose_digest:
+        raise UserError(
+            f"{path}: the pose grid of room {room.name!r} differs from the one the model was "
+            f"trained on (spacing {meta.spacing} m, {meta.norient} orientations)"
+        )
 
 
 def atomic_torch_save(obj: dict, path: str | os.PathLike) -> None:
@@ -131,12 +185,28 @@ def save_checkpoint(
 
 def read_checkpoint(path: str | os.PathLike, map_location: str = "cpu") -> dict:
     """The raw checkpoint dict (weights_only load), with its format checked."""
+
     path = Path(path)
+    if path.is_dir():
+        raise CheckpointError(f"{path}: a directory, not a checkpoint file")
     if not path.is_file():
-        raise FileNotFoundError(f"no checkpoint at {path}")
-    obj = torch.load(path, map_location=map_location, weights_only=True)
+        raise CheckpointError(f"{path}: no such checkpoint file")
+    if path.stat().st_size == 0:
+        raise CheckpointError(f"{path}: not a dronesim checkpoint (empty file)")
+    try:
+        obj = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as exc:  # torch raises many types for bad bytes; none is the user's bug
+        # The first line only: torch's advice to pass weights_only=False must not be taken
+        # for a file that is not ours.
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise CheckpointError(
+            f"{path}: not a dronesim checkpoint ({type(exc).__name__}: {first[:120]})"
+        ) from None
     if not isinstance(obj, dict) or obj.get("format") != FORMAT:
-        raise ValueError(f"{path} is not a {FORMAT} checkpoint")
+        raise CheckpointError(f"{path}: not a dronesim checkpoint (no {FORMAT} format tag)")
+    for key in ("config", "meta", "state_dict", "amplitudes"):
+        if key not in obj:
+            raise CheckpointError(f"{path}: not a dronesim checkpoint (no {key!r} entry)")
     return obj
 
 
@@ -150,7 +220,7 @@ def check_meta(
     """Refuse a checkpoint trained for another room, microphone array or window length,
     with a message naming which."""
     if room is not None and room != meta.room:
-        raise ValueError(
+        raise UserError(
             f"checkpoint was trained for room {meta.room!r}, not {room!r}; "
             f"train a model for {room!r} (dronesim train --room {room})"
         )
@@ -158,18 +228,18 @@ def check_meta(
         want = np.asarray(mic_array, dtype=np.float64)
         have = np.asarray(meta.mic_array, dtype=np.float64)
         if want.shape != have.shape:
-            raise ValueError(
+            raise UserError(
                 f"checkpoint was trained for a microphone array of {have.shape[0]} mics, "
                 f"not {want.shape[0]}"
             )
         diff = float(np.max(np.abs(want - have))) if want.size else 0.0
         if diff > MIC_TOL:
-            raise ValueError(
+            raise UserError(
                 f"checkpoint was trained for another microphone array "
                 f"(positions differ by up to {diff:.3g} m)"
             )
     if window is not None and int(window) != meta.window:
-        raise ValueError(
+        raise UserError(
             f"checkpoint was trained for a window of {meta.window} samples, not {int(window)}"
         )
 
@@ -177,20 +247,34 @@ def check_meta(
 def load_checkpoint(
     path: str | os.PathLike,
     *,
-    room: str | None = None,
+    room=None,
     mic_array: np.ndarray | None = None,
     window: int | None = None,
     device: str = "cpu",
 ) -> tuple[Localizer, CheckpointMeta, torch.Tensor]:
     """Load (model in eval mode, meta, amplitudes (4, 10) float64 [rad]); refuse a
-    checkpoint made for another room, microphone array or window (whichever are given)."""
+    checkpoint made for another room, microphone array or window (whichever are given).
+    `room` is a name (compared with the checkpoint's) or a `Room` (then also its geometry,
+    acoustics and pose grid: `check_room`). A file that is not a checkpoint raises
+    `dronesim.errors.CheckpointError` naming it."""
+
     obj = read_checkpoint(path)
-    meta = CheckpointMeta.from_dict(obj["meta"])
+    try:
+        meta = CheckpointMeta.from_dict(obj["meta"])
+        cfg = LocalizerConfig.from_dict(obj["config"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise CheckpointError(f"{path}: not a dronesim checkpoint (bad metadata: {exc})") from None
+    if room is not None and not isinstance(room, str):
+        check_room(meta, room, path)
+        room = room.name
     check_meta(meta, room=room, mic_array=mic_array, window=window)
-    cfg = LocalizerConfig.from_dict(obj["config"])
     if cfg.window != meta.window:
-        raise ValueError(f"{path}: model window {cfg.window} != meta window {meta.window}")
+        raise UserError(f"{path}: model window {cfg.window} != meta window {meta.window}")
     model = Localizer(cfg)
-    model.load_state_dict(obj["state_dict"])
+    try:
+        model.load_state_dict(obj["state_dict"])
+    except (RuntimeError, KeyError, TypeError) as exc:
+        first = str(exc).strip().splitlines()[0][:120]
+        raise CheckpointError(f"{path}: weights do not fit the model config ({first})") from None
     model.to(device).eval()
     return model, meta, obj["amplitudes"].to(torch.float64)

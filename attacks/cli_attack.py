@@ -140,7 +140,7 @@ def add_arguments(p) -> None:
     p.add_argument("--out", required=True, help="output directory")
 
 
-def _load_model(path: str, room_name: str, device: str):
+def _load_model(path: str, room, device: str):
     """Load a localizer checkpoint (refused when made for another room or mic array); returns
     (frozen model, CheckpointMeta, learned modulation amplitudes (4, 10) [rad], train config)."""
     if not Path(path).exists():
@@ -149,7 +149,7 @@ def _load_model(path: str, room_name: str, device: str):
     from attacks.train import TrainConfig, default_mic_array
 
     model, meta, amps = load_checkpoint(
-        path, room=room_name, mic_array=default_mic_array(), device=device
+        path, room=room, mic_array=default_mic_array(), device=device
     )
     extra = read_checkpoint(path).get("extra") or {}
     # A checkpoint saved outside `train()` carries no split settings: use the defaults.
@@ -200,7 +200,7 @@ def load_inputs(args) -> AttackInputs:
         raise CLIError(f"the attack needs {exc.name!r}, which is not installed/built") from exc
 
     room = load_room(args.room)
-    model, meta, amps, tc = _load_model(args.model, room.name, args.device)
+    model, meta, amps, tc = _load_model(args.model, room, args.device)
     window = int(meta.window)
     poses = attack_poses(room, args, meta, tc)
     synth = MicSynth(

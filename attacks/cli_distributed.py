@@ -118,7 +118,7 @@ def pgd_job(ctx: D.DistContext, args) -> dict:
     room = _room_parts(args.room)
     # The same checkpoint loading and pose selection as `dronesim attack` (its test split,
     # image order and learned modulation), so the two agree sample for sample.
-    model, meta, amps, tc = ca._load_model(args.model, room.name, ctx.device)
+    model, meta, amps, tc = ca._load_model(args.model, room, ctx.device)
     window = int(meta.window)
     poses = ca.attack_poses(room, args, meta, tc)
     N = len(poses)

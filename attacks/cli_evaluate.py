@@ -56,10 +56,12 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--phase-jitter must be finite and >= 0 samples, got {args.phase_jitter}")
     room = load_room(args.room)
     model, meta, amplitudes = load_checkpoint(
-        args.model, room=room.name, mic_array=default_mic_array(), device=args.device
+        args.model, room=room, mic_array=default_mic_array(), device=args.device
     )
     # The split settings travel in every checkpoint train() writes (model.pt included).
-    tc = TrainConfig.from_dict(read_checkpoint(args.model)["extra"]["train_config"])
+    extra = read_checkpoint(args.model).get("extra") or {}
+    # A checkpoint saved outside `train()` carries no split settings: use the defaults.
+    tc = TrainConfig.from_dict(extra["train_config"]) if "train_config" in extra else TrainConfig()
     synth = build_signal_source(room, meta.order, meta.window, args.device)
     check_meta(meta, window=int(getattr(synth, "window", meta.window)))
     poses = build_poses(room, meta.spacing, meta.norient)

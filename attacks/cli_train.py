@@ -8,7 +8,7 @@ import argparse
 import json
 from pathlib import Path
 
-from attacks.checkpoint import CheckpointMeta, pose_digest
+from attacks.checkpoint import CheckpointMeta, pose_digest, room_digest
 from attacks.evaluate import room_bbox
 from attacks.localizer import LocalizerConfig
 from attacks.train import (
@@ -133,6 +133,7 @@ def training_setup(args: argparse.Namespace, device: str):
         spacing=args.spacing,
         norient=args.norient,
         pose_digest=pose_digest(poses),
+        room_digest=room_digest(room),
     )
     return cfg, room, synth, loc_cfg, poses, meta
 

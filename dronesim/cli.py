@@ -8,7 +8,11 @@ module exposes `add_arguments(parser)` and `run(args) -> int`.
 import argparse
 import importlib
 import importlib.util
+import json
 import sys
+from pathlib import Path
+
+from dronesim.errors import UserError
 
 # name -> (module, one-line help). Modules are imported lazily.
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
@@ -26,8 +30,26 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
-class CLIError(Exception):
-    """A user-facing error: printed as one line, exit status 2."""
+CLIError = UserError
+"""The user-facing error type (one line, exit status 2): `dronesim.errors.UserError`."""
+
+OUTPUT_MODES: dict[str, str] = {
+    "fly": "dir",
+    "listen": "dir",
+    "rir": "file",
+    "rotor record": "dir",
+    "rotor fit": "file",
+    "evaluate": "dir",
+    "attack": "dir",
+    "defend": "dir",
+    "demo": "dir",
+    "train": "inplace",
+    "attack-grid": "inplace",
+}
+"""How each writing command's --out is staged (`dronesim.outputs.staged`)."""
+
+JOB_IGNORE = {"out", "force", "resume", "device", "epochs", "time_budget", "command"}
+"""Arguments that do not identify a job (a resumed train may raise --epochs)."""
 
 
 def _available() -> dict[str, tuple[str, str]]:
@@ -36,6 +58,51 @@ def _available() -> dict[str, tuple[str, str]]:
         if importlib.util.find_spec(mod) is not None:
             out[name] = (mod, help_)
     return out
+
+
+def _add_force(p: argparse.ArgumentParser) -> None:
+    """--force on every parser (and sub-action parser) that takes --out."""
+    for action in p._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sp in action.choices.values():
+                _add_force(sp)
+    if "--out" in p._option_string_actions and "--force" not in p._option_string_actions:
+        p.add_argument(
+            "--force", action="store_true", help="replace what --out holds (other results)"
+        )
+
+
+def _job(args: argparse.Namespace) -> dict:
+    """The settings that identify a job (JSON-safe), for the --out marker."""
+    d = {k: v for k, v in sorted(vars(args).items()) if k not in JOB_IGNORE}
+    return json.loads(json.dumps(d, default=str))
+
+
+def _run_staged(name: str, module, args: argparse.Namespace) -> int:
+    """Run a subcommand; a writing one through `dronesim.outputs.staged` (temporary output
+    moved into place on success, locks, refusal of another job's --out)."""
+    from dronesim.outputs import staged
+
+    action = getattr(args, "action", None) or getattr(args, "rotor_command", None)
+    key = f"{name} {action}" if f"{name} {action}" in OUTPUT_MODES else name
+    mode = OUTPUT_MODES.get(key)
+    if mode is None or getattr(args, "out", None) is None:
+        return int(module.run(args) or 0)
+    out = args.out
+    try:
+        with staged(out, key, _job(args), mode=mode, force=getattr(args, "force", False)) as p:
+            args.out = type(out)(p) if isinstance(out, Path) else str(p)
+            rc = int(module.run(args) or 0)
+            if rc != 0 and mode != "inplace":
+                raise _Failed(rc)  # a failed run leaves no output
+    except _Failed as failed:
+        return failed.rc
+    return rc
+
+
+class _Failed(Exception):
+    def __init__(self, rc: int):
+        self.rc = rc
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -48,12 +115,18 @@ def main(argv: list[str] | None = None) -> int:
         module = importlib.import_module(cmds[name][0])
         p = sub.add_parser(name, help=cmds[name][1], description=cmds[name][1])
         module.add_arguments(p)
+        _add_force(p)
         args = parser.parse_args(argv)
         try:
-            return int(module.run(args) or 0)
-        except (CLIError, ValueError, FileNotFoundError) as exc:
-            # Validation errors are raised with a message that names the problem.
-            print(f"dronesim {name}: error: {exc}", file=sys.stderr)
+            from dronesim.validate import check_args
+
+            check_args(p, args)
+            return _run_staged(name, module, args)
+        except (UserError, ValueError, OSError) as exc:
+            # User errors (and files that cannot be read or written) are raised with a
+            # message naming the option or file: one line, no traceback.
+            msg = " ".join(str(exc).split()) or type(exc).__name__
+            print(f"dronesim {name}: error: {msg}", file=sys.stderr)
             return 2
     for name, (_, help_) in cmds.items():
         sub.add_parser(name, help=help_)

@@ -255,7 +255,7 @@ def _run_acoustic(args: argparse.Namespace) -> int:
         raise CLIError(f"checkpoint not found: {args.model}")
     room_name = args.room or read_checkpoint(args.model)["meta"]["room"]
     room = _load_room(room_name)
-    model, meta, amps = load_checkpoint(args.model, room=room.name, mic_array=default_mic_array())
+    model, meta, amps = load_checkpoint(args.model, room=room, mic_array=default_mic_array())
     order = meta.order if args.order is None else int(args.order)
     if not 0 <= order <= 10:
         raise CLIError(f"--order must be in [0, 10], got {order}")

@@ -1,0 +1,112 @@
+"""The argument checks every `dronesim` command passes through before it runs.
+
+`check_args(parser, args)` is called by `dronesim.cli.main` on the parsed arguments of
+every subcommand: every float option must be finite, and each option named in `RULES`
+must lie in its range (the message names the option as typed, e.g. `--beta`). Commands
+keep their own checks of what depends on several options or on files (rooms, schedules,
+checkpoints); those raise `dronesim.errors.UserError` too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+from dronesim import errors
+
+MAX_ORDER = 12
+"""Largest image-source order any command accepts: the image count grows as order³ in a
+shoebox and faster in a polygon room, and order 12 of the built-in rooms already takes
+minutes; the paper's synthesis uses 2-6."""
+
+# dest -> (kind, lo, hi, lo_open): kind "f" finite float, "i" integer. None: no bound.
+RULES: dict[str, tuple[str, float | None, float | None, bool]] = {
+    "order": ("i", 0, MAX_ORDER, False),
+    "seed": ("i", 0, None, False),
+    "split_seed": ("i", 0, None, False),
+    "jitter_seed": ("i", 0, None, False),
+    "batch": ("i", 1, None, False),
+    "batch_size": ("i", 1, None, False),
+    "epochs": ("i", 0, None, False),
+    "iterations": ("i", 0, None, False),
+    "iters": ("i", 1, None, False),
+    "patience": ("i", 0, None, False),
+    "limit": ("i", 1, None, False),
+    "verify": ("i", 0, None, False),
+    "max_samples": ("i", 0, None, False),
+    "nshift": ("i", 1, None, False),
+    "norient": ("i", 1, None, False),
+    "window": ("i", 1, None, False),
+    "naz": ("i", 1, None, False),
+    "nsrc": ("i", 1, None, False),
+    "n": ("i", 1, None, False),
+    "modulation_warmup": ("i", 0, None, False),
+    "ramp_windows": ("i", 0, None, False),
+    "noise": ("f", 0.0, None, False),
+    "beta": ("f", 0.0, None, True),
+    "gamma": ("f", 0.0, None, True),
+    "lr": ("f", 0.0, None, True),
+    "lr_location": ("f", 0.0, None, False),
+    "lr_localizer": ("f", 0.0, None, True),
+    "lr_modulation": ("f", 0.0, None, True),
+    "spacing": ("f", 0.0, None, True),
+    "duration": ("f", 0.0, 3600.0, True),
+    "fs": ("f", 0.0, None, True),
+    "c": ("f", 0.0, None, True),
+    "height": ("f", 0.0, None, True),
+    "speaker_height": ("f", 0.0, None, True),
+    "full_scale": ("f", 0.0, None, True),
+    "fmax": ("f", 0.0, None, True),
+    "dt": ("f", 0.0, 0.01, True),
+    "control_rate": ("f", 0.0, None, True),
+    "fix_latency": ("f", 0.0, None, False),
+    "phase_jitter": ("f", 0.0, None, False),
+    "time_jitter": ("f", 0.0, None, False),
+    "rate_limit": ("f", 0.0, None, True),
+    "accel_limit": ("f", 0.0, None, True),
+    "time_budget": ("f", 0.0, None, False),
+}
+
+
+def _option_names(parser: argparse.ArgumentParser) -> dict[str, str]:
+    """dest -> the option string a user types (the longest), over sub-action parsers."""
+    names: dict[str, str] = {}
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sp in action.choices.values():
+                names.update(_option_names(sp))
+        elif action.option_strings:
+            names.setdefault(action.dest, max(action.option_strings, key=len))
+    return names
+
+
+def check_value(dest: str, value, option: str):
+    """The checked value of option `dest` (None passes: an unset optional option)."""
+    if value is None or isinstance(value, bool):
+        return value
+    rule = RULES.get(dest)
+    if rule is None:
+        if isinstance(value, float) and not math.isfinite(value):
+            raise errors.UserError(f"{option} must be finite, got {value!r}")
+        if isinstance(value, tuple | list):
+            for v in value:
+                if isinstance(v, float) and not math.isfinite(v):
+                    raise errors.UserError(f"{option} must be finite numbers, got {value!r}")
+        return value
+    kind, lo, hi, lo_open = rule
+    if kind == "i":
+        return errors.integer(value, option, lo=lo, hi=hi)
+    return errors.number(value, option, lo=lo, hi=hi, lo_open=lo_open)
+
+
+def check_args(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """Check every parsed argument of a subcommand (see the module docstring); raises
+    UserError naming the first bad option."""
+    names = _option_names(parser)
+    for dest, value in vars(args).items():
+        if dest not in names:
+            continue
+        check_value(dest, value, names[dest])
+    dev = getattr(args, "device", None)
+    if isinstance(dev, str) and "device" in names:
+        errors.device(dev, names["device"])
