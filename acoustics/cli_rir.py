@@ -15,6 +15,9 @@ import numpy as np
 
 from dronesim.constants import C_SOUND, FS
 
+MIN_DISTANCE = 1e-3
+"""Closest source-microphone distance [m] `rir` accepts (the direct path is 1/(4πd))."""
+
 
 def _point(text: str) -> np.ndarray:
     try:
@@ -23,6 +26,8 @@ def _point(text: str) -> np.ndarray:
         raise argparse.ArgumentTypeError(f"expected x,y,z in metres, got {text!r}") from None
     if p.shape != (3,):
         raise argparse.ArgumentTypeError(f"expected 3 comma-separated numbers, got {text!r}")
+    if not np.isfinite(p).all():
+        raise argparse.ArgumentTypeError(f"expected finite x,y,z in metres, got {text!r}")
     return p
 
 
@@ -51,9 +56,17 @@ def run(args: argparse.Namespace) -> int:
     room = load_room(args.room)
     check_inside(room, args.src, "source")
     check_inside(room, args.mic, "microphone")
+    d = float(np.linalg.norm(np.asarray(args.src) - np.asarray(args.mic)))
+    if d < MIN_DISTANCE:
+        raise ValueError(
+            f"--src and --mic are {d:.3g} m apart: the direct path 1/(4πd) needs at least "
+            f"{MIN_DISTANCE} m"
+        )
     h = rir(
         room, args.src, args.mic, args.order, fs=args.fs, n=args.n, c=args.c, device=args.device
     )
+    if not np.isfinite(h).all():
+        raise ValueError("the RIR is not finite (source or microphone on a wall?)")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     np.save(args.out, h)
     cfg = {

@@ -70,6 +70,13 @@ def run(args: argparse.Namespace) -> int:
     from .sources import default_harmonics, fit_source_model, save_source_model
 
     rec = load_recording(args.recording)
+    p = np.asarray(rec.pressure)
+    if not np.isfinite(p).all():
+        raise ValueError(f"recording {args.recording}: the pressure holds NaN or infinite samples")
+    if not np.any(p):
+        raise ValueError(
+            f"recording {args.recording} is silent (every sample 0): there is no rotor to fit"
+        )
     if args.fit_elevation_max is not None:
         pos = rec.positions
         el = np.rad2deg(np.arcsin(pos[:, 2] / np.linalg.norm(pos, axis=1)))
@@ -89,8 +96,13 @@ def run(args: argparse.Namespace) -> int:
     report["command"] = vars(args)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
+    if not all(np.isfinite(np.asarray(v, dtype=float)).all() for v in (model.amps, model.phases)):
+        raise ValueError(f"the fit of {args.recording} diverged (non-finite source model)")
     save_source_model(model, out, report)
-    out.with_suffix(".json").write_text(json.dumps(report, indent=1, default=str))
+    from dronesim.errors import json_text
+
+    report = json.loads(json.dumps(report, default=str))
+    out.with_suffix(".json").write_text(json_text(report, str(out.with_suffix(".json")), 1))
     print(
         f"fit {args.nsrc} sources, {len(model.harmonics)} harmonics, "
         f"{report['lbfgs_iterations']} L-BFGS iterations: held-out error "

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from attacks.localizer import Localizer, LocalizerConfig
-from dronesim.errors import CheckpointError, UserError
+from dronesim.errors import CheckpointError, MissingFileError, UserError
 
 FORMAT = "dronesim-localizer/1"
 """Checkpoint format tag; bumped when the layout changes."""
@@ -111,7 +111,7 @@ def trained_room_digest(meta: CheckpointMeta) -> str | None:
     return room_digest(load_room(meta.room)) if meta.room in BUILTIN_ROOMS else None
 
 
-def check_room(meta: CheckpointMeta, room, path="checkpoint") -> None:
+def check_room(meta: CheckpointMeta, room, path="checkpoint", poses: bool = True) -> None:
     """Refuse a checkpoint trained for another room: name, geometry and acoustics
     (`room_digest`), and the pose grid it was trained on (`pose_digest` of the room's grid
     at the checkpoint's spacing and orientations)."""
@@ -127,10 +127,12 @@ def check_room(meta: CheckpointMeta, room, path="checkpoint") -> None:
             f"{path} was trained for another room {meta.room!r} (its geometry or absorption "
             f"differ from this room file's)"
         )
+    if not poses:  # a use without the pose grid (flight) checks the room only
+        return
     from acoustics.rooms import pose_grid
 
-    poses = np.asarray(pose_grid(room, spacing=meta.spacing, norient=meta.norient))
-    if pose_digest(poses) != meta.pose_digest:
+    grid = np.asarray(pose_grid(room, spacing=meta.spacing, norient=meta.norient))
+    if pose_digest(grid) != meta.pose_digest:
         raise UserError(
             f"{path}: the pose grid of room {room.name!r} differs from the one the model was "
             f"trained on (spacing {meta.spacing} m, {meta.norient} orientations)"
@@ -190,7 +192,7 @@ def read_checkpoint(path: str | os.PathLike, map_location: str = "cpu") -> dict:
     if path.is_dir():
         raise CheckpointError(f"{path}: a directory, not a checkpoint file")
     if not path.is_file():
-        raise CheckpointError(f"{path}: no such checkpoint file")
+        raise MissingFileError(f"{path}: no such checkpoint file")
     if path.stat().st_size == 0:
         raise CheckpointError(f"{path}: not a dronesim checkpoint (empty file)")
     try:
@@ -203,7 +205,7 @@ def read_checkpoint(path: str | os.PathLike, map_location: str = "cpu") -> dict:
             f"{path}: not a dronesim checkpoint ({type(exc).__name__}: {first[:120]})"
         ) from None
     if not isinstance(obj, dict) or obj.get("format") != FORMAT:
-        raise CheckpointError(f"{path}: not a dronesim checkpoint (no {FORMAT} format tag)")
+        raise CheckpointError(f"{path}: not a dronesim checkpoint (not a {FORMAT} checkpoint)")
     for key in ("config", "meta", "state_dict", "amplitudes"):
         if key not in obj:
             raise CheckpointError(f"{path}: not a dronesim checkpoint (no {key!r} entry)")
@@ -251,12 +253,13 @@ def load_checkpoint(
     mic_array: np.ndarray | None = None,
     window: int | None = None,
     device: str = "cpu",
+    check_poses: bool = True,
 ) -> tuple[Localizer, CheckpointMeta, torch.Tensor]:
     """Load (model in eval mode, meta, amplitudes (4, 10) float64 [rad]); refuse a
     checkpoint made for another room, microphone array or window (whichever are given).
     `room` is a name (compared with the checkpoint's) or a `Room` (then also its geometry,
-    acoustics and pose grid: `check_room`). A file that is not a checkpoint raises
-    `dronesim.errors.CheckpointError` naming it."""
+    acoustics and, with `check_poses`, pose grid: `check_room`). A file that is not a
+    checkpoint raises `dronesim.errors.CheckpointError` naming it."""
 
     obj = read_checkpoint(path)
     try:
@@ -265,7 +268,7 @@ def load_checkpoint(
     except (KeyError, TypeError, ValueError) as exc:
         raise CheckpointError(f"{path}: not a dronesim checkpoint (bad metadata: {exc})") from None
     if room is not None and not isinstance(room, str):
-        check_room(meta, room, path)
+        check_room(meta, room, path, poses=check_poses)
         room = room.name
     check_meta(meta, room=room, mic_array=mic_array, window=window)
     if cfg.window != meta.window:

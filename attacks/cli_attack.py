@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -71,12 +70,30 @@ class AttackInputs:
 
 
 def parse_xy(text: str) -> tuple[float, float]:
-    """'x,y' -> (x, y) floats, with a clear error."""
+    """'x,y' -> (x, y) finite floats, with a clear error."""
     try:
         x, y = (float(v) for v in text.split(","))
     except ValueError as exc:
         raise ValueError(f"expected 'x,y' in metres, got {text!r}") from exc
+    if not (math.isfinite(x) and math.isfinite(y)):
+        raise ValueError(f"expected finite 'x,y' in metres, got {text!r}")
     return x, y
+
+
+def check_target(target, inputs: AttackInputs, height: float) -> None:
+    """Refuse a --target (x, y) [m] outside the room (its floor polygon, or the bbox when
+    the room has no SDF)."""
+    if target is None:
+        return
+    from dronesim.errors import UserError
+
+    (x0, y0), (x1, y1) = inputs.bbox
+    x, y = target
+    outside = not (x0 <= x <= x1 and y0 <= y <= y1)
+    if not outside and inputs.sdf is not None:
+        outside = float(inputs.sdf(torch.tensor([x, y, height], dtype=torch.float64))) >= 0
+    if outside:
+        raise UserError(f"--target {x:g},{y:g} is outside the room {inputs.room!r}")
 
 
 def scale_xy(xy, bbox) -> tuple[float, float]:
@@ -277,9 +294,10 @@ def config_from_args(args, beta: float, gamma: float, inputs: AttackInputs, **ov
 
 
 def _write_json_atomic(path: Path, obj) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2, default=_json_default))
-    os.replace(tmp, path)
+    """JSON, atomically, never NaN or Infinity (`dronesim.errors.write_json`)."""
+    from dronesim.errors import write_json
+
+    write_json(path, json.loads(json.dumps(obj, default=_json_default)))
 
 
 def _json_default(o):
@@ -508,6 +526,7 @@ def run(args) -> int:
                 f"this one is --basis {args.basis}"
             )
     inputs = load_inputs(args)
+    check_target(args.target, inputs, args.speaker_height)
     cfg = config_from_args(args, args.beta, args.gamma, inputs)
     summary = run_attack(inputs, cfg, Path(args.out), device=args.device, warm_start=warm)
     meta = {

@@ -22,10 +22,12 @@ from attacks.cli_attack import (
     _write_json_atomic,
     add_attack_arguments,
     add_data_arguments,
+    check_target,
     config_from_args,
     load_inputs,
     run_attack,
 )
+from dronesim.errors import read_json
 
 BETAS = (0.01, 0.1, 0.5, 1.0)
 """The paper's amplitude bounds (§4.1)."""
@@ -102,7 +104,10 @@ def run_cells(
         key = cell_key(*cell)
         path = cdir / f"{key}.json"
         if path.exists():
-            results[key] = json.loads(path.read_text())
+            # A cell file that is unreadable (not JSON, edited, another grid's) stops the
+            # grid naming the file; delete it to rerun that cell.
+            got = read_json(path, "an attack-grid cell result", ("attacked_rms", "clean_rms"))
+            results[key] = got
             continue
         summary = run_cell(cell) | {"cell": list(cell), "key": key}
         _write_json_atomic(path, summary)
@@ -243,6 +248,7 @@ def run(args) -> int:
     if bad or not locations:
         raise ValueError(f"--locations takes fixed and/or optimized, got {args.locations!r}")
     inputs = load_inputs(args)
+    check_target(args.target, inputs, args.speaker_height)
     out = Path(args.out)
     # The paper's recovered table: the defense is applied to the attack found without it
     # (attackers that know the defense are `dronesim defend --knowing`).

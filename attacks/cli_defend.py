@@ -37,6 +37,7 @@ from attacks.defense import (
 )
 from attacks.pgd import perturbations, rms_error, transfer_on_grid
 from dronesim.constants import FS, P
+from dronesim.errors import UserError, read_json
 
 
 def add_arguments(p) -> None:
@@ -62,6 +63,19 @@ def add_arguments(p) -> None:
     p.add_argument("--out", required=True)
 
 
+def on_model_device(model: torch.nn.Module):
+    """`model` as a function of CPU tensors: the inputs (windows (B, nmic, window), yaw (B,))
+    go to the model's device, the predictions (B, 2) come back to the CPU. The defense
+    works on the CPU windows of `load_inputs` while `--device cuda` put the localizer on
+    the GPU (its input_norm statistics then live there). Differentiable."""
+    dev = next(model.parameters()).device
+
+    def call(x: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:
+        return model(x.to(dev), yaw.to(dev)).cpu()
+
+    return call
+
+
 def defend(
     inputs,
     a: torch.Tensor,
@@ -83,6 +97,7 @@ def defend(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     N, M, n = inputs.clean.shape
+    model = on_model_device(inputs.model)
     a = a.reshape(-1, a.shape[-1])[:1]  # slot 0: a steady attacker plays one signal
     b = None if b is None else b.reshape(-1, b.shape[-1])[:1]
     H = transfer_on_grid(inputs.transfer, N, torch.tensor(speaker, dtype=torch.float64))
@@ -103,9 +118,9 @@ def defend(
                 rec = (c + sig) if sync else paper_defense_map(c, sig[None])
                 latency = float(period)
                 delta.append(sig[..., 0] if not sync else torch.zeros_like(sig[..., 0]))
-            preds["clean"].append(inputs.model(c, inputs.yaw[sl]))
-            preds["attacked"].append(inputs.model(c + sig, inputs.yaw[sl]))
-            preds["recovered"].append(inputs.model(rec, inputs.yaw[sl]))
+            preds["clean"].append(model(c, inputs.yaw[sl]))
+            preds["attacked"].append(model(c + sig, inputs.yaw[sl]))
+            preds["recovered"].append(model(rec, inputs.yaw[sl]))
             sig_err.append(((rec - c) ** 2).sum())
             sig_ref.append((c**2).sum())
         if method == "paper":
@@ -136,7 +151,7 @@ def defend(
     if method == "paper":
         summary["verify_literal_loop_max_dev"] = verify_dev
         dl = torch.cat(delta)
-        du = delta_uncertainty(inputs.model, inputs.clean, inputs.yaw, dl, batch_size=batch_size)
+        du = delta_uncertainty(model, inputs.clean, inputs.yaw, dl, batch_size=batch_size)
         np.savez(out / "delta.npz", poses=inputs.poses, delta=dl.numpy(), **du)
         summary["delta_abs_max"] = float(dl.abs().max())
         summary["delta_paper_product_max"] = float(du["paper_product"].max())
@@ -164,14 +179,29 @@ def run(args) -> int:
     for f in ("inputs.json", "amplitudes.json", "summary.json"):
         if not (adir / f).exists():
             raise FileNotFoundError(f"{adir / f} missing: not a `dronesim attack` directory")
-    meta = json.loads((adir / "inputs.json").read_text())
-    amps = json.loads((adir / "amplitudes.json").read_text())
-    speaker = np.asarray(json.loads((adir / "summary.json").read_text())["speaker"])
+    what = "a `dronesim attack` directory's"
+    meta = read_json(
+        adir / "inputs.json",
+        f"{what} inputs",
+        ("model", "room", "order", "spacing", "norient", "split", "max_samples", "speaker_height"),
+    )
+    amps = read_json(adir / "amplitudes.json", f"{what} amplitudes", ("a", "b"))
+    summary = read_json(adir / "summary.json", f"{what} summary", ("speaker",))
+    try:
+        speaker = np.asarray(summary["speaker"], dtype=np.float64).reshape(3)
+        a = torch.tensor(amps["a"], dtype=torch.float64)
+        b = None if amps["b"] is None else torch.tensor(amps["b"], dtype=torch.float64)
+    except (TypeError, ValueError, RuntimeError) as exc:
+        raise UserError(f"{adir}: malformed speaker or amplitudes ({exc})") from None
+    if not (np.isfinite(speaker).all() and torch.isfinite(a).all()):
+        raise UserError(f"{adir}: the speaker position or amplitudes are not finite")
+    if b is not None and not torch.isfinite(b).all():
+        raise UserError(f"{adir}: the amplitudes are not finite")
     ns = argparse.Namespace(**meta, device=args.device)
     inputs = load_inputs(ns)
     dt = inputs.clean.dtype
-    a = torch.tensor(amps["a"], dtype=dt)
-    b = None if amps["b"] is None else torch.tensor(amps["b"], dtype=dt)
+    a = a.to(dt)
+    b = None if b is None else b.to(dt)
     s = defend(
         inputs,
         a,

@@ -56,7 +56,11 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--phase-jitter must be finite and >= 0 samples, got {args.phase_jitter}")
     room = load_room(args.room)
     model, meta, amplitudes = load_checkpoint(
-        args.model, room=room, mic_array=default_mic_array(), device=args.device
+        args.model,
+        room=room,
+        mic_array=default_mic_array(),
+        device=args.device,
+        check_poses=False,  # checked below on build_poses' grid
     )
     # The split settings travel in every checkpoint train() writes (model.pt included).
     extra = read_checkpoint(args.model).get("extra") or {}

@@ -12,7 +12,6 @@ window)` differentiable in the amplitudes; `build_signal_source` makes the real 
 
 import csv
 import importlib
-import json
 import math
 import os
 import random
@@ -33,6 +32,7 @@ from attacks.checkpoint import (
 from attacks.evaluate import SignalSource, forward_poses, scale_xy, scaled_rms
 from attacks.localizer import Localizer, LocalizerConfig
 from dronesim.constants import FS, MIC_RADIUS, NMIC, NMOD, NROTOR, OMEGA, WINDOW, P
+from dronesim.errors import write_json
 
 THRUST_RIPPLE_MAX = 0.25
 """Largest relative thrust deviation per rotor, as in dronesim.feasibility (thrust ∝ speed²)."""
@@ -570,6 +570,8 @@ def train(
     train_idx = torch.as_tensor(splits["train"], device=device)
     val_idx = torch.as_tensor(splits["val"], device=device)
     ckpt_path = out / "checkpoint.pt"
+    for stale in out.glob("*.tmp"):  # a job killed mid-write (SIGKILL runs no cleanup)
+        stale.unlink(missing_ok=True)
 
     _seed_all(cfg.seed)
     model = Localizer(loc_cfg).to(device=device, dtype=dtype)
@@ -744,14 +746,9 @@ def train(
         },
         "flight_check": fly_check(amp.numpy()) if fly_check is not None else {"status": "not run"},
     }
-    (out / "config.json").write_text(
-        json.dumps(
-            {"localizer": loc_cfg.to_dict(), "train": cfg.to_dict(), "meta": meta.to_dict()},
-            indent=2,
-        )
-        + "\n"
-    )
-    (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
+    config = {"localizer": loc_cfg.to_dict(), "train": cfg.to_dict(), "meta": meta.to_dict()}
+    write_json(out / "config.json", config)
+    write_json(out / "report.json", report, nonfinite="null")  # NaN: an empty split
     say(
         f"done: soft modulation limits (φ', φ'') {'met' if analytic_ok else 'exceeded'}; "
         f"flight check: {report['flight_check']['status']}"

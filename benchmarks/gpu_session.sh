@@ -15,7 +15,7 @@ run() {  # run NAME SECONDS CMD...: one benchmark, its output in $OUT/NAME.txt
   echo "=== $name: $*" | tee "$OUT/$name.txt"
   timeout "$secs" "$@" 2>&1 | grep -v "^Module \|took .* ms" | tee -a "$OUT/$name.txt"
 }
-run tests 100 python3 -m pytest -q -p no:cacheprovider tests/test_synth_cuda.py \
+run tests 100 python3 -m pytest -q -p no:cacheprovider tests/test_synth_cuda.py tests/test_defend_cuda.py \
   tests/test_localizer_train.py -k "cuda or CUDA"
 run acoustics 75 python3 -P benchmarks/acoustics.py --device cuda --batch 512 --nbatch 5 --no-pra \
   --out "$OUT/acoustics.json"

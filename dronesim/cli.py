@@ -60,6 +60,13 @@ def _available() -> dict[str, tuple[str, str]]:
     return out
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """argparse with one-line errors (no usage block): `PROG: error: MESSAGE`, exit 2."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {' '.join(message.split())} (see --help)\n")
+
+
 def _add_force(p: argparse.ArgumentParser) -> None:
     """--force on every parser (and sub-action parser) that takes --out."""
     for action in p._actions:
@@ -108,7 +115,7 @@ class _Failed(Exception):
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     cmds = _available()
-    parser = argparse.ArgumentParser(prog="dronesim", description=__doc__.splitlines()[0])
+    parser = OneLineParser(prog="dronesim", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     if argv and argv[0] in cmds:
         name = argv[0]

@@ -11,13 +11,14 @@ runs the delineation on each window. See docs/closed-loop.md.
 """
 
 import argparse
-import json
 from pathlib import Path
 
 import numpy as np
 
 from dronesim.cli import CLIError
 from dronesim.constants import FLIGHT_HEIGHT
+from dronesim.errors import write_json
+from dronesim.validate import check_schedule
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -146,7 +147,25 @@ def _load_room(name: str):
         from acoustics.rooms import load_room
     except ImportError:
         raise CLIError("--room needs acoustics.rooms.load_room, which this install lacks") from None
-    return load_room(name)
+    room = load_room(name)
+    check_flight_room(room)
+    return room
+
+
+MIN_ROOM = 0.5
+"""Smallest floor extent and height [m] of a room `fly` accepts: the quadrotor spans about
+0.3 m between rotor tips, and a smaller room cannot hold it (a 1 µm room was accepted)."""
+
+
+def check_flight_room(room) -> None:
+    """Refuse a room too small to fly in (MIN_ROOM) or too low for the flight height."""
+    floor = np.asarray(room.floor, dtype=float)
+    ext = floor.max(axis=0) - floor.min(axis=0)
+    if float(ext.min()) < MIN_ROOM or room.height < MIN_ROOM:
+        raise CLIError(
+            f"--room {room.name!r} is too small to fly in ({ext[0]:.3g} x {ext[1]:.3g} x "
+            f"{room.height:.3g} m; each side must be >= {MIN_ROOM} m)"
+        )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -164,6 +183,7 @@ def run(args: argparse.Namespace) -> int:
     if acoustic:
         return _run_acoustic(args)
     sched = load_schedule(args.schedule or "none")
+    check_schedule(sched, f"--schedule {args.schedule}", args.duration)
     room = _load_room(args.room) if args.room else None
     if args.start is not None:
         start = _point(args.start, "--start")
@@ -202,7 +222,7 @@ def run(args: argparse.Namespace) -> int:
     summary["config"] = log.meta
     if room is not None:
         summary["room"] = room.name
-    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    write_json(out / "summary.json", summary, indent=1)
     if not args.no_plots:
         from dronesim.plots import plot_episode
 
@@ -255,11 +275,14 @@ def _run_acoustic(args: argparse.Namespace) -> int:
         raise CLIError(f"checkpoint not found: {args.model}")
     room_name = args.room or read_checkpoint(args.model)["meta"]["room"]
     room = _load_room(room_name)
-    model, meta, amps = load_checkpoint(args.model, room=room, mic_array=default_mic_array())
+    model, meta, amps = load_checkpoint(
+        args.model, room=room, mic_array=default_mic_array(), check_poses=False
+    )
     order = meta.order if args.order is None else int(args.order)
     if not 0 <= order <= 10:
         raise CLIError(f"--order must be in [0, 10], got {order}")
     sched = SineSchedule(amps.numpy()) if args.schedule is None else load_schedule(args.schedule)
+    check_schedule(sched, f"--schedule {args.schedule or '(the model)'}", args.duration)
     nwin = int(np.floor(args.duration / WINDOW_S + 1e-9))
     if nwin < 1:
         raise CLIError(f"--duration must cover at least one window ({WINDOW_S} s)")
@@ -331,7 +354,7 @@ def _run_acoustic(args: argparse.Namespace) -> int:
     }  # fmt: skip
     if attack is not None:
         summary["speaker"] = attack.speaker.tolist()
-    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    write_json(out / "summary.json", summary, indent=1)
     if not args.no_plots:
         from dronesim.plots import plot_episode
 

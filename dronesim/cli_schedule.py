@@ -3,8 +3,10 @@
 
 import argparse
 import json
+from pathlib import Path
 
 from dronesim.cli import CLIError
+from dronesim.validate import check_schedule
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -27,7 +29,12 @@ def run(args: argparse.Namespace) -> int:
 
     if args.action is None:
         raise CLIError("schedule needs an action: check or show")
+    if Path(args.schedule).is_dir():
+        raise CLIError(f"schedule {args.schedule} is a directory, not a schedule file")
     sch = load_schedule(args.schedule)
+    check_schedule(
+        sch, f"schedule {args.schedule}", args.duration if args.action == "check" else None
+    )
     if args.action == "show":
         print(json.dumps(sch.to_dict()))
         if args.save:

@@ -21,6 +21,10 @@ class CheckpointError(UserError):
     """A file that is not a readable dronesim checkpoint."""
 
 
+class MissingFileError(UserError, FileNotFoundError):
+    """A file the user named does not exist (also a FileNotFoundError)."""
+
+
 def number(
     value,
     option: str,
@@ -124,19 +128,36 @@ def _nonfinite_path(obj, where: str = "") -> str | None:
     return None
 
 
-def json_text(obj, what: str = "output", indent: int | None = 2) -> str:
-    """`json.dumps` that refuses NaN and Infinity (not JSON) with a UserError naming the key;
-    numpy scalars and arrays become plain numbers and lists."""
+def _nulled(obj):
+    """A copy of a JSON-like object with every NaN/Infinity float replaced by None."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _nulled(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_nulled(v) for v in obj]
+    return obj
+
+
+def json_text(obj, what: str = "output", indent: int | None = 2, nonfinite: str = "error") -> str:
+    """`json.dumps` that never writes NaN or Infinity (not JSON): `nonfinite="error"`
+    refuses them with a UserError naming the key, "null" writes null (for values that mean
+    "not available", e.g. the validation error of an empty split). numpy scalars and arrays
+    become plain numbers and lists."""
 
     def default(o):
         if hasattr(o, "tolist"):
             return o.tolist()
         raise TypeError(f"{type(o).__name__} is not JSON serializable")
 
+    if nonfinite not in ("error", "null"):
+        raise ValueError(f"nonfinite must be 'error' or 'null', got {nonfinite!r}")
     try:
         return json.dumps(obj, indent=indent, allow_nan=False, default=default)
     except ValueError:
         plain = json.loads(json.dumps(obj, default=default))
+        if nonfinite == "null":
+            return json.dumps(_nulled(plain), indent=indent, allow_nan=False)
         where = _nonfinite_path(plain)
         raise UserError(
             f"{what}: result {where} is not finite (NaN or infinite); the inputs are out of "
@@ -144,11 +165,11 @@ def json_text(obj, what: str = "output", indent: int | None = 2) -> str:
         ) from None
 
 
-def write_json(path, obj, indent: int | None = 2) -> None:
+def write_json(path, obj, indent: int | None = 2, nonfinite: str = "error") -> None:
     """Write `obj` as JSON to `path` atomically (temporary file, then os.replace); NaN and
-    Infinity are refused (`json_text`)."""
+    Infinity are refused or written as null (`json_text`)."""
     path = Path(path)
-    text = json_text(obj, str(path), indent) + "\n"
+    text = json_text(obj, str(path), indent, nonfinite) + "\n"
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
         tmp.write_text(text)
@@ -156,3 +177,27 @@ def write_json(path, obj, indent: int | None = 2) -> None:
     finally:
         if tmp.exists():
             tmp.unlink()
+
+
+def read_json(path, what: str = "file", keys: tuple[str, ...] = ()) -> dict:
+    """The JSON object in `path`, or a UserError naming the file: missing, unreadable, not
+    JSON, not an object, or without one of `keys`. `what` says what the file should be."""
+    path = Path(path)
+    if path.is_dir():
+        raise UserError(f"{path} is a directory, not {what}")
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise UserError(f"{path} missing ({what})") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise UserError(f"{path}: cannot read {what} ({exc})") from None
+    try:
+        obj = json.loads(text)
+    except ValueError as exc:
+        raise UserError(f"{path}: not valid JSON ({what}: {exc})") from None
+    if not isinstance(obj, dict):
+        raise UserError(f"{path}: {what} must be a JSON object")
+    missing = [k for k in keys if k not in obj]
+    if missing:
+        raise UserError(f"{path}: {what} lacks {', '.join(map(repr, missing))}")
+    return obj

@@ -130,6 +130,15 @@ def _describe(marker: dict | None) -> str:
     return f"results of another `dronesim {marker.get('command', '?')}` job"
 
 
+def _differences(have: dict | None, want: dict) -> str:
+    """' (other settings: a, b)' naming the job settings that differ, or ''."""
+    if not have or have.get("command") != want.get("command"):
+        return ""
+    a, b = have.get("job") or {}, want.get("job") or {}
+    diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+    return f" (other settings: {', '.join(diff)})" if diff else ""
+
+
 def _nonempty(out: Path) -> bool:
     return out.is_dir() and any(out.iterdir())
 
@@ -167,8 +176,9 @@ def staged(
                 if have != marker:
                     if not force:
                         raise UserError(
-                            f"{option} {out} holds {_describe(have)} (other settings); "
-                            f"pass --force to replace them or choose another {option}"
+                            f"{option} {out} holds {_describe(have)}{_differences(have, marker)}"
+                            f"; --resume continues only the same job: pass --force to replace "
+                            f"it or choose another {option}"
                         )
                     shutil.rmtree(out)
             out.mkdir(parents=True, exist_ok=True)

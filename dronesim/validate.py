@@ -110,3 +110,63 @@ def check_args(parser: argparse.ArgumentParser, args: argparse.Namespace) -> Non
     dev = getattr(args, "device", None)
     if isinstance(dev, str) and "device" in names:
         errors.device(dev, names["device"])
+
+
+MAX_PHASE = 1e6
+"""Largest |shaft-angle offset| [rad] a schedule may command (~1.6e5 revolutions): past it
+float64 angles lose the sub-sample resolution the acoustics needs, and e.g. `shift:1e300`
+would pass every feasibility bound with meaningless numbers."""
+
+
+MAX_PARAM = 1e6
+"""Largest |number| in a schedule's parameters (amplitudes [rad], shifts [samples], times
+[s], rates [Hz]): `shift:1e300` wraps to a meaningless angle that every bound accepts."""
+
+
+def _numbers(obj, where: str = ""):
+    """(key path, float) of every number in a JSON-like object."""
+    if isinstance(obj, bool):
+        return
+    if isinstance(obj, int | float):
+        yield where or "(value)", float(obj)
+    elif isinstance(obj, dict):
+        for k, v in obj.items():
+            yield from _numbers(v, f"{where}.{k}" if where else str(k))
+    elif isinstance(obj, list | tuple):
+        for i, v in enumerate(obj):
+            yield from _numbers(v, f"{where}[{i}]")
+
+
+def check_schedule(sch, what: str, duration: float | None = None, n: int = 4097) -> None:
+    """Refuse a schedule whose phase, rate or acceleration is not finite, or whose phase
+    offset exceeds MAX_PHASE, over [0, duration] (default: its natural duration, at most an
+    hour) on `n` points and at its natural end; `what` names it (option or file) in the
+    message."""
+    import numpy as np
+
+    for key, v in _numbers(sch.to_dict()):
+        if not math.isfinite(v) or abs(v) > MAX_PARAM:
+            raise errors.UserError(
+                f"{what}: schedule parameter {key} = {v:g} is out of range "
+                f"(finite, |value| <= {MAX_PARAM:g})"
+            )
+    try:
+        nat = sch.natural_duration
+        nat = float(nat() if callable(nat) else nat)
+    except (ArithmeticError, ValueError):
+        nat = float("nan")
+    if not math.isfinite(nat) or nat < 0:
+        raise errors.UserError(f"{what}: the schedule's duration is not finite ({nat!r})")
+    t_end = nat if duration is None else float(duration)
+    # The checked span, and the schedule's own end (where e.g. a shift is complete).
+    t = np.r_[np.linspace(0.0, min(max(t_end, 1e-3), 3600.0), n), nat]
+    with np.errstate(all="ignore"):
+        for name, fn in (("phase", sch.phase), ("rate", sch.rate), ("acceleration", sch.accel)):
+            v = np.asarray(fn(t), dtype=np.float64)
+            if not np.isfinite(v).all():
+                raise errors.UserError(f"{what}: the schedule's {name} is not finite")
+            if name == "phase" and np.abs(v).max() > MAX_PHASE:
+                raise errors.UserError(
+                    f"{what}: the schedule's phase offset reaches {np.abs(v).max():.3g} rad "
+                    f"(more than {MAX_PHASE:g} rad)"
+                )

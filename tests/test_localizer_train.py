@@ -545,14 +545,16 @@ def test_cli_train_then_evaluate(tmp_path, fixture_cli, capsys):
     )
     summary = json.loads((ev / "summary.json").read_text())
     assert {"rms_mean", "rms_std", "n"} <= set(summary) and summary["n"] > 0
-    # Evaluating again reproduces the recorded error exactly.
-    assert (
-        main(["evaluate", "--model", str(out / "model.pt"), "--room", "box", "--out", str(ev)]) == 0
-    )
+    # A second evaluation into the same --out is refused (it would overwrite the first)...
+    again = ["evaluate", "--model", str(out / "model.pt"), "--room", "box", "--out", str(ev)]
+    assert main(again) == 2
+    assert "--force" in capsys.readouterr().err
+    # ... unless --force; it reproduces the recorded error exactly.
+    assert main(again + ["--force"]) == 0
     assert json.loads((ev / "summary.json").read_text())["rms_mean"] == summary["rms_mean"]
     capsys.readouterr()
     assert (
-        main(["evaluate", "--model", str(out / "model.pt"), "--room", "office", "--out", str(ev)])
+        main(["evaluate", "--model", str(out / "model.pt"), "--room", "office", "--out", f"{ev}2"])
         == 2
     )
     assert "trained for room 'box', not 'office'" in capsys.readouterr().err
