@@ -1,7 +1,7 @@
 """Bad-input cases of every command, run as a user would (a fresh `python -m dronesim`
 process each), measured: exit status, stderr lines, traceback or not, output left behind.
 
-    PYTHONPATH=. python benchmarks/reliability.py --out docs/reliability_cases.md
+    PYTHONPATH=. python -m benchmarks.reliability --out docs/reliability_cases.md
 
 writes the markdown table that docs/reliability.md includes (and prints it). The same
 CASES run in-process in tests/test_reliability.py (exit 2, one line naming the option or

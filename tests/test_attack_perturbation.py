@@ -130,3 +130,21 @@ def test_peak_and_power_closed_form():
 def test_budget_scale_rejects_bad_shape():
     with pytest.raises(ValueError, match=r"\(N, M, n\)"):
         budget_scale(torch.zeros(8, 100))
+
+
+def test_budget_scale_takes_each_sample_peak_over_all_microphones():
+    """β's unit is half the mean over samples of the peak over microphones AND time: with
+    microphones of different levels (hand-built: sample i, mic m has amplitude c_i·(m+1)),
+    the peak of sample i is 8·c_i, not the mean of its per-mic peaks (4.5·c_i)."""
+    t = torch.arange(4096, dtype=torch.float64)
+    tone = torch.sin(2 * np.pi * 3 * REV_RATE * t / FS)
+    gains = torch.arange(1, 9, dtype=torch.float64)[:, None]  # mic m: (m + 1)
+    c = torch.tensor([1.0, 3.0])
+    clean = c[:, None, None] * gains[None] * tone[None, None]
+    sc = budget_scale(clean)
+    peak = float(tone.abs().max())
+    assert sc.clean_peak == pytest.approx(8 * peak * c.mean().item(), rel=1e-12)
+    assert sc.amplitude == pytest.approx(0.5 * 8 * peak * c.mean().item(), rel=1e-12)
+    # mean square over samples, mics and time: Σ c_i² (m+1)² / 2 averaged
+    ms = float((c[:, None] ** 2 * gains.T**2).mean()) * float((tone**2).mean())
+    assert sc.clean_power == pytest.approx(ms, rel=1e-12)

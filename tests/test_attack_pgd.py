@@ -202,3 +202,30 @@ def test_tiny_budget_attack_starts_and_stays_inside_it(setup):
     assert first == pytest.approx(INIT_BUDGET_FRACTION * 0.01, rel=1e-3)
     ev = evaluate(model, clean, yaw, truth, H, torch.tensor(res.a, dtype=clean.dtype), None, scale)
     assert ev["peak_beta_units"][0] <= 0.01 * (1 + 2 * SOFT_BUDGET_SLACK)
+
+
+def test_sign_step_moves_the_amplitudes_against_the_loss_gradient(setup):
+    """One signed-gradient step from a known start (init=...), by hand: a1 = a0 − lr·β·A·
+    sign(∂J/∂a) with J the attack loss (∓MSE + penalty, grad-checked above). The attacker's
+    objective −J must rise after that small step (first order); a reversed step (a0 + ...)
+    lowers it and lands elsewhere. The random start alone cannot pass this."""
+    model, clean, yaw, truth, mics, scale, spk, H = setup
+    cfg = PGDConfig(
+        beta=1.0, gamma=2.0, iterations=2, patience=5, batch_size=16, step="sign", lr=1e-3
+    )
+    K = H.shape[-1]
+    g = torch.Generator().manual_seed(4)
+    a0 = 0.05 * scale.amplitude * torch.randn(cfg.nslot, K, generator=g, dtype=torch.float64)
+    res = universal_pgd(model, clean, yaw, truth, H, scale, cfg, spk, init=(a0.numpy(), None))
+    assert res.history[1]["objective"] > res.history[0]["objective"]
+    a = a0.to(clean.dtype).clone().requires_grad_()
+    attack_loss(model, clean, yaw, truth, a, None, H, scale, cfg).backward()
+    grad = a.grad.double()
+    want = a0 - cfg.lr * cfg.beta * scale.amplitude * torch.sign(grad)
+    # Components whose gradient is well away from 0 (float32 batch sums could flip a sign
+    # at ~0): the step there is exactly the signed one.
+    sure = grad.abs() > 1e-3 * grad.abs().max()
+    assert sure.sum() > 0.5 * sure.numel()
+    step = cfg.lr * cfg.beta * scale.amplitude
+    got = torch.as_tensor(res.a)
+    torch.testing.assert_close(got[sure], want[sure], rtol=0, atol=1e-3 * step)
