@@ -64,6 +64,12 @@ CASES: list[tuple[str, str]] = [
         "fly --sensor acoustic --model {t}/random.pt --room room --out {t}/out",
         "random.pt: not a dronesim",
     ),
+    (
+        f"fly --sensor acoustic --model {MODEL} --room room --duration 3 "
+        f"--attack {{t}}/attack_nospk "
+        f"--out {{t}}/out",
+        "lacks 'speaker'",
+    ),
     ("fly --out {t}/afile", "is a file"),
     ("fly --control-rate 0 --out {t}/out", "--control-rate must be > 0"),
     ("fly --schedule shift:1e300 --duration 0.1 --out {t}/out", "j = 1e+300"),
@@ -112,6 +118,10 @@ def setup(t: Path) -> None:
     (bad / "inputs.json").write_text(json.dumps({"model": MODEL, "room": "room"}))
     (bad / "amplitudes.json").write_text(json.dumps({"a": [[0.0] * 10], "b": None}))
     (bad / "summary.json").write_text(json.dumps({"speaker": [2.5, 2.5, 0.3]}))
+    nospk = t / "attack_nospk"
+    nospk.mkdir(exist_ok=True)
+    (nospk / "amplitudes.json").write_text(json.dumps({"a": [0.0] * 10, "b": None}))
+    (nospk / "summary.json").write_text("{}")
     from acoustics.recording import Recording, write_recording
 
     n = 12000  # 1 s: the shortest recording `rotor fit` reads is 0.5 s

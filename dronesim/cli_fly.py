@@ -17,7 +17,7 @@ import numpy as np
 
 from dronesim.cli import CLIError
 from dronesim.constants import FLIGHT_HEIGHT
-from dronesim.errors import write_json
+from dronesim.errors import read_json, write_json
 from dronesim.validate import check_schedule
 
 
@@ -298,6 +298,9 @@ def _run_acoustic(args: argparse.Namespace) -> int:
         raise CLIError("--window-timing encoder reads the flown angles; commanded ones need clock")
     start, wps = _start_and_waypoints(args, room)
     cfg = EpisodeConfig(duration=args.duration, dt=args.dt, control_rate=args.control_rate)
+    if args.attack:  # name the file and key a broken attack directory lacks
+        read_json(Path(args.attack) / "amplitudes.json", "an attack's amplitudes", ("a",))
+        read_json(Path(args.attack) / "summary.json", "an attack's summary", ("speaker",))
     attack = load_attack(args.attack) if args.attack else None
     bbox = tuple(meta.bbox)
     target_m = None
