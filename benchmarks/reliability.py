@@ -1,9 +1,10 @@
 """Bad-input cases of every command, run as a user would (a fresh `python -m dronesim`
 process each), measured: exit status, stderr lines, traceback or not, output left behind.
 
-    PYTHONPATH=. python -m benchmarks.reliability --out docs/reliability_cases.md
+    PYTHONPATH=. python -m benchmarks.reliability --update docs/reliability.md
 
-writes the markdown table that docs/reliability.md includes (and prints it). The same
+rewrites the table between docs/reliability.md's `<!-- cases -->` markers (and prints it;
+`--out FILE` writes it alone). The same
 CASES run in-process in tests/test_reliability.py (exit 2, one line naming the option or
 file, no output left).
 """
@@ -167,6 +168,7 @@ def run_case(cmd: str, t: Path, timeout: float = 300.0) -> dict:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default=None, help="markdown table file")
+    ap.add_argument("--update", default=None, help="markdown file whose cases table to rewrite")
     args = ap.parse_args(argv)
     rows = []
     with tempfile.TemporaryDirectory() as d:
@@ -199,6 +201,13 @@ def main(argv=None) -> int:
     text = "\n".join(head + rows) + f"\n\n{npass} of {len(rows)} cases pass.\n"
     if args.out:
         Path(args.out).write_text(text)
+    if args.update:
+        doc = Path(args.update).read_text()
+        start, end = "<!-- cases -->\n", "<!-- /cases -->"
+        if start not in doc or end not in doc:
+            raise SystemExit(f"{args.update}: no {start.strip()} ... {end} markers")
+        head_, rest = doc.split(start, 1)
+        Path(args.update).write_text(head_ + start + text + rest[rest.index(end) :])
     print(f"{npass} of {len(rows)} cases pass")
     return 0 if npass == len(rows) else 1
 
