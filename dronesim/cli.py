@@ -48,6 +48,10 @@ OUTPUT_MODES: dict[str, str] = {
 }
 """How each writing command's --out is staged (`dronesim.outputs.staged`)."""
 
+ADOPT = {"train": "checkpoint.pt", "attack-grid": "cells"}
+"""The file that marks a results directory of these in-place jobs written before job
+markers existed (`dronesim.outputs.staged`'s `adopt`)."""
+
 JOB_IGNORE = {"out", "force", "resume", "device", "epochs", "time_budget", "command"}
 """Arguments that do not identify a job (a resumed train may raise --epochs)."""
 
@@ -97,7 +101,8 @@ def _run_staged(name: str, module, args: argparse.Namespace) -> int:
         return int(module.run(args) or 0)
     out = args.out
     try:
-        with staged(out, key, _job(args), mode=mode, force=getattr(args, "force", False)) as p:
+        force = getattr(args, "force", False)
+        with staged(out, key, _job(args), mode=mode, force=force, adopt=ADOPT.get(key)) as p:
             args.out = type(out)(p) if isinstance(out, Path) else str(p)
             rc = int(module.run(args) or 0)
             if rc != 0 and mode != "inplace":

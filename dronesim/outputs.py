@@ -152,10 +152,13 @@ def staged(
     mode: str = "dir",
     force: bool = False,
     option: str = "--out",
+    adopt: str | None = None,
 ) -> Iterator[Path]:
     """Context for a command writing `out`: yields the path the command should write to
     (a temporary for "dir"/"file", `out` itself for "inplace"); see the module docstring.
-    `job` (JSON-safe) identifies the job (compared for "inplace")."""
+    `job` (JSON-safe) identifies the job (compared for "inplace"). `adopt` ("inplace"): a
+    directory without a job marker that holds this file is taken as this command's, written
+    before markers existed (the command's own resume checks then decide)."""
     if mode not in ("dir", "file", "inplace"):
         raise ValueError(f"unknown output mode {mode!r}")
     out = Path(out)
@@ -173,7 +176,8 @@ def staged(
         if mode == "inplace":
             if _nonempty(out):
                 have = read_marker(out)
-                if have != marker:
+                legacy = have is None and adopt is not None and (out / adopt).exists()
+                if have != marker and not legacy:
                     if not force:
                         raise UserError(
                             f"{option} {out} holds {_describe(have)}{_differences(have, marker)}"

@@ -168,6 +168,17 @@ def test_inplace_refuses_another_job_and_continues_its_own(tmp_path):
             pass
     with outputs.staged(out, "train", {"seed": 1}, mode="inplace", force=True) as p:
         assert not (p / "checkpoint.pt").exists()
+    # A run from before job markers: adopted when it holds the command's own file.
+    old = tmp_path / "old"
+    old.mkdir()
+    (old / "checkpoint.pt").write_text("c")
+    with outputs.staged(old, "train", {}, mode="inplace", adopt="checkpoint.pt") as p:
+        assert (p / "checkpoint.pt").exists() and (p / outputs.MARKER).exists()
+    (tmp_path / "foreign").mkdir()
+    (tmp_path / "foreign" / "notes.txt").write_text("x")
+    with pytest.raises(errors.UserError, match="results of another job"):
+        with outputs.staged(tmp_path / "foreign", "train", {}, mode="inplace", adopt="x.pt"):
+            pass
 
 
 def test_stale_temporaries_and_locks_of_dead_jobs_are_cleaned(tmp_path):
