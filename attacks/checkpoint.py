@@ -185,9 +185,18 @@ def save_checkpoint(
     atomic_torch_save(obj, path)
 
 
+def _load_reason(exc: Exception) -> str:
+    """A short reason for a failed `torch.load` (its first sentence; never torch's advice to
+    pass weights_only=False, which must not be taken for a file that is not ours)."""
+    text = " ".join(str(exc).split())
+    if "Weights only load failed" in text or "weights_only" in text:
+        return f"{type(exc).__name__}: not a torch file of tensors and plain values"
+    first = text.split(". ")[0][:100] if text else "unreadable"
+    return f"{type(exc).__name__}: {first}"
+
+
 def read_checkpoint(path: str | os.PathLike, map_location: str = "cpu") -> dict:
     """The raw checkpoint dict (weights_only load), with its format checked."""
-
     path = Path(path)
     if path.is_dir():
         raise CheckpointError(f"{path}: a directory, not a checkpoint file")
@@ -198,12 +207,7 @@ def read_checkpoint(path: str | os.PathLike, map_location: str = "cpu") -> dict:
     try:
         obj = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as exc:  # torch raises many types for bad bytes; none is the user's bug
-        # The first line only: torch's advice to pass weights_only=False must not be taken
-        # for a file that is not ours.
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise CheckpointError(
-            f"{path}: not a dronesim checkpoint ({type(exc).__name__}: {first[:120]})"
-        ) from None
+        raise CheckpointError(f"{path}: not a dronesim checkpoint ({_load_reason(exc)})") from None
     if not isinstance(obj, dict) or obj.get("format") != FORMAT:
         raise CheckpointError(f"{path}: not a dronesim checkpoint (not a {FORMAT} checkpoint)")
     for key in ("config", "meta", "state_dict", "amplitudes"):
