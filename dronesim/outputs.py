@@ -139,6 +139,28 @@ def _differences(have: dict | None, want: dict) -> str:
     return f" (other settings: {', '.join(diff)})" if diff else ""
 
 
+TEXT_SUFFIXES = (".json", ".md", ".csv", ".txt")
+"""Outputs whose text may name the temporary path (configs, reports, logs)."""
+
+
+def _repoint(tmp: Path, staged_path: Path, final: Path) -> None:
+    """Replace the staged path by the final one in the text outputs under `tmp` (a saved
+    config or report names --out, or a file inside it, as the command saw it)."""
+    pairs = [(str(staged_path.resolve()), str(final.resolve())), (str(staged_path), str(final))]
+    for f in tmp.rglob("*"):
+        if f.suffix not in TEXT_SUFFIXES or not f.is_file():
+            continue
+        try:
+            text = f.read_text()
+        except (OSError, UnicodeDecodeError):
+            continue
+        new = text
+        for a, b in pairs:
+            new = new.replace(a, b)
+        if new != text:
+            f.write_text(new)
+
+
 def _nonempty(out: Path) -> bool:
     return out.is_dir() and any(out.iterdir())
 
@@ -202,10 +224,13 @@ def staged(
         try:
             if mode == "file":
                 yield tmp / out.name
+                _repoint(tmp, tmp / out.name, out)
+                _repoint(tmp, tmp, out.parent)  # files beside it (X.json)
                 for p in sorted(tmp.iterdir()):
                     os.replace(p, out.parent / p.name)
             else:
                 yield tmp
+                _repoint(tmp, tmp, out)
                 (tmp / MARKER).write_text(json.dumps(marker, indent=2) + "\n")
                 old = out.parent / f".{out.name}.old-{os.getpid()}"
                 if out.exists():

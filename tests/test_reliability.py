@@ -148,7 +148,10 @@ def test_staged_dir_moves_into_place_only_on_success(tmp_path):
     assert not out.exists() and not list(tmp_path.glob(".res.*"))
     with outputs.staged(out, "x", {"a": 1}) as p:
         (p / "done.txt").write_text("ok")
+        (p / "config.json").write_text(json.dumps({"model": str(p / "model.pt")}))
     assert (out / "done.txt").read_text() == "ok" and (out / outputs.MARKER).exists()
+    # a saved config names the final path, not the temporary one
+    assert json.loads((out / "config.json").read_text()) == {"model": str(out / "model.pt")}
     with pytest.raises(errors.UserError, match="already holds"):
         with outputs.staged(out, "x", {"a": 1}):
             pass
