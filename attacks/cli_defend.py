@@ -68,7 +68,8 @@ def on_model_device(model: torch.nn.Module):
     go to the model's device, the predictions (B, 2) come back to the CPU. The defense
     works on the CPU windows of `load_inputs` while `--device cuda` put the localizer on
     the GPU (its input_norm statistics then live there). Differentiable."""
-    dev = next(model.parameters()).device
+    tensors = [*model.parameters(), *model.buffers()]
+    dev = tensors[0].device if tensors else torch.device("cpu")
 
     def call(x: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:
         return model(x.to(dev), yaw.to(dev)).cpu()
