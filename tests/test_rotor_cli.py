@@ -66,7 +66,7 @@ def test_record_then_fit(tmp_path, capsys):
 
 def test_bad_record_arguments(capsys):
     assert cli_main(["rotor", "record", "--out", "/tmp/x", "--duration", "-1"]) == 2
-    assert "duration must be positive" in capsys.readouterr().err
+    assert "--duration must be > 0" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize(
