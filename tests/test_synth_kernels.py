@@ -8,7 +8,12 @@ from acoustics import propagate as pr
 from acoustics import synthesis as sy
 from acoustics.rooms import Room
 from acoustics.sources import RotorSourceModel
-from dronesim.constants import ROTOR_SPIN, SAMPLES_PER_REV
+from dronesim.constants import SAMPLES_PER_REV
+
+BASE_WORK_SPIN = (+1, -1, -1, +1)
+"""The rotors' spin signs of the base work (Serussi et al. 2024; assets/quadrotor.xml's
+notes): +1 = counter-clockwise seen from above. Typed here, not imported from the code
+under test, so a flipped constant there fails this reference."""
 
 # float64 sums of a few cosines of arguments up to ~1e3 rad: the argument carries
 # ~1e3·eps ≈ 2e-13 rad of rounding, times amplitudes O(1) and a few terms.
@@ -42,7 +47,7 @@ def test_source_signals_match_numpy_loop():
     for r in range(4):
         for q in range(nsrc):
             for t in range(theta.shape[1]):
-                psi = ROTOR_SPIN[r] * theta[r, t]
+                psi = BASE_WORK_SPIN[r] * theta[r, t]
                 ref[r * nsrc + q, t] = sum(
                     model.amps[q, h] * np.cos(model.harmonics[h] * psi + model.phases[q, h])
                     for h in range(model.harmonics.size)
