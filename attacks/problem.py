@@ -15,6 +15,7 @@ box, sqrt of the mean over samples and (x, y) of the squared error).
 from __future__ import annotations
 
 import json
+import math
 import os
 import time
 from collections.abc import Callable
@@ -77,12 +78,30 @@ class AttackInputs:
 
 
 def parse_xy(text: str) -> tuple[float, float]:
-    """'x,y' -> (x, y) floats, with a clear error."""
+    """'x,y' -> (x, y) finite floats, with a clear error."""
     try:
         x, y = (float(v) for v in text.split(","))
     except ValueError as exc:
         raise ValueError(f"expected 'x,y' in metres, got {text!r}") from exc
+    if not (math.isfinite(x) and math.isfinite(y)):
+        raise ValueError(f"expected finite 'x,y' in metres, got {text!r}")
     return x, y
+
+
+def check_target(target, inputs: AttackInputs, height: float, option: str = "--target") -> None:
+    """Refuse (`dronesim.errors.UserError`) a target (x, y) [m] outside the room of `inputs`
+    (its floor polygon through the SDF at `height` [m], or the bbox when it has no SDF)."""
+    if target is None:
+        return
+    from dronesim.errors import UserError
+
+    (x0, y0), (x1, y1) = inputs.bbox
+    x, y = target
+    outside = not (x0 <= x <= x1 and y0 <= y <= y1)
+    if not outside and inputs.sdf is not None:
+        outside = float(inputs.sdf(torch.tensor([x, y, height], dtype=torch.float64))) >= 0
+    if outside:
+        raise UserError(f"{option} {x:g},{y:g} is outside the room {inputs.room!r}")
 
 
 def scale_xy(xy, bbox) -> tuple[float, float]:
@@ -92,11 +111,11 @@ def scale_xy(xy, bbox) -> tuple[float, float]:
 
 
 def write_json_atomic(path: Path, obj) -> None:
-    """Write JSON through a temporary file and `os.replace` (never a half-written file)."""
-    path = Path(path)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2, default=_json_default))
-    os.replace(tmp, path)
+    """Write JSON through a temporary file and `os.replace` (never a half-written file),
+    never NaN or Infinity (`dronesim.errors.write_json`)."""
+    from dronesim.errors import write_json
+
+    write_json(path, json.loads(json.dumps(obj, default=_json_default)))
 
 
 def _json_default(o):
@@ -152,9 +171,11 @@ class TrainedLocalizer:
         return np.column_stack([x0 + uv[:, 0] * (x1 - x0), y0 + uv[:, 1] * (y1 - y0)])
 
 
-def load_localizer(path, room: str | None = None, device: str = "cpu") -> TrainedLocalizer:
-    """Load a localizer checkpoint (weights_only), frozen; refused (ValueError) when made for
-    another room (`room`, a name) or microphone array. FileNotFoundError when absent."""
+def load_localizer(path, room=None, device: str = "cpu") -> TrainedLocalizer:
+    """Load a localizer checkpoint (weights_only), frozen; refused (ValueError; a
+    `dronesim.errors.UserError`) when made for another room or microphone array. `room`: a
+    name (compared with the checkpoint's) or a Room (also its geometry, acoustics and pose
+    grid: `attacks.checkpoint.check_room`). FileNotFoundError when absent."""
     if not Path(path).exists():
         raise FileNotFoundError(f"checkpoint not found: {path}")
     from attacks.checkpoint import load_checkpoint, read_checkpoint
@@ -235,7 +256,7 @@ def build_inputs(
 
             room = CheckpointMeta.from_dict(read_checkpoint(checkpoint)["meta"]).room
         room = load_room(room)
-        loc = load_localizer(checkpoint, room=room.name, device=device)
+        loc = load_localizer(checkpoint, room=room, device=device)
     else:
         room = load_room(loc.meta.room if room is None else room)
     meta, tc = loc.meta, loc.train_config
@@ -591,6 +612,23 @@ def run_attack(
 # The defense
 
 
+def on_model_device(model):
+    """`model` as a function of CPU tensors: the inputs (windows (B, nmic, window), yaw (B,))
+    go to the model's device, the predictions (B, 2) come back to the CPU. The defense
+    works on the CPU windows of `build_inputs` while `device="cuda"` put the localizer on
+    the GPU (its input_norm statistics then live there). Differentiable. A model that is not
+    a torch Module (a plain callable) is returned as it is."""
+    if not isinstance(model, torch.nn.Module):
+        return model
+    tensors = [*model.parameters(), *model.buffers()]
+    dev = tensors[0].device if tensors else torch.device("cpu")
+
+    def call(x: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:
+        return model(x.to(dev), yaw.to(dev)).cpu()
+
+    return call
+
+
 @dataclass
 class DefenseResult:
     """The delineation defense against one attack."""
@@ -641,6 +679,7 @@ def defend_inputs(
     if method not in ("paper", "fast"):
         raise ValueError(f"method must be paper or fast, got {method!r}")
     N, M, n = inputs.clean.shape
+    model = on_model_device(inputs.model)
     a = a.reshape(-1, a.shape[-1])[:1]  # slot 0: a steady attacker plays one signal
     b = None if b is None else b.reshape(-1, b.shape[-1])[:1]
     H = transfer_on_grid(inputs.transfer, N, torch.tensor(speaker, dtype=torch.float64))
@@ -661,9 +700,9 @@ def defend_inputs(
                 rec = (c + sig) if sync else paper_defense_map(c, sig[None])
                 latency = float(period)
                 delta.append(sig[..., 0] if not sync else torch.zeros_like(sig[..., 0]))
-            preds["clean"].append(inputs.model(c, inputs.yaw[sl]))
-            preds["attacked"].append(inputs.model(c + sig, inputs.yaw[sl]))
-            preds["recovered"].append(inputs.model(rec, inputs.yaw[sl]))
+            preds["clean"].append(model(c, inputs.yaw[sl]))
+            preds["attacked"].append(model(c + sig, inputs.yaw[sl]))
+            preds["recovered"].append(model(rec, inputs.yaw[sl]))
             sig_err.append(((rec - c) ** 2).sum())
             sig_ref.append((c**2).sum())
         if method == "paper" and out is not None:
@@ -709,7 +748,7 @@ def defend_inputs(
     if method == "paper":
         summary["verify_literal_loop_max_dev"] = verify_dev
         dl = torch.cat(delta)
-        du = delta_uncertainty(inputs.model, inputs.clean, inputs.yaw, dl, batch_size=batch_size)
+        du = delta_uncertainty(model, inputs.clean, inputs.yaw, dl, batch_size=batch_size)
         np.savez(out / "delta.npz", poses=inputs.poses, delta=dl.numpy(), **du)
         summary["delta_abs_max"] = float(dl.abs().max())
         summary["delta_paper_product_max"] = float(du["paper_product"].max())
