@@ -734,6 +734,8 @@ def train(
     if bar is not None:
         bar.close()
         say = log or (lambda _s: None)
+    if rows:  # a job killed between its last checkpoint and log.csv: the log from the rows
+        _write_csv(out / "log.csv", rows)
 
     model.eval()
     amp = amplitudes.detach().to("cpu", torch.float64)
