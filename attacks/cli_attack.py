@@ -24,6 +24,7 @@ from attacks.problem import (  # noqa: F401  (re-exported: the grid, defend, dis
     AttackInputs,
     AttackProblem,
     build_inputs,
+    check_target,
     load_localizer,
     parse_xy,
     run_attack,
@@ -114,10 +115,11 @@ def add_arguments(p) -> None:
     p.add_argument("--out", required=True, help="output directory")
 
 
-def _load_model(path: str, room_name: str, device: str):
+def _load_model(path: str, room, device: str):
     """(frozen model, CheckpointMeta, amplitudes (4, 10) [rad], TrainConfig) of a checkpoint
-    (`attacks.problem.load_localizer`)."""
-    loc = load_localizer(path, room=room_name, device=device)
+    (`attacks.problem.load_localizer`; `room` a name or a Room, whose geometry is then
+    checked against the checkpoint's)."""
+    loc = load_localizer(path, room=room, device=device)
     return loc.model, loc.meta, loc.amplitudes, loc.train_config
 
 
@@ -190,6 +192,7 @@ def run(args) -> int:
     from dronesim.progress import pgd_progress
 
     inputs = load_inputs(args)
+    check_target(args.target, inputs, args.speaker_height)
     cfg = config_from_args(args, args.beta, args.gamma, inputs)
     bar = pgd_progress(cfg.iterations, desc="attack: PGD")
     try:

@@ -27,10 +27,12 @@ from attacks.cli_attack import (
     _write_json_atomic,
     add_attack_arguments,
     add_data_arguments,
+    check_target,
     config_from_args,
     load_inputs,
     run_attack,
 )
+from dronesim.errors import read_json
 
 BETAS = (0.01, 0.1, 0.5, 1.0)
 """The paper's amplitude bounds (§4.1)."""
@@ -151,7 +153,11 @@ def run_cells(
         key = cell_key(*cell)
         path = cdir / f"{key}.json"
         if path.exists():
-            results[key] = json.loads(path.read_text())
+            # A cell file that is unreadable (not JSON, edited, another grid's) stops the
+            # grid naming the file; delete it to rerun that cell.
+            results[key] = read_json(
+                path, "an attack-grid cell result", ("attacked_rms", "clean_rms")
+            )
             loc = cell[0]
             took.setdefault("prev_" + loc, 0.0)
             took["prev_" + loc] = max(
@@ -324,6 +330,7 @@ def run(args) -> int:
     if bad or not locations:
         raise ValueError(f"--locations takes fixed and/or optimized, got {args.locations!r}")
     inputs = load_inputs(args)
+    check_target(args.target, inputs, args.speaker_height)
     out = Path(args.out)
     # The paper's recovered table: the defense is applied to the attack found without it
     # (attackers that know the defense are `dronesim defend --knowing`).

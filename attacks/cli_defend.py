@@ -29,8 +29,9 @@ import torch
 from attacks.cli_attack import load_inputs
 from attacks.defense import choose_shifts, paper_defense_map
 from attacks.pgd import perturbations, transfer_on_grid
-from attacks.problem import defend_inputs
+from attacks.problem import defend_inputs, on_model_device  # noqa: F401  (re-exported)
 from dronesim.constants import P
+from dronesim.errors import UserError, read_json
 
 
 def add_arguments(p) -> None:
@@ -80,14 +81,29 @@ def run(args) -> int:
     for f in ("inputs.json", "amplitudes.json", "summary.json"):
         if not (adir / f).exists():
             raise FileNotFoundError(f"{adir / f} missing: not a `dronesim attack` directory")
-    meta = json.loads((adir / "inputs.json").read_text())
-    amps = json.loads((adir / "amplitudes.json").read_text())
-    speaker = np.asarray(json.loads((adir / "summary.json").read_text())["speaker"])
+    what = "a `dronesim attack` directory's"
+    meta = read_json(
+        adir / "inputs.json",
+        f"{what} inputs",
+        ("model", "room", "order", "spacing", "norient", "split", "max_samples", "speaker_height"),
+    )
+    amps = read_json(adir / "amplitudes.json", f"{what} amplitudes", ("a", "b"))
+    summary = read_json(adir / "summary.json", f"{what} summary", ("speaker",))
+    try:
+        speaker = np.asarray(summary["speaker"], dtype=np.float64).reshape(3)
+        a = torch.tensor(amps["a"], dtype=torch.float64)
+        b = None if amps["b"] is None else torch.tensor(amps["b"], dtype=torch.float64)
+    except (TypeError, ValueError, RuntimeError) as exc:
+        raise UserError(f"{adir}: malformed speaker or amplitudes ({exc})") from None
+    if not (np.isfinite(speaker).all() and torch.isfinite(a).all()):
+        raise UserError(f"{adir}: the speaker position or amplitudes are not finite")
+    if b is not None and not torch.isfinite(b).all():
+        raise UserError(f"{adir}: the amplitudes are not finite")
     ns = argparse.Namespace(**meta, device=args.device)
     inputs = load_inputs(ns)
     dt = inputs.clean.dtype
-    a = torch.tensor(amps["a"], dtype=dt)
-    b = None if amps["b"] is None else torch.tensor(amps["b"], dtype=dt)
+    a = a.to(dt)
+    b = None if b is None else b.to(dt)
     s = defend(
         inputs,
         a,

@@ -8,8 +8,12 @@ module exposes `add_arguments(parser)` and `run(args) -> int`.
 import argparse
 import importlib
 import importlib.util
+import json
 import os
 import sys
+from pathlib import Path
+
+from dronesim.errors import UserError
 
 # name -> (module, one-line help). Modules are imported lazily.
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
@@ -29,8 +33,30 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
-class CLIError(Exception):
-    """A user-facing error: printed as one line, exit status 2."""
+CLIError = UserError
+"""The user-facing error type (one line, exit status 2): `dronesim.errors.UserError`."""
+
+OUTPUT_MODES: dict[str, str] = {
+    "fly": "dir",
+    "listen": "dir",
+    "rir": "file",
+    "rotor record": "dir",
+    "rotor fit": "file",
+    "evaluate": "dir",
+    "attack": "dir",
+    "defend": "dir",
+    "demo": "dir",
+    "train": "inplace",
+    "attack-grid": "inplace",
+}
+"""How each writing command's --out is staged (`dronesim.outputs.staged`)."""
+
+ADOPT = {"train": "checkpoint.pt", "attack-grid": "cells"}
+"""The file that marks a results directory of these in-place jobs written before job
+markers existed (`dronesim.outputs.staged`'s `adopt`)."""
+
+JOB_IGNORE = {"out", "force", "resume", "device", "epochs", "time_budget", "command", "verbose"}
+"""Arguments that do not identify a job (a resumed train may raise --epochs)."""
 
 
 class HelpFormatter(argparse.RawDescriptionHelpFormatter):
@@ -79,10 +105,63 @@ def _available() -> dict[str, tuple[str, str]]:
     return out
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """argparse with one-line errors (no usage block): `PROG: error: MESSAGE`, exit 2."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {' '.join(message.split())} (see --help)\n")
+
+
+def _add_force(p: argparse.ArgumentParser) -> None:
+    """--force on every parser (and sub-action parser) that takes --out."""
+    for action in p._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sp in action.choices.values():
+                _add_force(sp)
+    if "--out" in p._option_string_actions and "--force" not in p._option_string_actions:
+        p.add_argument(
+            "--force", action="store_true", help="replace what --out holds (other results)"
+        )
+
+
+def _job(args: argparse.Namespace) -> dict:
+    """The settings that identify a job (JSON-safe), for the --out marker."""
+    d = {k: v for k, v in sorted(vars(args).items()) if k not in JOB_IGNORE}
+    return json.loads(json.dumps(d, default=str))
+
+
+def _run_staged(name: str, module, args: argparse.Namespace) -> int:
+    """Run a subcommand; a writing one through `dronesim.outputs.staged` (temporary output
+    moved into place on success, locks, refusal of another job's --out)."""
+    from dronesim.outputs import staged
+
+    action = getattr(args, "action", None) or getattr(args, "rotor_command", None)
+    key = f"{name} {action}" if f"{name} {action}" in OUTPUT_MODES else name
+    mode = OUTPUT_MODES.get(key)
+    if mode is None or getattr(args, "out", None) is None:
+        return int(module.run(args) or 0)
+    out = args.out
+    try:
+        force = getattr(args, "force", False)
+        with staged(out, key, _job(args), mode=mode, force=force, adopt=ADOPT.get(key)) as p:
+            args.out = type(out)(p) if isinstance(out, Path) else str(p)
+            rc = int(module.run(args) or 0)
+            if rc != 0 and mode != "inplace":
+                raise _Failed(rc)  # a failed run leaves no output
+    except _Failed as failed:
+        return failed.rc
+    return rc
+
+
+class _Failed(Exception):
+    def __init__(self, rc: int):
+        self.rc = rc
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = _take_verbose(list(sys.argv[1:] if argv is None else argv))
     cmds = _available()
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         prog="dronesim", description=__doc__.splitlines()[0], formatter_class=HelpFormatter
     )
     _add_verbose(parser)
@@ -98,16 +177,23 @@ def main(argv: list[str] | None = None) -> int:
         )
         module.add_arguments(p)
         _add_verbose(p)
+        if any(k == name or k.startswith(f"{name} ") for k in OUTPUT_MODES):
+            _add_force(p)  # the staged writers (not `study`: its --resume decides)
         for action in p._actions:  # nested commands (schedule check, rotor fit) too
             if isinstance(action, argparse._SubParsersAction):
                 for child in action.choices.values():
                     child.formatter_class = HelpFormatter
         args = parser.parse_args(argv)
         try:
-            return int(module.run(args) or 0)
-        except (CLIError, ValueError, FileNotFoundError) as exc:
-            # Validation errors are raised with a message that names the problem.
-            print(f"dronesim {name}: error: {exc}", file=sys.stderr)
+            from dronesim.validate import check_args
+
+            check_args(p, args)
+            return _run_staged(name, module, args)
+        except (UserError, ValueError, OSError) as exc:
+            # User errors (and files that cannot be read or written) are raised with a
+            # message naming the option or file: one line, no traceback.
+            msg = " ".join(str(exc).split()) or type(exc).__name__
+            print(f"dronesim {name}: error: {msg}", file=sys.stderr)
             return 2
     for name, (_, help_) in cmds.items():
         sub.add_parser(name, help=help_)
