@@ -37,10 +37,11 @@ def test_quickstart_runs_within_a_minute_and_reports_the_three_errors():
     assert rms["recovered"] == pytest.approx(rms["clean"], abs=1e-4)  # ... the defense undoes it
     assert "Warp" not in proc.stderr  # no banner without --verbose
     assert time.perf_counter() - t0 < 60
-    # The README's first code block is the quick start itself.
+    # The README's first Python code block is the quick start itself (after the two
+    # set-up commands the README starts with).
     readme = (ROOT / "README.md").read_text()
-    first = readme.split("```", 2)[1]
-    assert first.startswith("python\n") and first[len("python\n") :].strip() == text.strip()
+    first = readme.split("```python\n", 1)[1].split("```", 1)[0]
+    assert first.strip() == text.strip()
 
 
 def test_import_dronesim_is_light_and_its_api_imports_no_torch():

@@ -92,7 +92,7 @@ def test_time_budget_stops_between_cells_and_resumes(tmp_path):
     def run_cell(cell):
         calls.append(cell)
         time.sleep(0.3)
-        return {"attacked_rms": 0.1, "pgd_seconds": 0.3}
+        return {"clean_rms": 0.02, "attacked_rms": 0.1, "pgd_seconds": 0.3}
 
     cells = grid_cells((0.1, 1.0), (2.0,), ("fixed",), False)
     # first cell: no estimate, runs (0.3 s); second would end at ~0.6 s > 0.45 s: stop
