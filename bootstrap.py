@@ -51,7 +51,10 @@ def main(argv: list[str]) -> int:
         rc = subprocess.call([str(BIN / "ruff"), "check", "."], cwd=ROOT)
         return rc or subprocess.call([str(BIN / "ruff"), "format", "--check", "."], cwd=ROOT)
     elif job == "demo":
+        # The demo rewrites its own report (out/demo) on every run.
         cmd = [str(BIN / "dronesim"), "demo", *rest]
+        if "--force" not in rest:
+            cmd.append("--force")
     elif job == "run":
         cmd = [str(BIN / "dronesim"), *rest]
     else:
