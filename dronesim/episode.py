@@ -616,15 +616,19 @@ class Episode:
             self.dwr = np.zeros_like(self.dw)
         # The clock over the interval: chibar grows by the mean applied correction (the
         # phase feedback below is differential, so it leaves the mean alone).
-        j1 = np.arange(1, nsub + 1)
-        dw_steps = self.dw[:, None, :] + j1[None, :, None] * self.dwr[:, None, :]  # (B, nsub, 4)
-        cb = np.empty((B, nsub + 1))
-        cb[:, 0] = self.chibar
-        acc = self.chibar.copy()
-        for j in range(nsub):
-            acc = acc + dw_steps[:, j].mean(axis=1) * dt
-            cb[:, j + 1] = acc
-        cb[~self.angle] = 0.0
+        cb = np.zeros((B, nsub + 1))
+        if self.angle.any():
+            # Same arithmetic as NumPy's mean over 4 rotors (a left-to-right sum, then / 4),
+            # in floats: this runs every control step.
+            for b in np.flatnonzero(self.angle):
+                dw_b, dwr_b = self.dw[b].tolist(), self.dwr[b].tolist()
+                acc = float(self.chibar[b])
+                row = [acc]
+                for j in range(1, nsub + 1):
+                    w0, w1, w2, w3 = (dw_b[i] + j * dwr_b[i] for i in range(NROTOR))
+                    acc = acc + ((w0 + w1) + w2 + w3) / NROTOR * dt
+                    row.append(acc)
+                cb[b] = row
         ts = (k + np.arange(nsub + 1)) * dt
         raw = np.stack(
             [sch.phase(ts + cb[b] / OMEGA).T for b, sch in enumerate(self.schedules)]
