@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Every GPU figure of docs/benchmarks.md (issue 17) in one staged session, after
-# ../shared/device/stage.sh installed warp-lang, mujoco and pytest into /tmp/site. Each part
+# warp-lang, mujoco and pytest were installed into /tmp/site (docs/benchmarks.md). Each part
 # fits one device call (< 10 min); later parts run on the same warm machine:
 #   PART=1 bash benchmarks/gpu_session.sh  # synthesis (room order 6, apartment), PGD fp32/tf32/bf16
 #   PART=2 bash benchmarks/gpu_session.sh  # CUDA tests, trained-model precision check, CPU PGD, step

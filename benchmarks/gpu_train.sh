@@ -3,7 +3,7 @@
 # the paper-size `room` model at the paper's learning rate and at 10x, and the small models
 # shipped in assets/models/ for each built-in room, run side by side on the one GPU; each
 # then evaluated on its test split. Needs warp-lang and mujoco in /tmp/site
-# (../shared/device/stage.sh).
+# (the wheels sent in parts and installed into /tmp/site: docs/benchmarks.md).
 #   BUDGET=420 bash benchmarks/gpu_train.sh      # writes logs, JSON and small models under $OUT
 set -u
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1

@@ -211,10 +211,10 @@ def run(args: argparse.Namespace) -> int:
                 raise CLIError(f"{name} {p} is outside the room {room.name!r}")
     if not (np.isfinite(args.dt) and 0 < args.dt <= 0.01):
         raise CLIError(f"--dt must be in (0, 0.01] s, got {args.dt}")
+    rate = 50.0 if args.control_rate is None else args.control_rate
     cfg = EpisodeConfig(
-        duration=args.duration, dt=args.dt, control_rate=args.control_rate or 50.0,
-        phase_control=args.phase_control,
-    )  # fmt: skip
+        duration=args.duration, dt=args.dt, control_rate=rate, phase_control=args.phase_control
+    )
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     log = run_episode(

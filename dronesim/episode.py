@@ -348,7 +348,8 @@ def _validate_config(config: EpisodeConfig) -> int:
 
 
 def resolve_phase_control(config: EpisodeConfig, schedule: Schedule) -> str:
-    """ "angle" or "speed" for this schedule ("auto": angle unless the schedule is zero)."""
+    """The rotor control this schedule flies with: "angle" or "speed" ("auto" gives angle
+    for every schedule but the zero one)."""
     if config.phase_control != "auto":
         return config.phase_control
     return "speed" if isinstance(schedule, ZeroSchedule) else "angle"
@@ -546,12 +547,15 @@ class Episode:
         self.ff_prev = S * np.stack([d.act.copy() for d in self.datas])
         self.chibar = np.zeros(B)
         self.phi_prev = phim
+        self.phi0 = phi0  # φ at step 0, logged until the first control step
         self.phi_int = None  # (B, nsub + 1, 4): φ (trimmed) on the clock, steps k0 .. k0 + nsub
         self.raw_int = None  # (B, nsub + 1, 4): the schedule's φ there, untrimmed
         self.trim = np.zeros((B, NROTOR))  # modulation trim g (angle mode)
         self.cb_int = None  # (B, nsub + 1): chibar at those steps
         self.k0 = 0
         self.k = 0
+        self._record(0)  # so that logs() is the initial state before any advance
+        self._finish_record()
 
     # -- control ---------------------------------------------------------------------
     def _control(self, k: int) -> None:
@@ -815,10 +819,9 @@ class Episode:
     def _finish_record(self) -> None:
         # The state at the current step is recorded by the loop; its chi/phi/clock too.
         k = self.k
-        if self.cb_int is None:
+        if self.cb_int is None:  # only at k = 0: no control step has run yet
             self.log_chi[:, k] = self.chi
-            self.log_phi[:, k] = self.phi_prev if k == 0 else self.log_phi[:, k - 1]
-            self.log_raw[:, k] = self.log_phi[:, k]
+            self.log_phi[:, k] = self.log_raw[:, k] = self.phi0
             self.log_clock[:, k] = 0.0
             return
         j = k - self.k0
