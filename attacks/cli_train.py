@@ -75,6 +75,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="keep the rows of A at equal norms (equal mean-square rotor speed modulation)",
     )
     p.add_argument(
+        "--limit-modulation",
+        action="store_true",
+        help="scale A down to the rate/acceleration limits after every step (flies as trained)",
+    )
+    p.add_argument(
         "--flown-modulation",
         action="store_true",
         help="train on the flown rotor angles: schedule + the hover ripple (flown_ripple)",
@@ -116,6 +121,7 @@ def training_setup(args: argparse.Namespace, device: str):
         "flown_modulation": getattr(args, "flown_modulation", False),
         "balanced_modulation": getattr(args, "balanced_modulation", False),
         "init_from": getattr(args, "init_from", "") or "",
+        "limit_modulation": getattr(args, "limit_modulation", False),
         "rate_limit": getattr(args, "rate_limit", DEFAULT_RATE_LIMIT),
         "accel_limit": getattr(args, "accel_limit", DEFAULT_ACCEL_LIMIT),
     }

@@ -645,9 +645,13 @@ def distributed_train(
         raise ValueError(f"batch {cfg.batch} is smaller than the {ctx.world_size} processes")
     if cfg.collective_modulation:
         raise ValueError("distributed training does not implement collective modulation")
-    if cfg.phase_jitter or cfg.time_jitter or cfg.flown_modulation or cfg.balanced_modulation:
+    if (
+        cfg.phase_jitter or cfg.time_jitter or cfg.flown_modulation or cfg.balanced_modulation
+        or cfg.limit_modulation
+    ):  # fmt: skip
         raise ValueError(
-            "distributed training does not implement rotor jitter (attacks.train does)"
+            "distributed training does not implement rotor jitter, flown, balanced or limited "
+            "modulation (attacks.train does)"
         )
     if ctx.is_main:
         out.mkdir(parents=True, exist_ok=True)

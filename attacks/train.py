@@ -116,6 +116,14 @@ class TrainConfig:
     every step (`balance_rows`), so every rotor's ⟨φ_i'²⟩ is the same: in hover the rotors
     then drift together rather than apart (docs/closed-loop.md: ±1.5 instead of ±4 samples
     per window for the shipped room model's A)."""
+    limit_modulation: bool = False
+    """limit_modulation: A scaled down by one common factor (rows keep their balance) to
+    within the analytic rate and acceleration limits (`rate_limit`, `accel_limit`) at
+    initialization and after every modulation step (`limit_rows`). The soft penalty lets A
+    overshoot the limits by a few per cent, and balancing raises the peak of the rotor
+    whose harmonics add up in phase (the shipped `room` model's balanced A peaks at 17.7
+    rad/s against the 15.6 limit and fails the flight core's thrust-ripple check); a
+    model for flight flies what it was trained on."""
     init_from: str = ""
     """init_from: a localizer checkpoint (model.pt or checkpoint.pt of the same localizer
     size) whose weights and modulation A start the training instead of a random init (A
@@ -169,6 +177,7 @@ class TrainConfig:
         d.setdefault("flown_modulation", False)
         d.setdefault("balanced_modulation", False)
         d.setdefault("init_from", "")
+        d.setdefault("limit_modulation", False)
         d["split"] = tuple(d["split"])
         return TrainConfig(**d)
 
@@ -432,6 +441,17 @@ def balance_rows(a: torch.Tensor) -> torch.Tensor:
     return torch.where(n > 0, a * (target / n.clamp_min(1e-300)), a)
 
 
+def limit_rows(a: torch.Tensor, rate_limit: float, accel_limit: float) -> torch.Tensor:
+    """A scaled by min(1, rate_limit / max|φ'|, accel_limit / max|φ''|) (peaks over the
+    rotors and one period, `modulation_penalty`), less 1e-6 relative so that the scaled peak
+    is inside the limit after rounding: the largest common scale-down that meets both."""
+    with torch.no_grad():
+        _, peak_rate, peak_accel = modulation_penalty(a.detach(), rate_limit, accel_limit)
+        r, c = float(peak_rate.max()), float(peak_accel.max())
+    s = min(1.0, rate_limit / r if r > 0 else 1.0, accel_limit / c if c > 0 else 1.0)
+    return a if s >= 1.0 else a * (s * (1.0 - 1e-6))
+
+
 def apply_flown_modulation(synth, amplitudes) -> None:
     """Give `synth` the flown ripple of these amplitudes (`flown_ripple`)."""
     a = torch.as_tensor(amplitudes).detach().to("cpu", torch.float64).numpy()
@@ -572,6 +592,8 @@ def train(
             init = init.mean(0, keepdim=True).expand(NROTOR, NMOD) * math.sqrt(NROTOR)
         if cfg.balanced_modulation:
             init = balance_rows(init)
+        if cfg.limit_modulation:
+            init = limit_rows(init, cfg.rate_limit, cfg.accel_limit)
     else:
         init = torch.zeros(NROTOR, NMOD, dtype=torch.float64)
     if cfg.init_from:
@@ -585,6 +607,8 @@ def train(
             init = init.mean(0, keepdim=True).expand(NROTOR, NMOD).clone()
         if cfg.balanced_modulation:
             init = balance_rows(init)
+        if cfg.limit_modulation:
+            init = limit_rows(init, cfg.rate_limit, cfg.accel_limit)
     amplitudes = torch.nn.Parameter(init.to(device=device, dtype=dtype))
     amplitudes.requires_grad_(cfg.train_modulation)
     opt_loc = torch.optim.Adam(model.parameters(), lr=cfg.lr_localizer)
@@ -680,6 +704,9 @@ def train(
                 if cfg.balanced_modulation:
                     with torch.no_grad():
                         amplitudes.copy_(balance_rows(amplitudes))
+                if cfg.limit_modulation:
+                    with torch.no_grad():
+                        amplitudes.copy_(limit_rows(amplitudes, cfg.rate_limit, cfg.accel_limit))
             sum_mse += mse.item() * idx.numel()
             sum_pen += pen.item() * idx.numel()
             if bar is not None:

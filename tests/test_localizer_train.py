@@ -312,6 +312,54 @@ def test_balanced_modulation_keeps_equal_row_norms_and_still_learns_A(tmp_path):
     assert torch.equal(balance_rows(z), z)
 
 
+def test_limited_modulation_stays_within_the_limits_and_flies(tmp_path):
+    """--limit-modulation: A is scaled into the analytic limits (peaks measured here on a
+    10x finer time grid than the training's, by finite differences of the closed-form phase,
+    an independent reference) from the start to the end of training, and rows stay
+    balanced; the same draw unlimited is outside."""
+    rate_limit, accel_limit = 6.0, 900.0  # tight: the seeded draw exceeds both
+    kw = dict(balanced_modulation=True, limit_modulation=True, rate_limit=rate_limit,
+              accel_limit=accel_limit)  # fmt: skip
+    free = _train(tmp_path / "free", 0, balanced_modulation=True).amplitudes.double()
+    for A in (
+        _train(tmp_path / "l0", 0, **kw).amplitudes,
+        _train(tmp_path / "l", 2, **kw).amplitudes,
+    ):
+        A = A.double().numpy()
+        n = 10 * P
+        t = np.arange(n + 2) * (P / n) / FS
+        tau = np.arange(1, A.shape[1] + 1)
+        phi = (A[:, :, None] * np.sin(2 * np.pi * tau[None, :, None] * t * FS / P)
+               / tau[None, :, None]).sum(1)  # fmt: skip
+        dt = t[1] - t[0]
+        rate = np.abs(np.diff(phi, axis=1) / dt).max()
+        accel = np.abs(np.diff(phi, 2, axis=1) / dt**2).max()
+        # finite differences of a smooth signal at 40 960 points per period: 1e-4 relative
+        assert rate <= rate_limit * (1 + 1e-4) and accel <= accel_limit * (1 + 1e-4)
+        assert max(rate / rate_limit, accel / accel_limit) > 0.999  # scaled down, not zeroed
+        nrm = np.linalg.norm(A, axis=1)
+        np.testing.assert_allclose(nrm, nrm.mean(), rtol=1e-5)
+    _, peak, _ = modulation_penalty(free)
+    assert float(peak.max()) > rate_limit  # the unlimited draw was outside
+
+
+def test_limit_rows_makes_the_shipped_room_modulation_feasible():
+    """The balanced A of assets/models/room_small.pt peaks above the rate limit and fails the
+    flight core's thrust-ripple check; limited, it passes (the flight core is the reference)."""
+    from assets import ASSETS_DIR
+    from attacks.checkpoint import read_checkpoint
+    from attacks.train import DEFAULT_ACCEL_LIMIT, DEFAULT_RATE_LIMIT, limit_rows
+    from dronesim.feasibility import check_analytic
+    from dronesim.schedule import SineSchedule
+
+    a = read_checkpoint(ASSETS_DIR / "models" / "room_small.pt")["amplitudes"].double()
+    a = balance_rows(a)
+    assert not check_analytic(SineSchedule(a.numpy())).feasible
+    lim = limit_rows(a, DEFAULT_RATE_LIMIT, DEFAULT_ACCEL_LIMIT)
+    assert check_analytic(SineSchedule(lim.numpy())).feasible
+    assert float((lim / a)[a != 0].std()) < 1e-12  # one common factor
+
+
 def test_time_budget_stops_on_a_checkpoint_and_resume_finishes(tmp_path):
     poses = _poses()
     args = (BoxRoomFixtureSynth(), poses, _meta(poses), _tiny_cfg())
