@@ -41,6 +41,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--split-seed", type=int, default=0, help="seed of the fixed data split")
     p.add_argument("--lr-localizer", type=float, help="default: 1e-5 paper, 1e-3 small")
     p.add_argument(
+        "--lr-decay",
+        choices=("none", "cosine"),
+        default="none",
+        help="learning-rate schedule over the epochs (cosine: down to 2 %% at the end)",
+    )
+    p.add_argument(
         "--lr-modulation", type=float, default=0.05, help="Adam step of the modulation A"
     )
     p.add_argument("--freeze-modulation", action="store_true", help="keep A = 0 (baseline)")
@@ -122,6 +128,7 @@ def training_setup(args: argparse.Namespace, device: str):
         "balanced_modulation": getattr(args, "balanced_modulation", False),
         "init_from": getattr(args, "init_from", "") or "",
         "limit_modulation": getattr(args, "limit_modulation", False),
+        "lr_decay": getattr(args, "lr_decay", "none"),
         "rate_limit": getattr(args, "rate_limit", DEFAULT_RATE_LIMIT),
         "accel_limit": getattr(args, "accel_limit", DEFAULT_ACCEL_LIMIT),
     }

@@ -647,11 +647,11 @@ def distributed_train(
         raise ValueError("distributed training does not implement collective modulation")
     if (
         cfg.phase_jitter or cfg.time_jitter or cfg.flown_modulation or cfg.balanced_modulation
-        or cfg.limit_modulation
+        or cfg.limit_modulation or cfg.lr_decay != "none"
     ):  # fmt: skip
         raise ValueError(
             "distributed training does not implement rotor jitter, flown, balanced or limited "
-            "modulation (attacks.train does)"
+            "modulation or a learning-rate decay (attacks.train does)"
         )
     if ctx.is_main:
         out.mkdir(parents=True, exist_ok=True)

@@ -70,6 +70,12 @@ class TrainConfig:
     """batch: poses per optimizer step."""
     lr_localizer: float = 1e-5
     """lr_localizer: Adam learning rate of the localizer."""
+    lr_decay: str = "none"
+    """lr_decay: "none" (constant rates) or "cosine": epoch e (0-based) of E trains the
+    localizer (and A) at lr · (f + (1 - f)(1 + cos(π e / E)) / 2), f = `LR_FLOOR`: a
+    constant Adam step leaves the small localizer rattling at ~0.15 m in `room`
+    (docs/localizer.md); decaying it lets the fit settle. A function of the epoch only,
+    so a resumed run steps exactly as an uninterrupted one."""
     lr_modulation: float = 0.05
     """lr_modulation: Adam learning rate of the modulation amplitudes [rad per step scale]."""
     train_modulation: bool = True
@@ -149,6 +155,8 @@ class TrainConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"TrainConfig.{name} must be finite and >= 0 samples, got {v}")
+        if self.lr_decay not in ("none", "cosine"):
+            raise ValueError(f"lr_decay must be none or cosine, got {self.lr_decay!r}")
         if self.modulation_warmup < 0:
             raise ValueError(f"modulation_warmup must be >= 0, got {self.modulation_warmup}")
         for name in ("lr_localizer", "lr_modulation", "rate_limit", "accel_limit"):
@@ -178,8 +186,20 @@ class TrainConfig:
         d.setdefault("balanced_modulation", False)
         d.setdefault("init_from", "")
         d.setdefault("limit_modulation", False)
+        d.setdefault("lr_decay", "none")
         d["split"] = tuple(d["split"])
         return TrainConfig(**d)
+
+
+LR_FLOOR = 0.02
+"""Final fraction of the learning rates under `lr_decay="cosine"`."""
+
+
+def lr_factor(cfg: "TrainConfig", epoch: int) -> float:
+    """The learning-rate multiplier of 0-based `epoch` (1 without decay)."""
+    if cfg.lr_decay == "none" or cfg.epochs <= 1:
+        return 1.0
+    return LR_FLOOR + (1.0 - LR_FLOOR) * 0.5 * (1.0 + math.cos(math.pi * epoch / cfg.epochs))
 
 
 def small_train_config(**overrides) -> TrainConfig:
@@ -626,6 +646,8 @@ def train(
             for f in fields(TrainConfig)
             if f.name != "epochs" and getattr(saved_cfg, f.name) != getattr(cfg, f.name)
         ]
+        if cfg.lr_decay != "none" and saved_cfg.epochs != cfg.epochs:
+            diff.append("epochs (the learning-rate decay runs over them)")
         if diff:
             raise ValueError(f"cannot resume {ckpt_path}: training settings differ in {diff}")
         if obj["config"] != loc_cfg.to_dict():
@@ -668,6 +690,9 @@ def train(
             say = bar.write  # epoch lines above the bar, not through it
     for epoch in range(start_epoch, cfg.epochs):
         t0 = time.perf_counter()
+        for opt, lr in ((opt_loc, cfg.lr_localizer), (opt_mod, cfg.lr_modulation)):
+            for group in opt.param_groups:
+                group["lr"] = lr * lr_factor(cfg, epoch)
         key = amplitudes.detach().cpu().numpy().tobytes()
         if cfg.flown_modulation and key != ripple_key:  # A moved since the last ripple
             apply_flown_modulation(synth, amplitudes)

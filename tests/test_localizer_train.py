@@ -12,6 +12,7 @@ wall images: enough to exercise the training code, not a model of any real room.
 import csv
 import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -310,6 +311,41 @@ def test_balanced_modulation_keeps_equal_row_norms_and_still_learns_A(tmp_path):
     assert (res.amplitudes - seeded).abs().max() > 1e-4
     z = torch.zeros(4, 10)
     assert torch.equal(balance_rows(z), z)
+
+
+def test_cosine_lr_decay_follows_the_closed_form_and_resumes_exactly(tmp_path):
+    """--lr-decay cosine: the rate of epoch e is lr (f + (1 - f)(1 + cos(pi e / E)) / 2),
+    read back from the optimizer state the checkpoint saves; resumed == uninterrupted."""
+    from attacks.train import LR_FLOOR, lr_factor
+
+    cfg = TrainConfig(epochs=4, lr_decay="cosine")
+    got = [lr_factor(cfg, e) for e in range(4)]
+    want = [LR_FLOOR + (1 - LR_FLOOR) * (1 + math.cos(math.pi * e / 4)) / 2 for e in range(4)]
+    assert got == pytest.approx(want, rel=1e-15) and got[0] == 1.0
+    assert lr_factor(TrainConfig(epochs=4), 3) == 1.0
+    full = _train(tmp_path / "full", 3, lr_decay="cosine")
+    poses = _poses()
+    args = (BoxRoomFixtureSynth(), poses, _meta(poses), _tiny_cfg())
+    c3 = TrainConfig(epochs=3, batch=16, lr_localizer=1e-3, lr_decay="cosine")
+    kw = {"log": None, "fly_check": None}
+    part = train(*args, c3, tmp_path / "cut", time_budget_s=0.0, **kw)  # stops after epoch 1
+    assert len(part.rows) == 1
+    ck = torch.load(tmp_path / "cut" / "checkpoint.pt", weights_only=True)
+    assert ck["extra"]["opt_loc"]["param_groups"][0]["lr"] == pytest.approx(1e-3)  # epoch 0
+    done = train(*args, c3, tmp_path / "cut", resume=True, **kw)
+    for k, v in full.model.state_dict().items():
+        assert torch.equal(v, done.model.state_dict()[k]), k
+    assert torch.equal(full.amplitudes, done.amplitudes)
+    ck = torch.load(tmp_path / "cut" / "checkpoint.pt", weights_only=True)
+    assert ck["extra"]["opt_loc"]["param_groups"][0]["lr"] == pytest.approx(1e-3 * lr_factor(c3, 2))
+    with pytest.raises(ValueError, match="epochs"):  # E changes the schedule: refused
+        train(*args, replace(c3, epochs=4), tmp_path / "cut", resume=True, **kw)
+    const = _train(tmp_path / "const", 3)
+    assert any(
+        not torch.equal(v, const.model.state_dict()[k]) for k, v in full.model.state_dict().items()
+    )
+    with pytest.raises(ValueError, match="lr_decay"):
+        TrainConfig(lr_decay="step")
 
 
 def test_limited_modulation_stays_within_the_limits_and_flies(tmp_path):
