@@ -79,6 +79,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "any modulation: auto), speed = speed corrections integrate into the phases (the "
         "earlier controller; docs/flight.md)",
     )  # fmt: skip
+    parser.add_argument(
+        "--phase-tilt-rate", type=float, default=None, metavar="RAD_S",
+        help="phase-locked rotors: largest turn rate of the thrust direction [rad/s] (default: "
+        "0.05, 0.025 with --sensor acoustic; docs/flight.md)",
+    )  # fmt: skip
     parser.add_argument("--start", default=None, help="start position x,y,z [m]")
     parser.add_argument(
         "--waypoint", action="append", default=[], help="x,y,z [m] to visit (repeatable)"
@@ -188,6 +193,10 @@ def run(args: argparse.Namespace) -> int:
         raise CLIError(f"--duration must be in (0, 3600] s, got {args.duration}")
     if not np.isfinite(args.yaw):
         raise CLIError("--yaw must be finite")
+    if args.phase_tilt_rate is not None and not (
+        np.isfinite(args.phase_tilt_rate) and 0 < args.phase_tilt_rate <= 10
+    ):
+        raise CLIError(f"--phase-tilt-rate must be in (0, 10] rad/s, got {args.phase_tilt_rate}")
     acoustic = args.sensor.strip().lower() == "acoustic"
     if not acoustic and (args.model or args.attack or args.defense):
         raise CLIError("--model, --attack and --defense need --sensor acoustic")
@@ -212,8 +221,13 @@ def run(args: argparse.Namespace) -> int:
     if not (np.isfinite(args.dt) and 0 < args.dt <= 0.01):
         raise CLIError(f"--dt must be in (0, 0.01] s, got {args.dt}")
     rate = 50.0 if args.control_rate is None else args.control_rate
+    tilt = {} if args.phase_tilt_rate is None else {"phase_tilt_rate": args.phase_tilt_rate}
     cfg = EpisodeConfig(
-        duration=args.duration, dt=args.dt, control_rate=rate, phase_control=args.phase_control
+        duration=args.duration,
+        dt=args.dt,
+        control_rate=rate,
+        phase_control=args.phase_control,
+        **tilt,
     )
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -309,6 +323,8 @@ def _run_acoustic(args: argparse.Namespace) -> int:
         sched = sched.ramped(args.ramp_windows * WINDOW_S)
     start, wps = _start_and_waypoints(args, room)
     rate = {} if args.control_rate is None else {"control_rate": args.control_rate}
+    if args.phase_tilt_rate is not None:
+        rate["phase_tilt_rate"] = args.phase_tilt_rate
     cfg = acoustic_episode_config(
         duration=args.duration, dt=args.dt, phase_control=args.phase_control, **rate
     )  # fmt: skip
@@ -374,6 +390,7 @@ def _run_acoustic(args: argparse.Namespace) -> int:
     summary["config"] = {
         "duration": args.duration, "start": list(start), "waypoints": [list(w) for w in wps],
         "yaw": args.yaw, "seed": args.seed, "dt": args.dt, "control_rate": cfg.control_rate,
+        "phase_tilt_rate": cfg.phase_tilt_rate,
         "schedule": sched.to_dict(), "attack": args.attack, "defense": args.defense,
         "fix_latency": args.fix_latency, "synthesis": args.synthesis,
         "ramp_windows": args.ramp_windows, "window_timing": args.window_timing,
