@@ -7,7 +7,7 @@ a fixed offset in a random direction, with one of the grid's yaw angles, synthes
 steady-state window from the schedule's angles (the checkpoint's image order) and reports
 the fix error in metres per offset.
 
-Run: PYTHONPATH=. python benchmarks/offgrid.py --model assets/models/room_small.pt \
+Run: PYTHONPATH=. python -m benchmarks.offgrid --model assets/models/room_small.pt \
         [--room room] [--n 24] [--offsets 0,0.05,0.1,0.125] [--seed 0]
 """
 
