@@ -22,6 +22,7 @@ JITTER_NEW=${JITTER_NEW:-2}  # and of the run from scratch (trained longer: more
 ROOMS=${ROOMS:-"room office apartment"}
 KINDS=${KINDS:-"ft new"}
 TINY=${TINY:-0}
+LR_DECAY=${LR_DECAY:-none}   # cosine: set EPOCHS to what the budget reaches (the decay runs over them)
 if [ "$TINY" = 1 ]; then
   SP_ROOM=0.5 SP_POLY=0.8 NORIENT=2 EPOCHS=3 WARMUP=2 BATCH=8 BUDGET=60
 else
@@ -45,6 +46,7 @@ one() {  # one ROOM KIND: train (fine-tune or from scratch), then the validation
     echo "=== $name"
     "$PY" -m dronesim train --room "$room" --size small --order 1 --spacing "$sp" \
       --norient "$NORIENT" --batch "$BATCH" --epochs "$EPOCHS" --balanced-modulation --limit-modulation \
+      --lr-decay "$LR_DECAY" \
       "${how[@]}" --device "$DEVICE" --time-budget "$BUDGET" \
       --out "$d" "${resume[@]}" &&
       "$PY" -m dronesim evaluate --model "$d/model.pt" --room "$room" --device "$DEVICE" \
