@@ -3,16 +3,14 @@ localization window, each computed from microphone signals synthesized from the 
 shaft angles and pose of that window; optionally an attack speaker plays during the
 episode and the drone runs the delineation on each window before localizing.
 
-How the loop is closed without touching the flight core's step loop. `run_episode` asks
-its sensor only (t, pos, vel); the shaft angles of a window are known only once the window
-has been flown. Fix k describes window k = samples [k·WINDOW, (k+1)·WINDOW) and becomes
-available at the window's end (+ `fix_latency`), so it depends on windows < k only. The
-episode is therefore re-run from t = 0 for each window, with a `ReplaySensor` that hands
-out the fixes computed so far at their delivery times; MuJoCo and the controller are
-deterministic, so every re-run repeats the earlier ones exactly (tested) and the last run,
-over the whole duration, is the closed-loop episode. Cost: K(K+1)/2 windows of flight
-for K windows (flight is ~260x real time on one core, so 10 windows take ~0.3 s of
-flight; the synthesis dominates). A step callback in dronesim.episode would make it O(K).
+How the loop is closed. Fix k describes window k = samples [k·WINDOW, (k+1)·WINDOW) of the
+window clock (the drone's clock with phase-locked rotors) and becomes available at the
+window's end (+ `fix_latency`), so it depends on windows < k only. `fly_acoustic` advances
+one `dronesim.episode.Episode` window by window (O(K)): it pauses at the first control step
+after window k has been flown, synthesizes and localizes it, and hands the fix to a
+`ReplaySensor`, which the controller reads at that step. `rerun=True` re-flies the episode
+from t = 0 for every window instead (the first loop, K(K+1)/2 windows of flight): MuJoCo and
+the controller are deterministic, and the two are tested bit-identical.
 
 Synthesis of a window (`synthesis="per-period"`, the default): each of its three periods P
 is synthesized in steady state from that period's logged shaft angles
@@ -21,7 +19,10 @@ three are concatenated: the actual shaft-angle history, with the room's response
 period taken as steady (its transient from one period to the next is neglected) and the
 pose held per period (no Doppler). `"last-period"` tiles the window's last period only.
 The localizer gets the window's mean yaw (the orientation is known). The height is not
-localized: the fix's z is the true height (an altimeter).
+localized: the fix's z is the true height (an altimeter). Rotor compensation
+(`WindowLocalizer.compensate`, `dronesim fly --rotor-compensation on`, the default on flown
+angles): the drone takes what its rotors' measured deviation from the schedule did to the
+window out of it before the final fix (docs/closed-loop.md, sixth session).
 
 Attack: the speaker's steady perturbation (attacks.perturbation) at each period's
 microphone positions, added to the drone's sound. Defense on each window:
@@ -117,11 +118,18 @@ def acoustic_episode_config(**overrides):
     fix error RMS 0.209 -> 0.151 m in the closed-loop hover of docs/closed-loop.md).
     Blending over 2 s rather than 1 s brought the largest deviation there from 2.4 to 1.4
     samples (fix RMS 0.151 -> 0.148 m; commanded angles 0.142 -> 0.140 m).
+    The thrust direction turns at most 0.025 rad/s (not 0.05): on the 1 m square tour of
+    docs/closed-loop.md (32.768 s) the rotors then stay within 3.8 samples of the schedule
+    instead of 7.3 (RMS 1.2 instead of 1.9; shipped `room` model of the fifth session, fix
+    RMS 0.266 against 0.281 m), and the tour still ends on its last waypoint.
     """
     from dronesim.controller import LeeGains
     from dronesim.episode import EpisodeConfig
 
-    kw = {"fix_blend": 2.0, "gains": LeeGains(pos_bandwidth=0.2), "control_rate": 125.0}
+    kw = {
+        "fix_blend": 2.0, "gains": LeeGains(pos_bandwidth=0.2), "control_rate": 125.0,
+        "phase_tilt_rate": 0.025,
+    }  # fmt: skip
     kw.update(overrides)
     return EpisodeConfig(**kw)
 
@@ -172,6 +180,15 @@ class WindowLocalizer:
     """synthesis: "per-period" (the window's history) or "last-period" (tiled)."""
     source_model: object = None
     """source_model: RotorSourceModel (None: the default)."""
+    compensate: bool = False
+    """compensate: rotor compensation. The drone measures its shaft angles and knows its own
+    sound model, so it can take out what its rotors' deviation from the schedule did to
+    the window: after a first fix p̂ it subtracts S(p̂, θ_flown) - S(p̂, θ_schedule) (the
+    window synthesized at p̂ from the measured and from the scheduled angles) and
+    localizes again. The difference is mostly the direct path from the rotors to the ring,
+    which does not depend on the position, so p̂ need not be exact. Needs `theta_ref` in
+    `fix`; the self-sound model is the simulator's own (a real drone would fit it,
+    `dronesim rotor fit`)."""
     info: list = field(default_factory=list)
     """info: per-window diagnostics (dicts) of the fixes computed."""
 
@@ -203,28 +220,50 @@ class WindowLocalizer:
         at = self.attack
         return speaker_window(self.room, at.speaker, at.a, at.b, pose, self.order, n=P, t0=t0)
 
+    def _periods(self):
+        return range(3) if self.synthesis == "per-period" else [2]
+
+    def _drone_window(self, thetas, starts, poses) -> list[np.ndarray]:
+        """The drone's own sound, one window per angle array in `thetas` (each (4, n)),
+        its periods cut at `starts` and synthesized at `poses` (3, 3) (one synthesizer per
+        period pose, shared by the arrays: the room transfer is computed once)."""
+        out = [[] for _ in thetas]
+        for p in self._periods():
+            a, synth = starts[p], self._synth(poses[p])
+            for o, th in zip(out, thetas):
+                o.append(synth(th[:, a : a + P], window=P))
+        return [np.tile(np.concatenate(o, axis=-1), WINDOW // (P * len(o))) for o in out]
+
     def window_signals(self, theta: np.ndarray, s0: int, poses: np.ndarray, starts=None):
         """(clean (8, WINDOW), sigma (8, WINDOW) or None) for the window starting at sample
         s0 of the episode; theta (4, n) the episode's angles, poses (3, 3) per period;
         `starts` (3,) the samples each period is cut from (default s0 + p P)."""
         starts = [s0 + p * P for p in range(3)] if starts is None else [int(a) for a in starts]
-        clean, sig = [], []
-        periods = range(3) if self.synthesis == "per-period" else [2]
-        for p in periods:
-            a = starts[p]
-            clean.append(self._synth(poses[p])(theta[:, a : a + P], window=P))
-            if self.attack is not None:
-                sig.append(self._sigma(poses[p], a))
-        reps = WINDOW // (P * len(clean))
-        clean = np.tile(np.concatenate(clean, axis=-1), reps)
-        sig = np.tile(np.concatenate(sig, axis=-1), reps) if sig else None
-        return clean, sig
+        (clean,) = self._drone_window([theta], starts, poses)
+        if self.attack is None:
+            return clean, None
+        sig = [self._sigma(poses[p], starts[p]) for p in self._periods()]
+        return clean, np.tile(np.concatenate(sig, axis=-1), WINDOW // (P * len(sig)))
+
+    def _locate(self, x: np.ndarray, yaw: float) -> tuple[np.ndarray, list]:
+        with torch.no_grad():
+            u = self.model(torch.as_tensor(x[None], dtype=torch.float32), torch.tensor([yaw]))
+        u = u[0].double().numpy()
+        xmin, ymin, xmax, ymax = self.bbox
+        return np.array([xmin + u[0] * (xmax - xmin), ymin + u[1] * (ymax - ymin)]), u.tolist()
 
     def fix(
-        self, theta: np.ndarray, s0: int, poses: np.ndarray, starts=None
+        self, theta: np.ndarray, s0: int, poses: np.ndarray, starts=None, theta_ref=None
     ) -> tuple[np.ndarray, dict]:
         """Position fix (x, y) [m] of the window starting at sample s0 (its periods cut at
-        `starts`, default s0 + p P)."""
+        `starts`, default s0 + p P). theta_ref (4, n): the scheduled angles on theta's
+        sample grid, which `compensate` needs."""
+        if self.compensate and (theta_ref is None or np.shape(theta_ref) != np.shape(theta)):
+            raise ValueError(
+                "rotor compensation needs the scheduled shaft angles on the window's sample "
+                f"grid (theta_ref of shape {np.shape(theta)}), got "
+                f"{None if theta_ref is None else np.shape(theta_ref)}"
+            )
         from attacks import defense as D
 
         starts = [s0 + p * P for p in range(3)] if starts is None else [int(a) for a in starts]
@@ -267,12 +306,17 @@ class WindowLocalizer:
             x = clean + sig[:, :1]
             info.update(latency_cycles=float(P))
         yaw = float(np.mean(poses[:, 2]))
-        with torch.no_grad():
-            u = self.model(torch.as_tensor(x[None], dtype=torch.float32), torch.tensor([yaw]))
-        u = u[0].double().numpy()
-        xmin, ymin, xmax, ymax = self.bbox
-        xy = np.array([xmin + u[0] * (xmax - xmin), ymin + u[1] * (ymax - ymin)])
-        info.update(fix=xy.tolist(), scaled=u.tolist())
+        xy, u = self._locate(x, yaw)
+        if self.compensate:
+            est = np.array([[xy[0], xy[1], poses[p, 2]] for p in range(3)])
+            flown, sched = self._drone_window([theta, theta_ref], starts, est)
+            comp = flown - sched
+            info.update(
+                fix_uncompensated=xy.tolist(),
+                compensation_rel=float(np.linalg.norm(comp) / np.linalg.norm(x)),
+            )
+            xy, u = self._locate(x - comp, yaw)
+        info.update(fix=xy.tolist(), scaled=u)
         self.info.append(info)
         return xy, info
 
@@ -457,7 +501,14 @@ def fly_acoustic(
         elif timing == "encoder-period":
             starts = [encoder_window_start(log, s0 + p * P) for p in range(3)]
         poses = _period_poses(log, s0, clock=on_clock)
-        xy, info = localizer.fix(theta, s0, poses, starts)
+        theta_ref = None
+        if localizer.compensate:
+            # The schedule's angles on theta's grid: the drone's clock runs the schedule
+            # (sample n at clock time n / FS), real time under speed control.
+            theta_ref = commanded_shaft_angles(
+                sched, np.arange(theta.shape[1]) / FS if on_clock else ts
+            )
+        xy, info = localizer.fix(theta, s0, poses, starts, theta_ref=theta_ref)
         info["clock_start"] = k * WINDOW
         t_mid = _real_time(log, s0 + WINDOW / 2, on_clock)
         z = float(np.interp(t_mid, log.t, log.pos[:, 2]))

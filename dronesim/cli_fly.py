@@ -66,6 +66,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "(the paper's exact-modulation assumption)",
     )  # fmt: skip
     parser.add_argument(
+        "--rotor-compensation", choices=("on", "off"), default="on",
+        help="acoustic, flown angles: take the rotors' measured deviation from the schedule "
+        "out of each window before the final fix (attacks.closed_loop.WindowLocalizer)",
+    )  # fmt: skip
+    parser.add_argument(
         "--window-timing", choices=("encoder", "encoder-period", "clock"), default=None,
         help="acoustic: cut windows by the clock: with phase-locked rotors the drone's clock "
         "they are locked to (the default then), else real time (the only choice with commanded "
@@ -371,9 +376,11 @@ def _run_acoustic(args: argparse.Namespace) -> int:
         if args.defense:
             variants.append((f"attacked + {args.defense} defense", attack, args.defense))
     runs, summary = {}, {"room": room.name, "model": str(args.model), "order": order}
+    # commanded angles are the schedule's: nothing to compensate
+    compensate = args.rotor_compensation == "on" and args.rotor_angles == "flown"
     for name, at, dfn in variants:
         loc = WindowLocalizer(room, model, bbox, order, attack=at, defense=dfn,
-                              synthesis=args.synthesis)  # fmt: skip
+                              synthesis=args.synthesis, compensate=compensate)  # fmt: skip
         res = fly_acoustic(loc, **common)
         runs[name] = res
         summary[name] = compare(res, ref, bbox, target_m=target_m)
@@ -395,6 +402,7 @@ def _run_acoustic(args: argparse.Namespace) -> int:
         "fix_latency": args.fix_latency, "synthesis": args.synthesis,
         "ramp_windows": args.ramp_windows, "window_timing": args.window_timing,
         "rotor_angles": args.rotor_angles, "drag_target": args.drag_target,
+        "rotor_compensation": compensate,
         "phase_control": resolve_phase_control(cfg, sched),
     }  # fmt: skip
     if attack is not None:

@@ -296,3 +296,57 @@ HOVER_FIX_M = 0.3
 0.1-0.2 m; the truth-sensor drone would be lost past ~1 m)."""
 HOVER_PHASE_SAMPLES = 4.0
 """Largest rotor deviation from the schedule accepted in the CI hover [samples]."""
+
+
+class _Recorder(torch.nn.Module):
+    """A localizer stand-in that says `xy` [m] (scaled by `bbox`) and keeps what it heard."""
+
+    def __init__(self, room, xy):
+        super().__init__()
+        b = bbox_of(room)
+        self.u = torch.tensor([[(xy[0] - b[0]) / (b[2] - b[0]), (xy[1] - b[1]) / (b[3] - b[1])]])
+        self.heard = []
+
+    def forward(self, x, yaw):
+        self.heard.append(x[0].double().numpy().copy())
+        return self.u.expand(x.shape[0], 2)
+
+
+def test_rotor_compensation_removes_a_known_rotor_delay(room):
+    """Rotor 1 plays 2.5 samples late (its angles shifted, the others on the schedule): with
+    the first fix at the true pose, the compensated window is the schedule's window, i.e.
+    the window synthesized from the scheduled angles (float32 input: 1e-6 of the RMS)."""
+    from dronesim.constants import FS
+    from dronesim.schedule import commanded_shaft_angles, load_schedule
+
+    sched = load_schedule("sines")
+    n = 2 * WINDOW
+    ref = commanded_shaft_angles(sched, np.arange(n) / FS)
+    late = commanded_shaft_angles(sched, (np.arange(n) - 2.5) / FS)
+    theta = ref.copy()
+    theta[1] = late[1]
+    poses = np.array([[2.5, 2.5, 0.3]] * 3)
+    rec = _Recorder(room, (2.5, 2.5))
+    loc = WindowLocalizer(room, rec, bbox_of(room), ORDER, compensate=True)
+    xy, info = loc.fix(theta, WINDOW, poses, theta_ref=ref)
+    want, _ = WindowLocalizer(room, rec, bbox_of(room), ORDER).window_signals(ref, WINDOW, poses)
+    flown, _ = loc.window_signals(theta, WINDOW, poses)
+    first, second = rec.heard[-2], rec.heard[-1]
+    rms = np.sqrt((want**2).mean())
+    np.testing.assert_allclose(first, flown, atol=1e-6 * rms)
+    np.testing.assert_allclose(second, want, atol=1e-6 * rms)
+    assert np.abs(flown - want).max() > 1e-2 * rms  # the delay is audible
+    assert info["compensation_rel"] > 1e-2 and info["fix_uncompensated"] == pytest.approx(xy)
+    # on the schedule there is nothing to take out
+    loc.fix(ref, WINDOW, poses, theta_ref=ref)
+    np.testing.assert_array_equal(rec.heard[-1], rec.heard[-2])
+
+
+def test_rotor_compensation_refuses_windows_without_the_schedule(room):
+    loc = WindowLocalizer(room, _Recorder(room, (2.5, 2.5)), bbox_of(room), ORDER, compensate=True)
+    theta = np.zeros((4, 2 * WINDOW))
+    poses = np.array([[2.5, 2.5, 0.0]] * 3)
+    with pytest.raises(ValueError, match="rotor compensation needs the scheduled shaft angles"):
+        loc.fix(theta, 0, poses)
+    with pytest.raises(ValueError, match="theta_ref of shape"):
+        loc.fix(theta, 0, poses, theta_ref=theta[:, :WINDOW])
