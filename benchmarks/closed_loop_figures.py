@@ -6,7 +6,7 @@ given an attack directory, the mirror-target drag without and with the fast defe
 prints one markdown table from the runs' summary.json files (fix error RMS and max, rotor
 deviation from the schedule, deviation from the truth-sensor path). Each run's directory
 (summary.json, trajectory plot) is kept under --out; a run whose summary exists is not
-flown again (delete it to re-fly).
+flown again (delete it to re-fly); the table lists every run found under --out.
 
 Run: PYTHONPATH=. python benchmarks/closed_loop_figures.py --model assets/models/room_small.pt \
         --room room --out out/cl [--attack A --drag-target 1.5,1.5] [--only hover,tour]
@@ -92,14 +92,13 @@ def main() -> None:
     todo = runs(a)
     only = set(a.only.split(",")) if a.only else set(todo)
     for name, args in todo.items():
-        if name not in only:
-            continue
         d = out / name
-        if not (d / "summary.json").is_file():
+        if name in only and not (d / "summary.json").is_file():
             cmd = [sys.executable, "-m", "dronesim", "fly", *args, "--out", str(d), "--force"]
             print("$ dronesim fly " + " ".join(args) + f" --out {d}", flush=True)
             subprocess.run(cmd, check=True)
-        table += row(name, json.loads((d / "summary.json").read_text()))
+        if (d / "summary.json").is_file():  # every run flown so far, not only this time's
+            table += row(name, json.loads((d / "summary.json").read_text()))
     text = "\n".join(table)
     (out / "table.md").write_text(text + "\n")
     print(text)

@@ -270,7 +270,8 @@ def test_shipped_model_holds_a_hover_on_flown_angles(room):
     """Issue 12's CI check: the shipped room model, flown on the angles the phase-locked
     rotors really fly (the default), localizes the hovering drone window after window:
     fixes within HOVER_FIX_M and rotors within HOVER_PHASE_SAMPLES of the schedule on the
-    drone's clock. (Measured on the full 8.192 s hover: docs/closed-loop.md.)"""
+    drone's clock, with rotor compensation (the CLI's default on flown angles). (Measured
+    on the full 8.192 s hover: docs/closed-loop.md.)"""
     from pathlib import Path
 
     from attacks.checkpoint import load_checkpoint
@@ -281,7 +282,7 @@ def test_shipped_model_holds_a_hover_on_flown_angles(room):
     ckpt = Path(__file__).resolve().parents[1] / "assets" / "models" / "room_small.pt"
     model, meta, amps = load_checkpoint(ckpt, room="room", mic_array=default_mic_array())
     sched = SineSchedule(amps.numpy()).ramped(WINDOW_S)
-    loc = WindowLocalizer(room, model, tuple(meta.bbox), meta.order)
+    loc = WindowLocalizer(room, model, tuple(meta.bbox), meta.order, compensate=True)
     res = fly_acoustic(loc, sched, 4 * WINDOW_S, START, settle_windows=1)
     assert res.log.meta["phase_control"] == "angle"
     err = np.array([f["error_m"] for f in res.fixes])
@@ -291,9 +292,10 @@ def test_shipped_model_holds_a_hover_on_flown_angles(room):
     assert phase.max() < HOVER_PHASE_SAMPLES, phase
 
 
-HOVER_FIX_M = 0.3
-"""Largest fix error accepted in the CI hover [m] (the shipped model's hover fixes measured
-0.1-0.2 m; the truth-sensor drone would be lost past ~1 m)."""
+HOVER_FIX_M = 0.12
+"""Largest fix error accepted in the CI hover [m]: the shipped model's compensated hover
+fixes measured 0.037-0.052 m (sixth session), its uncompensated ones 0.07-0.08 m; the
+fifth session's model's 0.1-0.2 m would fail."""
 HOVER_PHASE_SAMPLES = 4.0
 """Largest rotor deviation from the schedule accepted in the CI hover [samples]."""
 
