@@ -4,6 +4,8 @@
     python -m benchmarks.naf heldout --field assets/naf/room.pt
     python -m benchmarks.naf noise-floor --room room
     python -m benchmarks.naf throughput --field assets/naf/room.pt [--device cuda]
+    python -m benchmarks.naf diagnose --room room
+    python -m benchmarks.naf crosseval --models A.pt,B.pt --rooms naf:F.pt,room
 
 `heldout` reads the held-out pairs the fit wrote (F.data.npz, positions no training pair
 uses; regenerated from the recipe in F.json if absent) and prints, in 50–2000 Hz, the
@@ -241,6 +243,211 @@ def throughput(args) -> None:
         )
 
 
+BANDS = ((50.0, 150.0), (150.0, 300.0), (300.0, 600.0), (600.0, 1200.0), (1200.0, 2000.0))
+"""Frequency bands [Hz] of the `diagnose` tables."""
+
+
+def _band_mask(f: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """Bins with lo <= f < hi (f <= hi for the band's top, 2000 Hz)."""
+    return (f >= lo) & ((f < hi) if hi < naf.BAND[1] else (f <= hi))
+
+
+def band_energy_fraction(r: np.ndarray, h: np.ndarray, f: np.ndarray, bands=BANDS) -> list:
+    """Σ|r|² / Σ|h|² over all pairs and the bins of each band (f [Hz] the last axis's)."""
+    return [
+        float(np.sum(np.abs(r[..., c]) ** 2) / np.sum(np.abs(h[..., c]) ** 2))
+        for c in (_band_mask(f, lo, hi) for lo, hi in bands)
+    ]
+
+
+def band_coherence(a: np.ndarray, b: np.ndarray, f: np.ndarray, bands=BANDS) -> list:
+    """|Σ a b*| / sqrt(Σ|a|² Σ|b|²) over all pairs and the bins of each band: 1 for fields
+    equal up to a common factor, ~0 for unrelated ones."""
+    out = []
+    for lo, hi in bands:
+        c = _band_mask(f, lo, hi)
+        num = abs(np.sum(a[..., c] * np.conj(b[..., c])))
+        out.append(
+            float(num / np.sqrt(np.sum(np.abs(a[..., c]) ** 2) * np.sum(np.abs(b[..., c]) ** 2)))
+        )
+    return out
+
+
+def diffuse_coherence(delta: float, f: np.ndarray, bands=BANDS, c: float = C_SOUND) -> list:
+    """|mean over each band's bins of sinc(kδ)| (sin(kδ)/(kδ)): what `band_coherence` gives
+    for a diffuse field (plane waves from every direction, equal power per bin) at
+    displacement δ [m]."""
+    kd = 2 * np.pi * f * delta / c
+    return [float(abs(np.mean(np.sinc(kd[_band_mask(f, lo, hi)] / np.pi)))) for lo, hi in bands]
+
+
+def diagnose(args) -> None:
+    """Why a learned residual does not generalize: what the geometry leaves, and how far
+    apart in space that remainder decorrelates, per frequency band.
+
+    1. Energy fraction of the data (ISM at --data-order) that ISM at order g does not
+       explain, Σ|H - H_g|² / Σ|H|², per band, over S × M pairs.
+    2. Spatial correlation of the remainder L = H - H_g0 between a source s and s + δu
+       (u a random unit vector), per band: ρ(δ) = |Σ L(s) L*(s+δu)| / sqrt(Σ|L(s)|² Σ|L(s+δu)|²)
+       over pairs and bins, beside the diffuse-field value |sinc(kδ)| averaged over the band.
+    3. The training recipe's position spacing: median distance from a held-out position to
+       the nearest training position (what a residual has to interpolate across).
+    """
+    room = load_room(args.room)
+    ns, nm = (int(v) for v in args.pairs.split(","))
+    rng = np.random.default_rng(args.seed)
+    pts = naf_data.sample_points(room, ns + nm, rng, margin=0.6)
+    src, mic = pts[:ns], pts[ns:]
+    deltas = [float(v) for v in args.deltas.split(",")]
+    u = rng.normal(size=(ns, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    bins = naf.band_bins()
+    f = bins * FS / P
+    allsrc = np.concatenate([src] + [src + d * u for d in deltas])
+    t = time.perf_counter()
+    H = ism.transfer_functions(room, allsrc, mic, f, args.data_order)
+    t_data = time.perf_counter() - t
+    geo = sorted({int(v) for v in args.geo_orders.split(",")} | {args.corr_order})
+    Hg = {g: ism.transfer_functions(room, allsrc, mic, f, g) for g in geo}
+    print(
+        f"## Diagnosis, room {room.name!r}: data ISM order {args.data_order}, {ns} sources x "
+        f"{nm} mics (+{len(deltas)} displaced copies of each source), seed {args.seed} "
+        f"({_machine()}; data {t_data:.1f} s)"
+    )
+    print()
+    print("Energy fraction of the data not explained by ISM order g, per band [Hz]:")
+    print()
+    print("| g | " + " | ".join(f"{a:.0f}-{b:.0f}" for a, b in BANDS) + " | 50-2000 |")
+    print("|---" * (len(BANDS) + 2) + "|")
+    h0 = H[:ns]
+    for g in geo:
+        row = band_energy_fraction(h0 - Hg[g][:ns], h0, f, BANDS + (naf.BAND,))
+        print(f"| {g} | " + " | ".join(f"{v:.4f}" for v in row) + " |")
+    print()
+    g0 = args.corr_order
+    L = H - Hg[g0]
+    print(
+        f"Spatial correlation of the remainder H - H_{g0} between s and s + δu, per band "
+        f"(measured / diffuse field, |band mean of sinc(kδ)|):"
+    )
+    print()
+    print("| δ [m] | " + " | ".join(f"{a:.0f}-{b:.0f}" for a, b in BANDS) + " |")
+    print("|---" * (len(BANDS) + 1) + "|")
+    for i, d in enumerate(deltas):
+        rho = band_coherence(L[:ns], L[(i + 1) * ns : (i + 2) * ns], f)
+        th = diffuse_coherence(d, f)
+        print(f"| {d:g} | " + " | ".join(f"{a:.3f} / {b:.3f}" for a, b in zip(rho, th)) + " |")
+    print()
+    if args.pra:
+        _diagnose_pra(room, src[: args.pra], mic, f, bins, args)
+    rs, rm = (int(v) for v in args.recipe_train.split(","))
+    ts, tm = (int(v) for v in args.recipe_test.split(","))
+    a, b, c, e = naf_data.split_points(room, (rs, rm), (ts, tm), 0)
+    tr = np.r_[a, b]
+    te = np.r_[c, e]
+    dist = np.sqrt(((te[:, None, :] - tr[None, :, :]) ** 2).sum(-1)).min(axis=1)
+    print(
+        f"Training recipe {rs},{rm} (sources, mics; seed 0): {tr.shape[0]} training positions; "
+        f"a held-out position's nearest training position: median {np.median(dist):.3f} m, "
+        f"p90 {np.percentile(dist, 90):.3f} m; λ/2 at 300 / 1000 / 2000 Hz: "
+        + " / ".join(f"{C_SOUND / (2 * v):.3f}" for v in (300.0, 1000.0, 2000.0))
+        + " m"
+    )
+
+
+def _diagnose_pra(room, src, mic, f, bins, args) -> None:
+    """Per-band energy table of pyroomacoustics hybrid data (two seeds of the same pairs)."""
+    t = time.perf_counter()
+    a = naf_data.pra_hybrid_data(room, src, mic, bins, args.pra_ism_order, 0.1, 1).H
+    b = naf_data.pra_hybrid_data(room, src, mic, bins, args.pra_ism_order, 0.1, 2).H
+    a = a.reshape(src.shape[0], mic.shape[0], -1)
+    b = b.reshape(a.shape)
+    rows = [("random part (half the seed-to-seed difference energy)", (a - b) / np.sqrt(2.0))]
+    for g in (args.pra_ism_order, args.data_order):
+        rows.append(
+            (
+                f"not explained by project ISM order {g}",
+                a - ism.transfer_functions(room, src, mic, f, g),
+            )
+        )
+    print(
+        f"pyroomacoustics hybrid (ISM order {args.pra_ism_order} + ray tracing, scattering 0.1), "
+        f"{src.shape[0]} sources x {mic.shape[0]} mics, seeds 1 and 2 "
+        f"({time.perf_counter() - t:.0f} s): energy fraction of the hybrid data, per band [Hz]:"
+    )
+    print()
+    print("| part | " + " | ".join(f"{lo:.0f}-{hi:.0f}" for lo, hi in BANDS) + " | 50-2000 |")
+    print("|---" * (len(BANDS) + 2) + "|")
+    for name, r in rows:
+        vals = band_energy_fraction(r, a, f, BANDS + (naf.BAND,))
+        print(f"| {name} | " + " | ".join(f"{v:.4f}" for v in vals) + " |")
+    print()
+
+
+def crosseval(args) -> None:
+    """Scaled RMS (the figure of `dronesim evaluate`) of several localizers on the test
+    split of their common pose grid, with windows from each of several acoustics (a room,
+    `naf:F.pt`), one signal source per acoustics shared by all models (transfers cached
+    per pose once)."""
+    from attacks.checkpoint import load_checkpoint, pose_digest, read_checkpoint
+    from attacks.evaluate import evaluate
+    from attacks.train import (
+        TrainConfig,
+        build_poses,
+        build_signal_source,
+        default_mic_array,
+        split_indices,
+    )
+
+    models = [m for m in args.models.split(",") if m]
+    specs = [r for r in args.rooms.split(",") if r]
+    rooms = {r: load_room(r) for r in specs}
+    loaded = []
+    for m in models:
+        model, meta, amps = load_checkpoint(
+            m, room=rooms[specs[0]], mic_array=default_mic_array(), check_poses=False
+        )
+        extra = read_checkpoint(m).get("extra") or {}
+        tc = (
+            TrainConfig.from_dict(extra["train_config"])
+            if "train_config" in extra
+            else TrainConfig()
+        )
+        loaded.append((m, model, meta, amps, tc))
+    meta0, tc0 = loaded[0][2], loaded[0][4]
+    poses = build_poses(rooms[specs[0]], meta0.spacing, meta0.norient)
+    for m, _, meta, _, tc in loaded:
+        if meta.pose_digest != pose_digest(poses) or (tc.split_seed, tc.split) != (
+            tc0.split_seed,
+            tc0.split,
+        ):
+            raise ValueError(f"{m}: another pose grid or split than {loaded[0][0]}")
+    idx = split_indices(poses, tc0.split_seed, tc0.split)[args.split]
+    if args.limit:
+        idx = idx[: args.limit]
+    print(
+        f"## Cross-evaluation: scaled RMS on {idx.size} {args.split} poses "
+        f"(spacing {meta0.spacing} m, {meta0.norient} yaws) ({_machine()})"
+    )
+    print("| model | " + " | ".join(f"windows: {r}" for r in specs) + " |")
+    print("|---" * (len(specs) + 1) + "|")
+    res = {m: [] for m in models}
+    notes = []
+    for r in specs:
+        order = args.ism_order if args.ism_order is not None else meta0.order
+        t = time.perf_counter()
+        synth = build_signal_source(rooms[r], order, meta0.window)
+        for m, model, meta, amps, _ in loaded:
+            e = evaluate(model, synth, poses[idx], meta.bbox, amps).errors
+            res[m].append(float(np.sqrt(np.mean(e**2))))
+        notes.append(
+            f"windows {r}: ISM order {order} unless a field, {time.perf_counter() - t:.0f} s"
+        )
+    for m in models:
+        print(f"| {m} | " + " | ".join(f"{v:.4f}" for v in res[m]) + " |")
+    print("(" + "; ".join(notes) + ")")
+
+
 def subset_errors(field, ns: int = 4, nm: int = 8) -> np.ndarray:
     """Per-pair 50–2000 Hz errors of an ISM-trained field on the first ns held-out sources ×
     nm held-out mics of its recipe (positions regenerated from the recipe's seed)."""
@@ -300,6 +507,24 @@ def main(argv=None) -> int:
     p.add_argument("--reps", type=int, default=3)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--ism-orders", default="", help="more ISM orders to time, e.g. 6,34")
+    p = sub.add_parser("diagnose")
+    p.add_argument("--room", default="room")
+    p.add_argument("--pairs", default="8,8", help="sources,mics")
+    p.add_argument("--data-order", type=int, default=34)
+    p.add_argument("--geo-orders", default="1,2,6,10,20,26")
+    p.add_argument("--corr-order", type=int, default=6, help="g0 of the correlation table")
+    p.add_argument("--deltas", default="0.02,0.05,0.1,0.2,0.5", help="displacements [m]")
+    p.add_argument("--pra", type=int, default=0, help="sources of a pra-hybrid table (0: none)")
+    p.add_argument("--pra-ism-order", type=int, default=3)
+    p.add_argument("--recipe-train", default="200,8")
+    p.add_argument("--recipe-test", default="40,32")
+    p.add_argument("--seed", type=int, default=0)
+    p = sub.add_parser("crosseval")
+    p.add_argument("--models", required=True, help="localizer checkpoints, comma-separated")
+    p.add_argument("--rooms", required=True, help="acoustics: rooms / naf:F.pt, comma-separated")
+    p.add_argument("--ism-order", type=int, default=None, help="default: the first model's")
+    p.add_argument("--split", default="test")
+    p.add_argument("--limit", type=int, default=0)
     p = sub.add_parser("subset")
     p.add_argument("--field", required=True)
     p.add_argument("--sources", type=int, default=4)
@@ -311,6 +536,8 @@ def main(argv=None) -> int:
         "noise-floor": noise_floor,
         "throughput": throughput,
         "subset": subset,
+        "diagnose": diagnose,
+        "crosseval": crosseval,
     }[args.cmd](args)
     return 0
 

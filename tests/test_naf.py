@@ -328,7 +328,42 @@ def test_shipped_fields_reproduce_heldout_errors(path):
     e = subset_errors(field, sub["sources"], sub["mics"])
     np.testing.assert_allclose(e, sub["errors"], atol=1e-4, rtol=0)
     assert np.median(e) <= field.meta["heldout"]["geometric_only"]["median"] * 1.2
+    if path.stem == "room":  # the issue's goals, met in `room` (docs/naf.md)
+        assert np.median(e) <= 0.05 and np.percentile(e, 90) <= 0.15
+        assert field.meta["heldout"]["field"]["median"] <= 0.05
+        assert field.meta["heldout"]["field"]["p90"] <= 0.15
 
 
 def test_shipped_fields_exist():
     assert {p.stem for p in SHIPPED} >= {"room", "office", "apartment"}
+
+
+def test_diagnosis_coherence_of_a_diffuse_field():
+    """band_coherence of a synthetic diffuse field (many plane waves from random directions,
+    random complex amplitudes per bin) between x and x + δu matches the diffuse-field
+    sinc(kδ) of diffuse_coherence (statistical tolerance: ~1/sqrt(waves·points)), and
+    band_energy_fraction is the energy ratio per band."""
+    from benchmarks.naf import band_coherence, band_energy_fraction, diffuse_coherence
+
+    rng = np.random.default_rng(0)
+    f = np.arange(50.0, 2000.0, 10.0)
+    k = 2 * np.pi * f / 343.0
+    nw, npt = 400, 160
+    u = rng.normal(size=(nw, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    amp = rng.normal(size=(nw, f.size)) + 1j * rng.normal(size=(nw, f.size))
+    x = rng.uniform(0, 3, size=(npt, 3))
+    e = rng.normal(size=(npt, 3))
+    e /= np.linalg.norm(e, axis=1, keepdims=True)
+
+    def field(p):  # (npt, F)
+        return np.einsum("wf,pwf->pf", amp, np.exp(-1j * k[None, None] * (p @ u.T)[..., None]))
+
+    a = field(x)
+    for delta in (0.02, 0.1, 0.3):
+        got = band_coherence(a, field(x + delta * e), f)
+        want = diffuse_coherence(delta, f)
+        np.testing.assert_allclose(got, want, atol=0.06)
+    assert band_coherence(a, a, f) == pytest.approx([1.0] * 5)
+    fr = band_energy_fraction(0.5 * a, a, f)
+    np.testing.assert_allclose(fr, 0.25)
