@@ -187,12 +187,21 @@ class FlightRecorder:
     phase-locked rotors ("angle", the default for a modulated base) the recordings are
     sampled on the drone's clock (`EpisodeLog.shaft_angles_on_clock`), to which a speaker
     that follows the drone's rotor rate is periodic."""
+    transition: str = "neutral"
+    """transition: how a hover shift is flown: "neutral" (`schedule.shifted(j, neutral=True)`
+    with its default duration, the dither at NEUTRAL_DITHER_FRACTION of Ω) or "fast"
+    (`dronesim.feasibility.fast_shift`: the shortest neutral transition the analytic motor
+    and thrust-ripple limits allow, the modulation ducked while it lasts). Stand: a plain
+    shift either way."""
     records: dict = field(default_factory=dict)
     """records: j -> RecordInfo of every flown recording."""
 
     def __post_init__(self):
         if self.mode not in ("stand", "hover"):
             raise ValueError(f"mode must be 'stand' or 'hover', got {self.mode!r}")
+        if self.transition not in ("neutral", "fast"):
+            raise ValueError(f"transition must be 'neutral' or 'fast', got {self.transition!r}")
+        self._shift_cache = {}
         if self.sigma is not None:
             s = np.asarray(self.sigma, dtype=np.float64)
             if s.ndim != 2 or s.shape[1] < P:
@@ -206,6 +215,12 @@ class FlightRecorder:
     def _schedule(self, j: int):
         if j == 0:
             return self.base
+        if self.mode == "hover" and self.transition == "fast":
+            if j not in self._shift_cache:
+                from dronesim.feasibility import fast_shift
+
+                self._shift_cache[j] = fast_shift(self.base, j, t0=self.t_start)
+            return self._shift_cache[j]
         return self.base.shifted(j, t0=self.t_start, neutral=self.mode == "hover")
 
     def _n0(self, j: int) -> int:

@@ -1,9 +1,11 @@
 """The defense's shifts flown by the flight core: realized shifts, recovered-perturbation
 error with the commanded and with the realized shifts, latency in drone cycles.
 
-PYTHONPATH=. python benchmarks/closedloop_recorder.py [--order 1]
+PYTHONPATH=. python benchmarks/closedloop_recorder.py [--order 1] [--fast]
 Room "room", drone at (2.5, 2.5) yaw 0.3, a random sine-basis speaker (0.01 Pa at 1 m per
-term, seed 0) at (2.5, 2.5, 0.3), fast delineation with shifts (0, -37, -101, -240).
+term, seed 0) at (2.5, 2.5, 0.3), fast delineation with shifts (0, -37, -101, -240); hover
+shifts flown with the default momentum-neutral transition ("neutral") and with
+`dronesim.feasibility.fast_shift` ("fast"); `--fast`: the hover rows only.
 """
 
 import argparse
@@ -29,6 +31,9 @@ SHIFTS = (0, -37, -101, -240)
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--order", type=int, default=1)
+    ap.add_argument(
+        "--fast", action="store_true", help="only the hover rows, neutral vs fast transitions"
+    )
     args = ap.parse_args()
     from acoustics.rooms import load_room
 
@@ -40,17 +45,20 @@ def main() -> None:
     print(
         "| mode | schedule | rotor control | realized shifts (mean) [samples] | "
         "max per-rotor spread | σ error, commanded LS | σ error, realized LS | "
-        "latency [cycles] | longest transition [s] | wall [s] |"
+        "latency [cycles] | longest transition [s] | transition | wall [s] |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|")
-    cases = [("stand", "none", "auto"), ("stand", "sines", "auto"), ("hover", "none", "speed")]
-    cases += [("hover", "sines", "speed"), ("hover", "sines", "angle")]
-    for mode, name, control in cases:
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    cases = [("stand", "none", "auto", "neutral"), ("stand", "sines", "auto", "neutral")]
+    cases += [("hover", "none", "speed", "neutral"), ("hover", "sines", "speed", "neutral")]
+    cases += [("hover", "sines", "angle", "neutral")]
+    fast = [("hover", "none", "speed", "fast"), ("hover", "sines", "angle", "fast")]
+    cases = [c for c in cases if c[0] == "hover"] + fast if args.fast else cases + fast
+    for mode, name, control, transition in cases:
         if True:
             t0 = time.perf_counter()
             rec = FlightRecorder(room, load_schedule(name), pose, order=args.order, sigma=sig,
                                  mode=mode, energy_fraction=0.0,
-                                 phase_control=control)  # fmt: skip
+                                 phase_control=control, transition=transition)  # fmt: skip
             d = delineate_fast(rec, shifts=SHIFTS)
             e_c = float(np.linalg.norm(d.sigma.numpy() - sig[:, :P])) / ns
             s_r, _, jh = delineate_realized(rec, SHIFTS)
@@ -59,7 +67,7 @@ def main() -> None:
             trans = max(float(rec._schedule(j).duration) for j in SHIFTS if j)
             print(f"| {mode} | {name} | {control} | {', '.join(f'{x:.2f}' for x in jh)} | "
                   f"{spread:.3f} | {e_c:.2e} | {e_r:.2e} | {rec.latency_cycles():.1f} | "
-                  f"{trans:.1f} | {time.perf_counter() - t0:.1f} |")  # fmt: skip
+                  f"{trans:.2f} | {transition} | {time.perf_counter() - t0:.1f} |")  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -202,3 +202,90 @@ def check(schedule: Schedule | str, duration: float | None = None, simulate: boo
         out["simulated"] = s.to_dict()
         out["feasible"] = s.feasible
     return out
+
+
+FAST_SHIFT_DITHER_HZ = (10.0, 20.0)
+"""Dither frequencies `fast_shift` tries [Hz]: a lower one costs less motor torque (the
+dither's acceleration grows with its frequency), a higher one less attitude wobble."""
+
+FAST_SHIFT_CHECK_FS = 3000.0
+"""A coarser grid rate [Hz] for `fast_shift(fs=...)` on long retreats: 100 points per cycle
+of the dither and of the sine basis' top term. It underrates the lag term τ_m dτ/dt where
+the dither's envelope starts with a kink (the motor command's jump at t0), so the result is
+confirmed at FS (the default grid) and lengthened until it passes there."""
+
+FAST_SHIFT_DUCK = (0.0, 1.0)
+"""Modulation ducks `fast_shift` tries (ShiftSchedule.duck)."""
+
+
+def _shift_ok(sch: Schedule, params, base_fig: dict, fs: float) -> bool:
+    """The transition window of a shift passes the analytic limits, the thrust-ripple limit
+    raised to the base modulation's own peak (a transition may not add a violation, but it
+    cannot remove the base's own)."""
+    T = sch.t0 + sch.duration + 0.05
+    v = check_analytic(sch, params, duration=T, fs=fs)
+    lim = max(THRUST_RIPPLE_MAX, base_fig["max_thrust_ripple"] * (1 + 1e-9))
+    return all(x.limit == "thrust_ripple" and abs(x.value) <= lim for x in v.violations) and (
+        v.figures["max_thrust_ripple"] <= lim
+    )
+
+
+def fast_shift(
+    base: Schedule | str,
+    j: float,
+    t0: float = 0.0,
+    params: QuadParams | None = None,
+    fs: float = FS,
+    rel_tol: float = 0.02,
+):
+    """The fastest momentum-neutral shift by j samples that the analytic limits allow.
+
+    Tries every dither frequency of FAST_SHIFT_DITHER_HZ and duck of FAST_SHIFT_DUCK and,
+    for each, bisects the transition's duration (the dither's amplitude grows as the
+    duration shrinks: its mean-square speed must pay for the retreat, ShiftSchedule) down to
+    the shortest that passes `check_analytic` over the transition (torque with
+    TORQUE_MARGIN, speed, thrust ripple ≤ max(THRUST_RIPPLE_MAX, the base's own peak)).
+    The result is confirmed at the audio rate FS (and lengthened by rel_tol steps until it
+    passes there). Returns the fastest ShiftSchedule found (neutral=True), or raises
+    ValueError when not even 4× the default-length transition (ShiftSchedule's
+    NEUTRAL_DITHER_FRACTION) passes.
+    The attitude and position budget is then a simulated matter (`check_simulated`;
+    `attacks.flight_record` measures the flown shifts).
+    """
+    sch0 = load_schedule(base)
+    p = params or load_quadrotor().params
+    base_fig = check_analytic(sch0, p, fs=FS).figures
+    d_default = sch0.shifted(j, t0=t0, neutral=True).duration
+    best = None
+    for hz in FAST_SHIFT_DITHER_HZ:
+        for duck in FAST_SHIFT_DUCK:
+
+            def make(T, hz=hz, duck=duck):
+                return sch0.shifted(j, t0=t0, duration=T, neutral=True, dither_hz=hz, duck=duck)
+
+            hi = 4 * d_default
+            if not _shift_ok(make(hi), p, base_fig, fs):
+                continue
+            lo = 0.02
+            if _shift_ok(make(lo), p, base_fig, fs):
+                hi = lo
+            while hi - lo > rel_tol * hi:
+                mid = 0.5 * (lo + hi)
+                if _shift_ok(make(mid), p, base_fig, fs):
+                    hi = mid
+                else:
+                    lo = mid
+            if best is None or hi < best.duration:
+                best = make(hi)
+    if best is None:
+        raise ValueError(f"no momentum-neutral shift by {j} samples passes the analytic limits")
+    # The search ran on a coarse grid; confirm at the audio rate (growing by rel_tol until
+    # it passes: a peak between grid points may sit just above a bound).
+    for _ in range(20):
+        if _shift_ok(best, p, base_fig, FS):
+            return best
+        best = sch0.shifted(
+            j, t0=t0, duration=best.duration * (1 + rel_tol), neutral=True,
+            dither_hz=best.dither_hz, duck=best.duck,
+        )  # fmt: skip
+    raise ValueError(f"no momentum-neutral shift by {j} samples passes the analytic limits")

@@ -115,15 +115,18 @@ class Schedule(ABC):
         duration: float | None = None,
         wrap: bool = True,
         neutral: bool = False,
+        **kw,
     ) -> "ShiftSchedule":
         """The same schedule advanced by j samples at fs (θ(t) -> θ(t + j/fs)), reached by a
         smooth quintic transition starting at t0 [s] lasting `duration` [s] (default: the
         shortest that keeps the extra rotor speed below SHIFT_RATE_FRACTION Ω). With
         neutral=True the transition is momentum-neutral, so that a hovering, position-
-        holding drone keeps the shift (see ShiftSchedule.neutral)."""
+        holding drone keeps the shift (see ShiftSchedule.neutral). kw: further ShiftSchedule
+        fields (dither_hz, duck)."""
         return ShiftSchedule(
-            base=self, j=float(j), t0=float(t0), duration=duration, wrap=wrap, neutral=neutral
-        )
+            base=self, j=float(j), t0=float(t0), duration=duration, wrap=wrap, neutral=neutral,
+            **kw,
+        )  # fmt: skip
 
     def ramped(self, duration: float, t0: float = 0.0) -> "RampSchedule":
         """The same schedule faded in from zero over [t0, t0 + duration] by a quintic
@@ -288,12 +291,21 @@ class ShiftSchedule(Schedule):
     a pitch-mode speed dither supplies the thrust the slowed rotors lose."""
     dither_hz: float = 20.0
     """dither_hz: frequency of the momentum-neutral dither [Hz]."""
+    duck: float = 0.0
+    """duck: fraction in [0, 1] by which the base's modulation is scaled down during the
+    transition, by q(t) = 1 - duck e(u) with the dither's envelope e = 4u(1-u) (so fully at
+    mid-transition for duck = 1, and back to 1 with zero slope at both ends). The sound
+    during a transition is not recorded, and a modulation already near the motor's torque
+    and the thrust-ripple limits leaves no room for the dither otherwise
+    (`dronesim.feasibility.fast_shift`). 0 (the default) keeps the earlier transition."""
 
     def __post_init__(self):
         if not isinstance(self.base, Schedule):
             raise ValueError("shift base must be a Schedule")
         if not (np.isfinite(self.dither_hz) and self.dither_hz > 0):
             raise ValueError("shift dither_hz must be positive")
+        if not (np.isfinite(self.duck) and 0.0 <= self.duck <= 1.0):
+            raise ValueError(f"shift duck must be in [0, 1], got {self.duck}")
         for name in ("j", "t0", "fs"):
             _finite(f"shift {name}", getattr(self, name))
         if self.fs <= 0:
@@ -350,26 +362,55 @@ class ShiftSchedule(Schedule):
             y = e2 * sn + 2 * e1 * w * cs - e * w * w * sn
         return A * np.asarray(_PITCH_MODE)[:, None] * y[None, :]
 
+    def _duck(self, t: np.ndarray):
+        """The modulation's scale q = 1 - duck e(u) and its first two derivatives (n,)."""
+        T = self.duration
+        if not (self.duck > 0 and T > 0):
+            one = np.ones_like(t)
+            return one, 0 * one, 0 * one
+        u = np.clip((t - self.t0) / T, 0.0, 1.0)
+        inside = (t > self.t0) & (t < self.t0 + T)
+        q = 1 - self.duck * np.where(inside, 4 * u * (1 - u), 0.0)
+        q1 = -self.duck * np.where(inside, 4 * (1 - 2 * u) / T, 0.0)
+        q2 = -self.duck * np.where(inside, -8 / T**2, 0.0)
+        return q, q1, q2
+
+    def _pattern(self, t: np.ndarray, r, dr, ddr, order: int) -> np.ndarray:
+        """The modulation part m = base(t) + r (base(t + j/fs) - base(t)) (or a derivative)."""
+        b = self.base
+        g0 = self._g(t, b.phase)
+        if order == 0:
+            return b.phase(t) + r * g0
+        g1 = self._g(t, b.rate)
+        if order == 1:
+            return b.rate(t) + dr * g0 + r * g1
+        return b.accel(t) + ddr * g0 + 2 * dr * g1 + r * self._g(t, b.accel)
+
     def phase(self, t) -> np.ndarray:
         t = _times(t)
-        r, _, _ = _smoothstep(t, self.t0, self.duration)
-        g = self._g(t, self.base.phase) + self.delta
-        return self.base.phase(t) + r * g + self._dither(t, 0)
+        r, dr, ddr = _smoothstep(t, self.t0, self.duration)
+        q, _, _ = self._duck(t)
+        m = self._pattern(t, r, dr, ddr, 0)
+        return q * m + r * self.delta + self._dither(t, 0)
 
     def rate(self, t) -> np.ndarray:
         t = _times(t)
-        r, dr, _ = _smoothstep(t, self.t0, self.duration)
-        g = self._g(t, self.base.phase) + self.delta
-        g1 = self._g(t, self.base.rate)
-        return self.base.rate(t) + dr * g + r * g1 + self._dither(t, 1)
+        r, dr, ddr = _smoothstep(t, self.t0, self.duration)
+        q, q1, _ = self._duck(t)
+        m0 = self._pattern(t, r, dr, ddr, 0) if self.duck > 0 else 0.0
+        m1 = self._pattern(t, r, dr, ddr, 1)
+        return q * m1 + q1 * m0 + dr * self.delta + self._dither(t, 1)
 
     def accel(self, t) -> np.ndarray:
         t = _times(t)
         r, dr, ddr = _smoothstep(t, self.t0, self.duration)
-        g = self._g(t, self.base.phase) + self.delta
-        g1 = self._g(t, self.base.rate)
-        g2 = self._g(t, self.base.accel)
-        return self.base.accel(t) + ddr * g + 2 * dr * g1 + r * g2 + self._dither(t, 2)
+        q, q1, q2 = self._duck(t)
+        m2 = self._pattern(t, r, dr, ddr, 2)
+        if self.duck > 0:
+            m0 = self._pattern(t, r, dr, ddr, 0)
+            m1 = self._pattern(t, r, dr, ddr, 1)
+            return q * m2 + 2 * q1 * m1 + q2 * m0 + ddr * self.delta + self._dither(t, 2)
+        return m2 + ddr * self.delta + self._dither(t, 2)
 
     def to_dict(self) -> dict:
         return {
@@ -382,6 +423,7 @@ class ShiftSchedule(Schedule):
             "fs": self.fs,
             "neutral": self.neutral,
             "dither_hz": self.dither_hz,
+            "duck": self.duck,
         }
 
     @property
@@ -583,6 +625,7 @@ def schedule_from_dict(d: dict) -> Schedule:
                 fs=float(d.get("fs", FS)),
                 neutral=bool(d.get("neutral", False)),
                 dither_hz=float(d.get("dither_hz", 20.0)),
+                duck=float(d.get("duck", 0.0)),
             )
         if kind == "ramp":
             return RampSchedule(

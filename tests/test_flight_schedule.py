@@ -35,6 +35,7 @@ def _schedules():
         sines.shifted(300, t0=0.1, duration=0.3),
         ZeroSchedule().shifted(-50, t0=0.05),
         sines.shifted(-7, t0=0.02, duration=0.25, neutral=True),
+        sines.shifted(-7, t0=0.02, duration=0.25, neutral=True, dither_hz=10.0, duck=1.0),
         PiecewiseSchedule((ZeroSchedule(), sines, sines.shifted(100)), (0.0, 0.3, 0.6), 0.25),
         SampledSchedule(phi, fs=200.0),
         SampledSchedule(phi[:, :50], fs=200.0, periodic=False),
@@ -169,6 +170,39 @@ def test_neutral_shift_has_no_net_thrust_impulse():
         imp = np.trapezoid(2 * OMEGA * x + x * x, t, axis=1)
         assert np.abs(imp).max() < 0.01 * 2 * OMEGA * abs(sch.delta)
         assert check_analytic(sch).feasible
+
+
+def test_fast_shift_is_feasible_faster_and_momentum_neutral():
+    # fast_shift: the shortest neutral transition passing the analytic limits (the ripple
+    # limit raised to the base's own peak). It must pass them, be shorter than the default,
+    # fail them when 20 % shorter (it is the shortest, up to the bisection's 2 %), keep the
+    # net thrust impulse ~0 (the design) and land on the same shift as the default.
+    from dronesim.feasibility import THRUST_RIPPLE_MAX, fast_shift
+
+    sines = SineSchedule(default_sine_amplitudes())
+    for base in (ZeroSchedule(), sines):
+        fast = fast_shift(base, -17, t0=0.05)
+        default = base.shifted(-17, t0=0.05, neutral=True)
+        assert fast.neutral and fast.duration < 0.6 * default.duration
+        T = fast.t0 + fast.duration + 0.05
+        v = check_analytic(fast, duration=T)
+        assert all(x.limit == "thrust_ripple" for x in v.violations)
+        assert v.figures["max_thrust_ripple"] <= THRUST_RIPPLE_MAX * 1.001
+        assert v.figures["max_torque_command_Nm"] > 0
+        shorter = base.shifted(
+            -17, t0=0.05, duration=0.8 * fast.duration, neutral=True,
+            dither_hz=fast.dither_hz, duck=fast.duck,
+        )  # fmt: skip
+        assert not check_analytic(shorter, duration=T).feasible
+        after = np.linspace(default.t0 + default.duration, 3.0, 40)
+        assert np.allclose(fast.phase(after), default.phase(after), atol=1e-12)
+        if isinstance(base, ZeroSchedule):
+            t = np.arange(0, T, 1 / FS)
+            x = fast.rate(t)
+            imp = np.trapezoid(2 * OMEGA * x + x * x, t, axis=1)
+            assert np.abs(imp).max() < 0.01 * 2 * OMEGA * abs(fast.delta)
+    with pytest.raises(ValueError, match="duck"):
+        sines.shifted(-17, neutral=True, duck=1.5)
 
 
 def test_ramp_fades_the_base_in_and_rejects_bad_durations():
