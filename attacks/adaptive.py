@@ -1,0 +1,454 @@
+"""Attackers who listen: latency-limited trackers against the delineation, with the shifts on
+the flight core's timeline, 1 % microphone noise and a noise-calibrated detector.
+
+The model. The drone flies a sequence of shifts j_1, j_2, ... (samples at fs); the common
+shift of its sound ĵ(t) moves from one to the next along the flown transition (a
+momentum-neutral retreat, `dronesim.feasibility.fast_shift`: the rotor angle goes back by
+R = (j_prev − j) mod 512 samples, quintic in time, R·TRANSITION_S_PER_SAMPLE long) and is
+held constant in between. Each shift is recorded for one period P, starting at the first
+real-time sample that is a multiple of P (the steady speaker's phase) `settle` after its
+transition ends. The drone's part of a recording is the steady clean window advanced by
+j (`defense.steady_state_record`, exact in steady state); what the flown angles add to it
+(the per-rotor spread, the clock) is measured in docs/closed-loop.md, not modelled here.
+
+A tracker hears the drone and plays the attack σ at the drone's shift as it knew it τ
+seconds ago: σ(t + s(t)), with, per `mode`,
+- "prev": s(t) = ĵ(t − τ) (follows continuously, τ late: plays the previous shift until
+  it has caught up);
+- "keep": s(t) = the last shift the drone had held for τ (keeps playing the old shift
+  through a transition and until τ after it, then jumps);
+- "mute": σ(t + ĵ(t)) when ĵ(t − τ) = ĵ(t), silent otherwise (an oracle of when the drone
+  moves, silent until locked: generous to the attacker).
+τ = 0 is the synchronized attacker (knows the shift at once); a "steady" speaker never
+tracks (s = 0). σ is one revolution periodic (the basis of harmonics of the rotor rate),
+so its value at fractional times is interpolated from a 32× oversampled revolution
+(relative error ≤ 1.3e-4 at 2 kHz).
+
+Detector (`misfit_ratio`): the fast delineation's least-squares misfit per bin, averaged
+over the speaker's band (up to 2 kHz) and divided by its average over a band above it
+(NOISE_BAND), which carries the noise only. Without an attacker who leaves the model
+"drone shifted + steady", both are noise (L − 2 degrees of freedom per bin) and the ratio
+is ~1 whatever the noise level: a statistic calibrated from the noise estimate in the same
+recordings. Its threshold is set on clean flights (same noise,
+other seeds) at a false-positive rate; ROC curves from the two samples (`roc`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from dronesim.constants import FS, SAMPLES_PER_REV, P
+
+TRANSITION_S_PER_SAMPLE = 0.705 / 17
+"""Duration of the fastest feasible momentum-neutral retreat per sample [s]: measured with
+`dronesim.feasibility.fast_shift(room_small's modulation, -17)` = 0.705 s (the duration
+formula is linear in the retreat once the dither is at its ripple limit: -240 gives
+9.906 s against 0.705·240/17 = 9.95 s; docs/closed-loop.md, "Fast flown shifts")."""
+
+TRACKER_MODES = ("prev", "keep", "mute")
+"""Tracker behaviours (module docstring)."""
+
+OVERSAMPLE = 32
+"""Oversampling of one revolution of σ for interpolation at fractional times."""
+
+
+def retreat(j_from: int, j_to: int) -> int:
+    """Samples the rotor angle goes back from shift j_from to j_to: (j_from − j_to) mod 512
+    (a momentum-neutral transition is a retreat; the sound at the speaker's harmonics
+    depends on the shift modulo one revolution)."""
+    return int((int(j_from) - int(j_to)) % SAMPLES_PER_REV)
+
+
+@dataclass(frozen=True)
+class Timeline:
+    """The shifts as the flight core flies them, on real time (samples at fs)."""
+
+    shifts: tuple
+    """shifts: the shifts j_l in flight order (the first is held from t = 0) (L,)."""
+    trans: tuple
+    """trans: (start, end) of the transition into each shift [samples] (L,); (0, 0) first."""
+    rec: tuple
+    """rec: first recorded sample of each shift, a multiple of P (L,)."""
+
+    def shift_at(self, n: np.ndarray) -> np.ndarray:
+        """The drone's common shift ĵ at real-time samples n (any shape) [samples]; along a
+        transition it retreats quintically, so it is continuous (not reduced mod 512)."""
+        n = np.asarray(n, dtype=np.float64)
+        out = np.full(n.shape, float(self.shifts[0]))
+        cur = float(self.shifts[0])
+        for j, (a, b) in zip(self.shifts[1:], self.trans[1:]):
+            R = retreat(int(round(cur)) % SAMPLES_PER_REV, j)
+            u = np.clip((n - a) / max(b - a, 1e-9), 0.0, 1.0)
+            r = u**3 * (10 - 15 * u + 6 * u**2)
+            out = np.where(n >= a, cur - R * r, out)
+            cur = cur - R
+        return out
+
+    def held_at(self, n: np.ndarray, tau: float) -> np.ndarray:
+        """The last shift held for τ samples before n ("keep" tracker)."""
+        n = np.asarray(n, dtype=np.float64)
+        out = np.full(n.shape, float(self.shifts[0]))
+        cur = float(self.shifts[0])
+        for j, (_, b) in zip(self.shifts[1:], self.trans[1:]):
+            cur = cur - retreat(int(round(cur)) % SAMPLES_PER_REV, j)
+            out = np.where(n >= b + tau, cur, out)
+        return out
+
+    @property
+    def latency_samples(self) -> int:
+        """Samples from the first transition's start to the last recording's end."""
+        return int(self.rec[-1] + P)
+
+
+def linear_transition_seconds(R: int) -> float:
+    """Duration of a retreat by R samples from the linear law (TRANSITION_S_PER_SAMPLE)."""
+    return float(R) * TRANSITION_S_PER_SAMPLE
+
+
+class FastShiftDurations:
+    """R -> duration [s] of `dronesim.feasibility.fast_shift(base, -R)` (cached); beyond
+    `linear_from` samples the linear law, which the measured durations follow (see
+    TRANSITION_S_PER_SAMPLE), so that long retreats need no minute-long check."""
+
+    def __init__(self, base, linear_from: int = 32):
+        self.base, self.linear_from, self.cache = base, int(linear_from), {}
+
+    def __call__(self, R: int) -> float:
+        R = int(R)
+        if R == 0:
+            return 0.0
+        if R > self.linear_from:
+            return linear_transition_seconds(R)
+        if R not in self.cache:
+            from dronesim.feasibility import fast_shift
+
+            self.cache[R] = float(fast_shift(self.base, -R, t0=0.05).duration)
+        return self.cache[R]
+
+
+def flown_timeline(shifts, settle: float = 0.1, durations=None, align_end: bool = False):
+    """Timeline of `shifts` flown one after the other; the first is held from t = 0 and
+    recorded from sample P.
+
+    durations: R -> seconds of a retreat by R samples (default the linear law; 0 for every
+    R gives instantaneous hops, not flyable). align_end False (the flown recorder's way,
+    `attacks.flight_record`): each transition starts when the previous recording ends and
+    its recording starts at the first multiple of P `settle` [s] after it ends. True (the
+    race): each transition is started so that it ends exactly at a multiple of P, where
+    its recording starts (settle ignored): no time for a tracker after the drone is there.
+    """
+    durations = linear_transition_seconds if durations is None else durations
+    shifts = tuple(int(j) for j in shifts)
+    trans, rec = [(0, 0)], [P]
+    for jp, j in zip(shifts[:-1], shifts[1:]):
+        free = rec[-1] + P
+        dur = int(round(durations(retreat(jp, j)) * FS))
+        if align_end:
+            b = int(np.ceil((free + dur) / P)) * P
+            trans.append((b - dur, b))
+            rec.append(b)
+        else:
+            trans.append((free, free + dur))
+            rec.append(int(np.ceil((free + dur + settle * FS) / P)) * P)
+    return Timeline(shifts, tuple(trans), tuple(rec))
+
+
+def keyed_shifts(key: int, nshift: int = 16, steps=(1, 2, 3)) -> tuple:
+    """A secret shift sequence: 0, then cumulative retreats by steps drawn (seeded by the
+    secret `key`) from `steps` [samples], so each transition is short (fast_shift of a few
+    samples) while the set spans nshift·mean(step) samples, which conditions the least
+    squares at the speaker's lowest harmonics (`ls_condition`)."""
+    if nshift < 3:
+        raise ValueError(f"a keyed sequence needs >= 3 shifts, got {nshift}")
+    rng = np.random.default_rng(int(key))
+    st = rng.choice(np.asarray(steps, dtype=np.int64), size=nshift - 1)
+    return tuple(int(x) for x in np.concatenate([[0], -np.cumsum(st)]))
+
+
+def ls_condition(shifts, bins=None, period: int = P) -> dict:
+    """How well `shifts` separate drone and speaker: per bin the noise gain of the LS
+    estimate of S, g_k = sqrt(Σ_l |w_l|²) (`attacks.flight_record.ls_gain`'s per-bin
+    figure) and the coherence c_k = |mean e^{i2πk j/P}|; over `bins` (default the speaker
+    basis' bins): the worst gain and coherence and the bin they occur at."""
+    js = np.asarray(shifts, dtype=np.float64)
+    k = speaker_bins(period) if bins is None else np.asarray(bins)
+    a = np.exp(2j * np.pi * np.outer(k, js) / period)
+    L = js.size
+    sa = a.sum(1)
+    det = L * L - np.abs(sa) ** 2
+    w = (L - sa[:, None] * a.conj()) / np.maximum(det, 1e-300)[:, None]
+    g = np.sqrt((np.abs(w) ** 2).sum(1))
+    c = np.abs(a.mean(1))
+    i = int(np.argmax(g))
+    return {
+        "worst_gain": float(g[i]),
+        "worst_bin": int(k[i]),
+        "worst_coherence": float(c.max()),
+        "gain_lowest_bin": float(g[np.argmin(k)]),
+    }
+
+
+def revolution_table(sigma: torch.Tensor, oversample: int = OVERSAMPLE) -> torch.Tensor:
+    """One revolution of a revolution-periodic σ (..., n >= 512) oversampled by FFT
+    interpolation (..., 512·oversample + 1) (the last sample wraps to the first)."""
+    s = sigma[..., :SAMPLES_PER_REV].to(torch.float64)
+    S = torch.fft.rfft(s, dim=-1)
+    n = SAMPLES_PER_REV * oversample
+    up = torch.fft.irfft(S, n=n, dim=-1) * oversample
+    return torch.cat([up, up[..., :1]], dim=-1)
+
+
+def sample_table(table: torch.Tensor, t: np.ndarray, oversample: int = OVERSAMPLE):
+    """σ at fractional samples t (n,) from `revolution_table` by linear interpolation."""
+    x = (np.asarray(t, dtype=np.float64) % SAMPLES_PER_REV) * oversample
+    i0 = np.floor(x).astype(np.int64)
+    w = torch.as_tensor(x - i0, dtype=table.dtype)
+    i0t = torch.as_tensor(i0)
+    return table[..., i0t] * (1 - w) + table[..., i0t + 1] * w
+
+
+def tracker_signal(
+    table: torch.Tensor, tl: Timeline, n: np.ndarray, tau_ms: float | None, mode: str = "prev"
+) -> torch.Tensor:
+    """What the speaker plays at real-time samples n (..., len(n)) [Pa at the mics].
+
+    tau_ms None: a steady speaker (never tracks). Otherwise a tracker with latency τ in
+    `mode` (module docstring); τ = 0 is the synchronized attacker."""
+    n = np.asarray(n, dtype=np.float64)
+    if tau_ms is None:
+        return sample_table(table, n)
+    if mode not in TRACKER_MODES:
+        raise ValueError(f"tracker mode must be one of {TRACKER_MODES}, got {mode!r}")
+    tau = float(tau_ms) * 1e-3 * FS
+    if tau < 0:
+        raise ValueError(f"tracker latency must be >= 0 ms, got {tau_ms}")
+    now = tl.shift_at(n)
+    if mode == "prev":
+        return sample_table(table, n + tl.shift_at(n - tau))
+    if mode == "keep":
+        return sample_table(table, n + (now if tau == 0 else tl.held_at(n, tau)))
+    locked = torch.as_tensor(np.abs(tl.shift_at(n - tau) - now) < 1e-9, dtype=table.dtype)
+    return sample_table(table, n + now) * locked
+
+
+def recordings(
+    clean: torch.Tensor,
+    table: torch.Tensor | None,
+    tl: Timeline,
+    tau_ms: float | None = None,
+    mode: str = "prev",
+    noise: float = 0.01,
+    seed: int = 0,
+) -> torch.Tensor:
+    """The L recordings (L, N, M, P) of the timeline: drone clean(t + j_l) (steady model)
+    + the speaker (`tracker_signal`; table None: no attacker) + white noise of std
+    noise × the clean signal's std per pose (seeded)."""
+    clean = clean.to(torch.float64)
+    g = torch.Generator().manual_seed(int(seed))
+    std = clean.std(dim=(-2, -1), keepdim=True)
+    out = []
+    for j, n0 in zip(tl.shifts, tl.rec):
+        d = torch.roll(clean[..., :P], shifts=-int(j), dims=-1)
+        if table is not None:
+            d = d + tracker_signal(table, tl, np.arange(n0, n0 + P), tau_ms, mode)
+        if noise:
+            d = d + noise * std * torch.randn(d.shape, generator=g, dtype=d.dtype)
+        out.append(d)
+    return torch.stack(out)
+
+
+def speaker_bins(period: int = P) -> np.ndarray:
+    """rfft bins that the speaker basis can occupy: harmonics h of the rotor rate inside
+    [50, 2000] Hz, k = 8h (`attacks.perturbation.basis_freqs`)."""
+    from attacks.perturbation import basis_freqs
+
+    return np.rint(np.asarray(basis_freqs()) * period / FS).astype(np.int64)
+
+
+NOISE_BAND = (4500.0, 6000.0)
+"""Band [Hz] whose LS misfit estimates the noise: above the speaker's basis (≤ 2 kHz) and
+where the drone's sound is weak, so a tracker's misfit (band-limited, plus the leakage of
+its switching, which falls off with distance from its harmonics) barely reaches it."""
+
+
+def misfit_ratio(recs: torch.Tensor, shifts, period: int = P, band=NOISE_BAND) -> torch.Tensor:
+    """The detector statistic per pose (N,): the LS misfit per bin averaged over the speaker's
+    band (bins 1 .. 2 kHz) divided by its average over the noise band `band`. When the
+    recordings are "drone shifted + steady + white noise" both are the noise's (L − 2
+    degrees of freedom per bin), so the ratio is ~1 at any noise level: the threshold is
+    calibrated from the noise estimate in the same recordings. recs (L, N, M, P); L >= 3."""
+    shifts = tuple(int(j) for j in shifts)
+    L = len(shifts)
+    if L < 3:
+        raise ValueError(f"the misfit detector needs >= 3 shifts, got {L}")
+    Y = torch.fft.rfft(recs[..., :period].to(torch.float64), dim=-1)  # (L, N, M, F)
+    k = torch.arange(Y.shape[-1], dtype=torch.float64)
+    th = 2 * np.pi * torch.outer(torch.tensor(shifts, dtype=torch.float64), k) / period
+    a = torch.polar(torch.ones_like(th), th)[:, None, None, :]
+    sa, say, sy = a.sum(0), (a.conj() * Y).sum(0), Y.sum(0)
+    det = (L * L - (sa * sa.conj()).real).clamp_min(1e-12)
+    S = (L * sy - sa * say) / det
+    D = (L * say - sa.conj() * sy) / det
+    r = ((Y - a * D - S).abs() ** 2).sum(dim=(0, 2))  # (N, F)
+    ok = (det[0, 0] > 1e-6 * L * L).numpy()
+    kmax = int(speaker_bins(period).max())
+    sig = np.flatnonzero(ok[: kmax + 1])
+    sig = sig[sig >= 1]
+    lo, hi = (int(round(f * period / FS)) for f in band)
+    noise = np.flatnonzero(ok[lo : hi + 1]) + lo
+    return r[:, sig].mean(-1) / r[:, noise].mean(-1).clamp_min(1e-300)
+
+
+def roc(clean_stat, attacked_stat) -> tuple[np.ndarray, np.ndarray]:
+    """ROC (fpr, tpr) over every threshold between the two samples of the statistic."""
+    c = np.sort(np.asarray(clean_stat, dtype=np.float64))
+    a = np.asarray(attacked_stat, dtype=np.float64)
+    th = np.unique(np.concatenate([c, a, [np.inf, -np.inf]]))[::-1]
+    fpr = np.array([(c > t).mean() for t in th])
+    tpr = np.array([(a > t).mean() for t in th])
+    return fpr, tpr
+
+
+def threshold_at(clean_stat, fpr: float = 0.01) -> float:
+    """The smallest threshold whose false-positive rate on `clean_stat` is <= fpr."""
+    c = np.sort(np.asarray(clean_stat, dtype=np.float64))
+    k = int(np.floor(fpr * c.size))
+    return float(c[c.size - 1 - k]) if k < c.size else float(c[0])
+
+
+@dataclass
+class Harness:
+    """The localizer and synthesis of a checkpoint's test split under one attack.
+
+    inputs: `attacks.problem.AttackInputs`; a, b: the attack's basis amplitudes (K,)."""
+
+    inputs: object
+    a: torch.Tensor
+    b: torch.Tensor | None = None
+    noise: float = 0.01
+    batch_size: int = 32
+
+    def __post_init__(self):
+        from attacks.perturbation import mic_perturbation
+        from attacks.pgd import transfer_on_grid
+
+        inp = self.inputs
+        N = inp.clean.shape[0]
+        H = transfer_on_grid(inp.transfer, N, torch.tensor(inp.speaker, dtype=torch.float64))
+        with torch.no_grad():
+            a = self.a.to(torch.float64)
+            b = None if self.b is None else self.b.to(torch.float64)
+            sig = mic_perturbation(a, b, H.to(torch.complex128), SAMPLES_PER_REV)
+        self.table = revolution_table(sig)
+        self.clean = inp.clean.to(torch.float64)
+
+    def locate_rms(self, windows: torch.Tensor) -> float:
+        """Scaled RMS of the localizer on windows (N, M, n) against the truth."""
+        inp = self.inputs
+        out = []
+        with torch.no_grad():
+            for lo in range(0, windows.shape[0], self.batch_size):
+                sl = slice(lo, lo + self.batch_size)
+                x = windows[sl].to(inp.clean.dtype)
+                out.append(inp.model(x, inp.yaw[sl]))
+        pred = torch.cat(out)
+        return float(torch.sqrt(((pred - inp.truth) ** 2).mean()))
+
+    def tile(self, x: torch.Tensor) -> torch.Tensor:
+        n = self.clean.shape[-1]
+        return x.repeat(*([1] * (x.ndim - 1)), -(-n // P))[..., :n]
+
+    def run(self, tl: Timeline, tau_ms=None, mode="prev", seed=0, attacker=True) -> dict:
+        """Record the timeline under the attacker, delineate (fast LS with the commanded
+        shifts, recovered = the j = 0 recording minus σ̂, tiled to the window) and localize.
+        Returns recovered_rms, the detector statistic per pose, the undefended error of the
+        same attacker in the j = 0 slot."""
+        from attacks.defense import delineate_fast_recordings
+
+        recs = recordings(
+            self.clean, self.table if attacker else None, tl, tau_ms, mode, self.noise, seed
+        )
+        d = delineate_fast_recordings(recs, tl.shifts)
+        i0 = tl.shifts.index(0)
+        return {
+            "recovered_rms": self.locate_rms(self.tile(d.recovered)),
+            "undefended_rms": self.locate_rms(self.tile(recs[i0])),
+            "stat": misfit_ratio(recs, tl.shifts).numpy(),
+        }
+
+    def scaled(self, alpha: float) -> Harness:
+        """The same harness with the attack scaled by alpha (a quieter speaker)."""
+        h = object.__new__(Harness)
+        h.__dict__.update(self.__dict__)
+        h.table = self.table * float(alpha)
+        return h
+
+
+def parse_adversary(spec: str) -> tuple:
+    """'steady' | 'synchronized' | 'tracker:TAU_MS[:MODE]' -> (tau_ms or None, mode);
+    ValueError naming what is wrong."""
+    if spec == "steady":
+        return None, "prev"
+    if spec == "synchronized":
+        return 0.0, "prev"
+    parts = spec.split(":")
+    if parts[0] != "tracker" or len(parts) not in (2, 3):
+        raise ValueError(
+            f"--adversary {spec!r}: expected steady, synchronized or tracker:TAU_MS[:MODE]"
+        )
+    try:
+        tau = float(parts[1])
+    except ValueError:
+        raise ValueError(f"--adversary {spec!r}: TAU_MS must be a number") from None
+    if not (np.isfinite(tau) and 0 <= tau <= 10_000):
+        raise ValueError(f"--adversary {spec!r}: TAU_MS must be in [0, 10000] ms")
+    mode = parts[2] if len(parts) == 3 else "prev"
+    if mode not in TRACKER_MODES:
+        raise ValueError(f"--adversary {spec!r}: MODE must be one of {', '.join(TRACKER_MODES)}")
+    return tau, mode
+
+
+def calibrate(h: Harness, tl: Timeline, nseed: int = 5, fpr: float = 0.01, seed0: int = 100):
+    """The detector's clean-flight statistics (no attacker, the same noise, nseed seeds ×
+    N poses) and the threshold at `fpr`; also the defended clean error (noise only)."""
+    stats, rms = [], []
+    for s in range(nseed):
+        r = h.run(tl, seed=seed0 + s, attacker=False)
+        stats.append(r["stat"])
+        rms.append(r["recovered_rms"])
+    c = np.concatenate(stats)
+    return {"clean_stats": c, "threshold": threshold_at(c, fpr), "fpr": fpr,
+            "defended_clean_rms": float(np.mean(rms))}  # fmt: skip
+
+
+def attack_cell(h: Harness, tl: Timeline, cal: dict, tau_ms, mode: str, seed: int = 7) -> dict:
+    """One attacker against one timeline: recovered error, detection rate at the calibrated
+    threshold, the ROC's TPR at that FPR, and the statistic's median."""
+    r = h.run(tl, tau_ms, mode, seed=seed)
+    det = float((r["stat"] > cal["threshold"]).mean())
+    return {"tau_ms": tau_ms, "mode": mode if tau_ms is not None else "steady",
+            "recovered_rms": r["recovered_rms"], "undefended_rms": r["undefended_rms"],
+            "detection_rate": det, "stat_median": float(np.median(r["stat"]))}  # fmt: skip
+
+
+def quietest_undetected(h, tl, cal, tau_ms, mode, seed: int = 7, steps: int = 6, rate=0.01):
+    """The detector as the attacker's penalty, in one dimension: the loudest scale α in
+    [0, 1] of the attack (bisection, `steps` halvings) whose detection rate is <= `rate`,
+    and the recovered error it then reaches (the misfit grows as α², the attack's effect
+    with α)."""
+    lo, hi = 0.0, 1.0
+    if attack_cell(h, tl, cal, tau_ms, mode, seed)["detection_rate"] <= rate:
+        lo = 1.0
+    else:
+        for _ in range(steps):
+            mid = 0.5 * (lo + hi)
+            if attack_cell(h.scaled(mid), tl, cal, tau_ms, mode, seed)["detection_rate"] <= rate:
+                lo = mid
+            else:
+                hi = mid
+    cell = attack_cell(h.scaled(lo), tl, cal, tau_ms, mode, seed) if lo > 0 else None
+    return {"alpha": lo, "recovered_rms": None if cell is None else cell["recovered_rms"],
+            "detection_rate": None if cell is None else cell["detection_rate"]}  # fmt: skip

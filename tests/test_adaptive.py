@@ -1,0 +1,136 @@
+"""The adaptive-attack harness: the tracker model, the keyed sequence's feasibility, the
+detector's false-positive rate, and the steady / synchronized cases on the real localizer."""
+
+import numpy as np
+import pytest
+import torch
+
+from attacks import adaptive
+from dronesim.constants import FS, SAMPLES_PER_REV, P
+
+
+def _sine_table(freq_bin=5):
+    # sigma(t) = sin(2π freq_bin t / 512): one revolution periodic, exact at any t.
+    t = np.arange(SAMPLES_PER_REV)
+    sig = torch.tensor(np.sin(2 * np.pi * freq_bin * t / SAMPLES_PER_REV))[None]
+    return adaptive.revolution_table(sig), lambda x: np.sin(2 * np.pi * freq_bin * x / 512)
+
+
+def test_tracker_model_on_a_hand_built_recording():
+    # Hand-built timeline: shift 0 held, then a transition to -8 over samples [a, b):
+    # a = 2P (after the first recording), 1000 samples long (1000/12000 s / 8 samples).
+    tl = adaptive.flown_timeline((0, -8), durations=lambda R: 1000 / FS / 8 * R)
+    a, b = tl.trans[1]
+    assert (a, b) == (2 * P, 2 * P + 1000) and tl.rec[1] == 3 * P  # 0.1 s settle -> 3P
+    table, f = _sine_table()
+    tau_ms = 50.0
+    tau = tau_ms * 1e-3 * FS  # 600 samples
+    n = np.array([a - 10, a + 500, b + 100, b + 700, tl.rec[1]], dtype=float)
+    u = np.clip((n - tau - a) / 1000, 0, 1)
+    lag_shift = -8 * (u**3 * (10 - 15 * u + 6 * u**2))  # drone's shift τ ago
+    prev = adaptive.tracker_signal(table, tl, n, tau_ms, "prev")[0].numpy()
+    assert np.allclose(prev, f(n + lag_shift), atol=2e-4)
+    # keep: the old shift until τ after the transition ended, then the new one
+    keep = adaptive.tracker_signal(table, tl, n, tau_ms, "keep")[0].numpy()
+    want = np.where(n >= b + tau, f(n - 8), f(n))
+    assert np.allclose(keep, want, atol=2e-4)
+    # mute: silent while the drone's shift τ ago differs from now, else synchronized
+    mute = adaptive.tracker_signal(table, tl, n, tau_ms, "mute")[0].numpy()
+    now = tl.shift_at(n)
+    want = np.where(np.abs(tl.shift_at(n - tau) - now) < 1e-9, f(n + now), 0.0)
+    assert np.allclose(mute, want, atol=2e-4)
+    assert mute[0] != 0 and mute[1] == 0 and mute[2] == 0 and mute[4] != 0
+    # steady: never moves; τ = 0: synchronized
+    assert np.allclose(adaptive.tracker_signal(table, tl, n, None)[0].numpy(), f(n), atol=2e-4)
+    sync = adaptive.tracker_signal(table, tl, n, 0.0, "prev")[0].numpy()
+    assert np.allclose(sync, f(n + now), atol=2e-4)
+    with pytest.raises(ValueError, match="mode"):
+        adaptive.tracker_signal(table, tl, n, 5.0, "bogus")
+
+
+def test_adversary_spec_parsing():
+    assert adaptive.parse_adversary("steady") == (None, "prev")
+    assert adaptive.parse_adversary("synchronized") == (0.0, "prev")
+    assert adaptive.parse_adversary("tracker:20:mute") == (20.0, "mute")
+    for bad in ("tracker", "tracker:x", "tracker:5:loud", "tracker:-1", "sync"):
+        with pytest.raises(ValueError, match="--adversary"):
+            adaptive.parse_adversary(bad)
+
+
+def test_keyed_sequence_transitions_are_feasible():
+    # Every transition the keyed timeline uses is a fast_shift that passes the analytic
+    # limits (ripple up to the base's own peak), on a modulated base; the timeline's
+    # transitions end where their recordings start (the race) and have those durations.
+    from dronesim.feasibility import THRUST_RIPPLE_MAX, check_analytic, fast_shift
+    from dronesim.schedule import SineSchedule, default_sine_amplitudes
+
+    base = SineSchedule(default_sine_amplitudes())
+    seq = adaptive.keyed_shifts(key=1234, nshift=5, steps=(1, 2))
+    assert seq[0] == 0 and len(set(seq)) == 5
+    assert seq != adaptive.keyed_shifts(key=1235, nshift=5, steps=(1, 2))
+    steps = {adaptive.retreat(a, b) for a, b in zip(seq[:-1], seq[1:])}
+    assert steps <= {1, 2}
+    durations = adaptive.FastShiftDurations(base)
+    tl = adaptive.flown_timeline(seq, durations=durations, align_end=True)
+    for R in steps:
+        sch = fast_shift(base, -R, t0=0.05)
+        v = check_analytic(sch, duration=sch.t0 + sch.duration + 0.05)
+        assert all(x.limit == "thrust_ripple" for x in v.violations)
+        assert v.figures["max_thrust_ripple"] <= THRUST_RIPPLE_MAX * 1.001
+        assert durations(R) == sch.duration
+    for (a, b), n0, jp, j in zip(tl.trans[1:], tl.rec[1:], seq[:-1], seq[1:]):
+        assert b == n0 and n0 % P == 0
+        assert b - a == round(durations(adaptive.retreat(jp, j)) * FS)
+
+
+def test_detector_false_positive_rate_on_clean_recordings():
+    # Threshold from 400 clean recordings (noise 1 %, 200 poses × 2 mics, 2 seeds) at FPR
+    # 1 %; on 400 fresh ones its FPR stays near 1 % (measured 1.75-2.5 % over three fresh
+    # sets: the 1 % quantile of 400 is itself uncertain; > 4 % would mean the statistic is
+    # not calibrated), and it flags a tracker that is 2 ms late on a small step.
+    rng = np.random.default_rng(0)
+    F = P // 2 + 1
+    spec = rng.standard_normal((200, 2, F)) + 1j * rng.standard_normal((200, 2, F))
+    clean = torch.fft.irfft(torch.tensor(spec / np.arange(1, P // 2 + 2) ** 0.5), n=P)
+    clean = clean.repeat(1, 1, 3)
+    tl = adaptive.flown_timeline((0, -3, -5, -8), durations=lambda R: 0.0, align_end=True)
+    stats = [adaptive.recordings(clean, None, tl, noise=0.01, seed=s) for s in range(2)]
+    stats = [adaptive.misfit_ratio(r, tl.shifts).numpy() for r in stats]
+    thr = adaptive.threshold_at(np.concatenate(stats), 0.01)
+    fresh = [adaptive.recordings(clean, None, tl, noise=0.01, seed=100 + s) for s in range(2)]
+    fresh = np.concatenate([adaptive.misfit_ratio(r, tl.shifts).numpy() for r in fresh])
+    assert (fresh > thr).mean() <= 0.04
+    fpr, tpr = adaptive.roc(np.concatenate(stats), fresh)
+    assert fpr[0] == 0 and fpr[-1] == 1 and np.all(np.diff(fpr) >= 0)
+    # An attacker: a steady speaker at 30 % of the drone's std, tracking 2 ms late (keep).
+    k = adaptive.speaker_bins()
+    S = np.zeros((200, 2, F), complex)
+    S[..., k] = rng.standard_normal((200, 2, k.size))
+    sig = torch.fft.irfft(torch.tensor(S), n=P)
+    table = adaptive.revolution_table(sig * (0.3 * clean.std() / sig.std()))
+    att = adaptive.recordings(clean, table, tl, tau_ms=2.0, mode="keep", noise=0.01, seed=9)
+    assert (adaptive.misfit_ratio(att, tl.shifts).numpy() > thr).mean() >= 0.99
+
+
+@pytest.fixture(scope="module")
+def harness():
+    import attacks
+
+    prob = attacks.AttackProblem.from_checkpoint("assets/models/room_small.pt", max_samples=4)
+    K = len(attacks.perturbation.basis_freqs())
+    a = torch.tensor(0.3 * np.random.default_rng(3).standard_normal(K))
+    return adaptive.Harness(prob.inputs, a, noise=0.0)
+
+
+def test_harness_reproduces_the_steady_and_synchronized_cases(harness):
+    # On the shipped localizer and its synthesis, no noise, the baseline's shifts on their
+    # flown timeline: a steady speaker is removed exactly (recovered = clean), a
+    # synchronized one (τ = 0) is attributed to the drone (recovered = attacked).
+    tl = adaptive.flown_timeline((0, 17, 86, 2899))
+    clean = harness.locate_rms(harness.clean)
+    steady = harness.run(tl, None)
+    assert steady["undefended_rms"] > 2 * clean
+    assert abs(steady["recovered_rms"] - clean) < 1e-6
+    sync = harness.run(tl, 0.0, "prev")
+    assert abs(sync["recovered_rms"] - sync["undefended_rms"]) < 1e-6
+    assert abs(sync["undefended_rms"] - steady["undefended_rms"]) < 1e-6
