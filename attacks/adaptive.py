@@ -330,6 +330,8 @@ class Harness:
     b: torch.Tensor | None = None
     noise: float = 0.01
     batch_size: int = 32
+    speaker: np.ndarray | None = None
+    """speaker: position [m] (3,) (None: inputs.speaker)."""
 
     def __post_init__(self):
         from attacks.perturbation import mic_perturbation
@@ -337,7 +339,8 @@ class Harness:
 
         inp = self.inputs
         N = inp.clean.shape[0]
-        H = transfer_on_grid(inp.transfer, N, torch.tensor(inp.speaker, dtype=torch.float64))
+        spk = inp.speaker if self.speaker is None else self.speaker
+        H = transfer_on_grid(inp.transfer, N, torch.tensor(spk, dtype=torch.float64))
         with torch.no_grad():
             a = self.a.to(torch.float64)
             b = None if self.b is None else self.b.to(torch.float64)

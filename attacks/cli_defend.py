@@ -1,7 +1,16 @@
 """`dronesim defend`: the phase-modulation delineation against a stored attack.
 
-    dronesim defend --attack DIR --method paper|fast --out DIR
+    dronesim defend --attack DIR --method paper|fast|keyed --out DIR
         [--nshift 4] [--attacker steady|synchronized] [--verify 1]
+        [--adversary steady|synchronized|tracker:TAU_MS[:prev|keep|mute]] [--key K]
+
+With `--adversary` or `--method keyed` the attack is played by an attacker who listens
+(`attacks.adaptive`): the shifts on the flight core's timeline (transition times included),
+1 % microphone noise (`--mic-noise`), the misfit detector calibrated on clean flights at
+`--fpr`; summary.json then also has detection_rate, threshold, the ROC and the latency in
+seconds. `keyed`: a secret (`--key`) sequence of `--nshift` (default 16 for it) small
+retreats, each the fastest feasible (`dronesim.feasibility.fast_shift`), ending where its
+recording starts.
 
 Rebuilds the attack's test split (DIR/inputs.json), plays its perturbation from its speaker
 position, delineates and localizes. Writes OUT/summary.json (recovered_rms, clean_rms,
@@ -38,11 +47,24 @@ def add_arguments(p) -> None:
     p.add_argument("--attack", required=True, help="directory written by `dronesim attack`")
     p.add_argument(
         "--method",
-        choices=("paper", "fast"),
+        choices=("paper", "fast", "keyed"),
         default="paper",
-        help="paper: P shifted cycles (leaves σ(0)); fast: exact from a few shifted cycles",
+        help="paper: P shifted cycles (leaves σ(0)); fast: exact from a few shifted cycles; "
+        "keyed: a secret sequence of small fast retreats (against attackers who listen)",
     )
-    p.add_argument("--nshift", type=int, default=4, help="shifts of the fast method")
+    p.add_argument(
+        "--nshift", type=int, default=None, help="shifts of the fast (4) or keyed (16) method"
+    )
+    p.add_argument(
+        "--adversary",
+        default=None,
+        help="steady | synchronized | tracker:TAU_MS[:prev|keep|mute] (attacks.adaptive): "
+        "an attacker who listens, on the flown timeline with microphone noise",
+    )
+    p.add_argument("--key", type=int, default=1, help="secret seed of the keyed sequence")
+    p.add_argument("--mic-noise", type=float, default=0.01, help="noise std / clean std")
+    p.add_argument("--fpr", type=float, default=0.01, help="detector false-positive rate")
+    p.add_argument("--detector-seeds", type=int, default=3, help="clean flights per pose")
     p.add_argument(
         "--attacker",
         choices=("steady", "synchronized"),
@@ -99,11 +121,39 @@ def run(args) -> int:
         raise UserError(f"{adir}: the speaker position or amplitudes are not finite")
     if b is not None and not torch.isfinite(b).all():
         raise UserError(f"{adir}: the amplitudes are not finite")
+    adaptive_run = args.adversary is not None or args.method == "keyed"
+    if adaptive_run:
+        from attacks import adaptive
+
+        try:
+            tau, mode = adaptive.parse_adversary(args.adversary or "steady")
+        except ValueError as exc:
+            raise UserError(str(exc)) from None
+        if args.method == "paper":
+            raise UserError("--adversary needs --method fast or keyed (Alg. 1 takes 23 min)")
+        if not (0 < args.fpr < 1):
+            raise UserError(f"--fpr must be in (0, 1), got {args.fpr}")
+        if not (0 <= args.mic_noise < 1):
+            raise UserError(f"--mic-noise must be in [0, 1), got {args.mic_noise}")
+        if args.detector_seeds < 1:
+            raise UserError("--detector-seeds must be >= 1")
+    nshift = args.nshift if args.nshift is not None else (16 if args.method == "keyed" else 4)
+    if nshift < (3 if adaptive_run else 2):
+        raise UserError(f"--nshift must be >= {3 if adaptive_run else 2}, got {nshift}")
     ns = argparse.Namespace(**meta, device=args.device)
     inputs = load_inputs(ns)
     dt = inputs.clean.dtype
     a = a.to(dt)
     b = None if b is None else b.to(dt)
+    if adaptive_run:
+        s = run_adaptive(args, inputs, a, b, speaker, meta, tau, mode, nshift)
+        print(
+            " ".join(
+                f"{k}={s[k]:.4f}"
+                for k in ("clean_rms", "recovered_rms", "detection_rate", "latency_s")
+            )
+        )
+        return 0
     s = defend(
         inputs,
         a,
@@ -111,7 +161,7 @@ def run(args) -> int:
         speaker,
         args.method,
         Path(args.out),
-        nshift=args.nshift,
+        nshift=nshift,
         attacker=args.attacker,
         verify=args.verify,
         batch_size=args.batch_size,
@@ -124,6 +174,57 @@ def run(args) -> int:
         )
     )
     return 0
+
+
+def run_adaptive(args, inputs, a, b, speaker, meta, tau, mode, nshift) -> dict:
+    """`dronesim defend` against an attacker who listens (attacks.adaptive); writes
+    OUT/summary.json (with the ROC) and OUT/config.json; returns the summary."""
+    from attacks import adaptive
+    from attacks.problem import load_localizer, write_json_atomic
+    from dronesim.constants import FS
+
+    h = adaptive.Harness(
+        inputs, a.reshape(-1, a.shape[-1])[0],
+        None if b is None else b.reshape(-1, b.shape[-1])[0],
+        noise=args.mic_noise, batch_size=args.batch_size, speaker=speaker,
+    )  # fmt: skip
+    if args.method == "keyed":
+        base = load_localizer(meta["model"], room=meta["room"]).modulation_schedule()
+        tl = adaptive.flown_timeline(
+            adaptive.keyed_shifts(args.key, nshift),
+            durations=adaptive.FastShiftDurations(base),
+            align_end=True,
+        )
+    else:
+        tl = adaptive.flown_timeline(choose_shifts(nshift, P, args.seed))
+    cal = adaptive.calibrate(h, tl, nseed=args.detector_seeds, fpr=args.fpr)
+    r = h.run(tl, tau, mode, seed=args.seed + 7)
+    fpr, tpr = adaptive.roc(cal["clean_stats"], r["stat"])
+    s = {
+        "method": args.method,
+        "adversary": args.adversary or "steady",
+        "n_samples": int(h.clean.shape[0]),
+        "clean_rms": h.locate_rms(h.clean),
+        "undefended_rms": r["undefended_rms"],
+        "recovered_rms": r["recovered_rms"],
+        "defended_clean_rms": cal["defended_clean_rms"],
+        "detection_rate": float((r["stat"] > cal["threshold"]).mean()),
+        "threshold": cal["threshold"],
+        "fpr": args.fpr,
+        "roc": {"fpr": fpr.tolist(), "tpr": tpr.tolist()},
+        "shifts": list(tl.shifts),
+        "latency_cycles": tl.latency_samples / P,
+        "latency_s": tl.latency_samples / FS,
+        "longest_transition_s": max((e - s_) / FS for s_, e in tl.trans),
+        "ls_condition": adaptive.ls_condition(tl.shifts),
+        "mic_noise": args.mic_noise,
+    }
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(out / "summary.json", s)
+    cfg = {k: v for k, v in vars(args).items() if k != "func"}
+    write_json_atomic(out / "config.json", {**cfg, "nshift": nshift, "inputs": meta})
+    return s
 
 
 def knowing_attackers(

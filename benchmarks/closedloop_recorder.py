@@ -1,7 +1,7 @@
 """The defense's shifts flown by the flight core: realized shifts, recovered-perturbation
 error with the commanded and with the realized shifts, latency in drone cycles.
 
-PYTHONPATH=. python benchmarks/closedloop_recorder.py [--order 1] [--fast]
+PYTHONPATH=. python benchmarks/closedloop_recorder.py [--order 1] [--fast|--durations|--plain]
 Room "room", drone at (2.5, 2.5) yaw 0.3, a random sine-basis speaker (0.01 Pa at 1 m per
 term, seed 0) at (2.5, 2.5, 0.3), fast delineation with shifts (0, -37, -101, -240); hover
 shifts flown with the default momentum-neutral transition ("neutral") and with
@@ -34,7 +34,15 @@ def main() -> None:
     ap.add_argument(
         "--fast", action="store_true", help="only the hover rows, neutral vs fast transitions"
     )
+    ap.add_argument("--durations", action="store_true", help="fast_shift durations, then stop")
+    ap.add_argument(
+        "--plain", action="store_true", help="what a plain (non-neutral) shift keeps, then stop"
+    )
     args = ap.parse_args()
+    if args.durations:
+        return durations()
+    if args.plain:
+        return plain()
     from acoustics.rooms import load_room
 
     room = load_room("room")
@@ -68,6 +76,56 @@ def main() -> None:
             print(f"| {mode} | {name} | {control} | {', '.join(f'{x:.2f}' for x in jh)} | "
                   f"{spread:.3f} | {e_c:.2e} | {e_r:.2e} | {rec.latency_cycles():.1f} | "
                   f"{trans:.2f} | {transition} | {time.perf_counter() - t0:.1f} |")  # fmt: skip
+
+
+def _room_base():
+    from attacks import load_localizer
+
+    return load_localizer("assets/models/room_small.pt", room="room").modulation_schedule()
+
+
+def durations() -> None:
+    """Default vs fastest feasible momentum-neutral transition per retreat (room model)."""
+    from dronesim.feasibility import check_analytic, fast_shift
+
+    base = _room_base()
+    print("| retreat [samples] | default neutral [s] | fast [s] | dither [Hz] | duck | "
+          "fast per sample [s] | max thrust ripple | max torque command [N m] |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|")
+    for j in (-1, -2, -3, -4, -8, -17, -37):
+        f = fast_shift(base, j, t0=0.05)
+        v = check_analytic(f, duration=f.t0 + f.duration + 0.05).figures
+        d = base.shifted(j, neutral=True).duration
+        print(f"| {-j} | {d:.3f} | {f.duration:.3f} | {f.dither_hz:g} | {f.duck:g} | "
+              f"{f.duration / -j:.4f} | {v['max_thrust_ripple']:.3f} | "
+              f"{v['max_torque_command_Nm']:.3f} |")  # fmt: skip
+
+
+def plain() -> None:
+    """A plain (not momentum-neutral) shift of -37 samples in 0.1 s, phase-locked hover: the
+    rotors' shift against real time (what a steady speaker sees) and against the drone's
+    clock, per rotor, at times after the transition."""
+    from dronesim.constants import ROTOR_SPIN
+    from dronesim.episode import EpisodeConfig, run_episode
+
+    base = _room_base()
+    cfg = EpisodeConfig(duration=4.0, phase_control="angle")
+    kw = {"duration": 4.0, "start": (2.5, 2.5, 1.5), "config": cfg}
+    ref = run_episode(base, **kw)
+    sch = base.shifted(-37, t0=0.5, duration=0.1)
+    log = run_episode(sch, **kw)
+    s = np.asarray(ROTOR_SPIN, dtype=float)[None, :]
+    rps = 2 * np.pi / 512
+    real = s * (log.shaft_angle - ref.shaft_angle) / rps
+    clk = (log.clock - ref.clock) / rps
+    print("| t [s] | shift vs real time, per rotor [samples] | vs the drone's clock | "
+          "height change [mm] |")  # fmt: skip
+    print("|---|---|---|---|")
+    for t in (0.6, 0.7, 0.8, 1.0, 1.5, 3.0):
+        i = int(np.searchsorted(log.t, t))
+        print(f"| {log.t[i]:.2f} | {', '.join(f'{x:.1f}' for x in real[i])} | "
+              f"{', '.join(f'{x - clk[i]:.1f}' for x in real[i])} | "
+              f"{1e3 * (log.pos[i, 2] - ref.pos[i, 2]):+.1f} |")  # fmt: skip
 
 
 if __name__ == "__main__":

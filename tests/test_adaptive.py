@@ -134,3 +134,42 @@ def test_harness_reproduces_the_steady_and_synchronized_cases(harness):
     sync = harness.run(tl, 0.0, "prev")
     assert abs(sync["recovered_rms"] - sync["undefended_rms"]) < 1e-6
     assert abs(sync["undefended_rms"] - steady["undefended_rms"]) < 1e-6
+
+
+def test_defend_cli_adaptive_path_and_bad_adversaries(harness, tmp_path, capsys):
+    # The run_adaptive path of `dronesim defend` on the real localizer: writes summary.json
+    # with the detection figures and the ROC; bad --adversary specs end with one line, exit 2.
+    import argparse
+    import json
+
+    from attacks.cli_defend import run_adaptive
+
+    args = argparse.Namespace(
+        method="fast", adversary="tracker:50:keep", key=1, mic_noise=0.01, fpr=0.01,
+        detector_seeds=1, batch_size=32, seed=0, out=str(tmp_path / "d"),
+    )  # fmt: skip
+    tau, mode = adaptive.parse_adversary(args.adversary)
+    spk = np.asarray(harness.inputs.speaker)
+    s = run_adaptive(args, harness.inputs, harness.a, None, spk, {}, tau, mode, 4)
+    disk = json.loads((tmp_path / "d" / "summary.json").read_text())
+    assert disk["recovered_rms"] == s["recovered_rms"] and 0 <= s["detection_rate"] <= 1
+    assert len(disk["roc"]["fpr"]) == len(disk["roc"]["tpr"]) and disk["latency_s"] > 0
+    assert (tmp_path / "d" / "config.json").exists()
+    att = tmp_path / "att"
+    att.mkdir()
+    meta = {"model": "m.pt", "room": "room", "order": 1, "spacing": 0.5, "norient": 4,
+            "split": "test", "max_samples": 4, "speaker_height": 0.3}  # fmt: skip
+    (att / "inputs.json").write_text(json.dumps(meta))
+    (att / "amplitudes.json").write_text(json.dumps({"a": [0.1] * 83, "b": None}))
+    (att / "summary.json").write_text(json.dumps({"speaker": [2.5, 2.5, 0.3]}))
+    from dronesim.cli import main
+
+    for bad, what in (("tracker:x", "TAU_MS"), ("tracker:5:loud", "MODE"), ("bogus", "expected")):
+        argv = ["defend", "--attack", str(att), "--method", "fast", "--adversary", bad,
+                "--out", str(tmp_path / "o")]  # fmt: skip
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert what in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert main(["defend", "--attack", str(att), "--method", "paper", "--adversary", "steady",
+                 "--out", str(tmp_path / "o")]) == 2  # fmt: skip
+    assert "--method fast or keyed" in capsys.readouterr().err

@@ -1,0 +1,178 @@
+"""Trackers × defenses on a shipped model: recovered error and detection rate against τ.
+
+PYTHONPATH=. python benchmarks/adaptive_grid.py --room room [--max-samples 48]
+    [--iterations 100] [--out docs/results/adaptive]
+
+The room's shipped small model, its test split (max_samples poses spread over it), a
+universal PGD attack (β = 1, γ = 2, fixed speaker), 1 % microphone noise. Defenses:
+- fast: the fast delineation's shifts (choose_shifts(4)), flown one after the other
+  (transitions from the linear law of `fast_shift`, 0.1 s settle): the baseline;
+- fast-hop: the same shifts as instantaneous hops (not flyable; the idealization of an
+  evaluation that ignores the flight);
+- keyed: `keyed_shifts(key, 16, steps (1, 2, 3))`, each transition `fast_shift` of the
+  model's modulation, ending where its recording starts (the race).
+Detector: `misfit_ratio`, threshold at FPR 1 % on clean flights (--detector-seeds noise
+seeds × the poses). Writes OUT/ROOM.json, OUT/ROOM.md (the table) and OUT/ROOM.png
+(recovered error and detection rate against τ per mode and defense).
+"""
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+_HERE = Path(__file__).resolve().parent
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from attacks import adaptive  # noqa: E402
+from attacks.defense import choose_shifts  # noqa: E402
+from dronesim.constants import FS, P  # noqa: E402
+
+TAUS = (0.0, 5.0, 20.0, 100.0, 400.0)
+KEY = 20261216
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--room", default="room")
+    ap.add_argument("--max-samples", type=int, default=48)
+    ap.add_argument("--iterations", type=int, default=100)
+    ap.add_argument("--detector-seeds", type=int, default=3)
+    ap.add_argument("--taus", default=",".join(f"{t:g}" for t in TAUS), help="τ list [ms]")
+    ap.add_argument("--out", default="docs/results/adaptive")
+    args = ap.parse_args()
+    import attacks
+    from attacks.pgd import rms_error
+
+    torch.manual_seed(0)
+    t0 = time.perf_counter()
+    model = f"assets/models/{args.room}_small.pt"
+    prob = attacks.AttackProblem.from_checkpoint(model, max_samples=args.max_samples)
+    res = prob.attack(attacks.PGDConfig(beta=1.0, gamma=2.0, iterations=args.iterations))
+    print(f"attack: clean {res.clean_rms:.4f} attacked {res.attacked_rms:.4f}", flush=True)
+    a = torch.as_tensor(np.asarray(res.a), dtype=torch.float64).reshape(-1)
+    h = adaptive.Harness(prob.inputs, a, None if res.b is None else torch.as_tensor(res.b))
+    loc = attacks.load_localizer(model, room=args.room)
+    base = loc.modulation_schedule()
+    fast_js = choose_shifts(4)
+    keyed_js = adaptive.keyed_shifts(KEY, 16, (1, 2, 3))
+    defenses = {
+        "fast": adaptive.flown_timeline(fast_js),
+        "fast-hop": adaptive.flown_timeline(fast_js, durations=lambda R: 0.0),
+        "keyed": adaptive.flown_timeline(
+            keyed_js, durations=adaptive.FastShiftDurations(base), align_end=True
+        ),
+    }
+    with torch.no_grad():
+        clean_rms = rms_error(
+            torch.cat([prob.inputs.model(h.clean[i : i + 32].float(), prob.inputs.yaw[i : i + 32])
+                       for i in range(0, h.clean.shape[0], 32)]), prob.inputs.truth)  # fmt: skip
+    out = {"room": args.room, "model": model, "n_poses": int(h.clean.shape[0]),
+           "iterations": args.iterations, "detector_seeds": args.detector_seeds,
+           "clean_rms": clean_rms, "attacked_rms_offline": res.attacked_rms,
+           "noise": h.noise, "defenses": {}}  # fmt: skip
+    for name, tl in defenses.items():
+        cal = adaptive.calibrate(h, tl, nseed=args.detector_seeds)
+        cells = [adaptive.attack_cell(h, tl, cal, None, "prev")]
+        for tau in (float(x) for x in args.taus.split(",")):
+            for mode in adaptive.TRACKER_MODES:
+                cells.append(adaptive.attack_cell(h, tl, cal, tau, mode))
+        out["defenses"][name] = {
+            "shifts": list(tl.shifts),
+            "latency_cycles": tl.latency_samples / P,
+            "latency_s": tl.latency_samples / FS,
+            "longest_transition_s": max((b - a_) / FS for a_, b in tl.trans),
+            "ls_condition": adaptive.ls_condition(tl.shifts),
+            "threshold": cal["threshold"],
+            "defended_clean_rms": cal["defended_clean_rms"],
+            "clean_stat_median": float(np.median(cal["clean_stats"])),
+            "cells": cells,
+        }
+        info = {k: v for k, v in out["defenses"][name].items() if k != "cells"}
+        print(name, json.dumps(info), flush=True)
+        for c in cells:
+            print("  ", json.dumps(c), flush=True)
+    out["wall_s"] = time.perf_counter() - t0
+    od = Path(args.out)
+    od.mkdir(parents=True, exist_ok=True)
+    (od / f"{args.room}.json").write_text(json.dumps(out, indent=1))
+    (od / f"{args.room}.md").write_text(table(out))
+    plot(out, od / f"{args.room}.png")
+    print(table(out))
+
+
+def table(out: dict) -> str:
+    lines = [
+        f"Room `{out['room']}`, {out['n_poses']} test poses, clean {out['clean_rms']:.4f}, "
+        f"attacked (offline, no noise) {out['attacked_rms_offline']:.4f}, noise "
+        f"{out['noise']:.0%} of the clean std. Cells: recovered scaled RMS / detection rate "
+        "at the threshold of FPR 1 % on clean flights.",
+        "",
+    ]
+    for name, d in out["defenses"].items():
+        c = d["ls_condition"]
+        lines += [
+            f"**{name}**: shifts {d['shifts']}; latency {d['latency_cycles']:.1f} cycles "
+            f"({d['latency_s']:.2f} s), longest transition {d['longest_transition_s']:.2f} s; "
+            f"defended clean {d['defended_clean_rms']:.4f}; threshold {d['threshold']:.3f} "
+            f"(clean median {d['clean_stat_median']:.3f}); LS worst gain over the speaker's "
+            f"bins {c['worst_gain']:.2f} (bin {c['worst_bin']}), at its lowest bin "
+            f"{c['gain_lowest_bin']:.2f}",
+            "",
+            "| τ [ms] | " + " | ".join(adaptive.TRACKER_MODES) + " |",
+            "|---|" + "---|" * len(adaptive.TRACKER_MODES),
+        ]
+        cells = d["cells"]
+        st = cells[0]
+        lines.append(
+            f"| steady | {st['recovered_rms']:.4f} / {st['detection_rate']:.2f} (undefended "
+            f"{st['undefended_rms']:.4f}) | | |"
+        )
+        for tau in sorted({c["tau_ms"] for c in cells[1:]}):
+            row = {c["mode"]: c for c in cells[1:] if c["tau_ms"] == tau}
+            lines.append(
+                f"| {tau:g} | "
+                + " | ".join(
+                    f"{row[m]['recovered_rms']:.4f} / {row[m]['detection_rate']:.2f}"
+                    for m in adaptive.TRACKER_MODES
+                )
+                + " |"
+            )
+        lines.append("")
+    return "\n".join(lines)
+
+
+def plot(out: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 2, figsize=(11, 4))
+    for (name, d), col in zip(out["defenses"].items(), ("C0", "C1", "C2")):
+        for mode, ls in zip(adaptive.TRACKER_MODES, ("-", "--", ":")):
+            cs = [c for c in d["cells"][1:] if c["mode"] == mode]
+            x = [max(c["tau_ms"], 1.0) for c in cs]
+            ax[0].plot(x, [c["recovered_rms"] for c in cs], ls, color=col, marker="o",
+                       label=f"{name} {mode}")  # fmt: skip
+            ax[1].plot(x, [c["detection_rate"] for c in cs], ls, color=col, marker="o")
+    ax[0].axhline(out["clean_rms"], color="k", lw=0.8, label="clean")
+    ax[0].axhline(out["clean_rms"] + 0.01, color="k", lw=0.8, ls="--", label="clean + 0.01")
+    for a_ in ax:
+        a_.set_xscale("log")
+        a_.set_xlabel("tracker latency τ [ms] (τ = 0 drawn at 1)")
+    ax[0].set_ylabel("recovered scaled RMS")
+    ax[1].set_ylabel("detection rate at FPR 1 %")
+    ax[1].axhline(0.99, color="k", lw=0.8, ls="--")
+    ax[0].legend(fontsize=6, ncol=2)
+    fig.suptitle(f"{out['room']}: trackers against the delineation (1 % noise)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+
+
+if __name__ == "__main__":
+    main()
