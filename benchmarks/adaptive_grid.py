@@ -7,8 +7,8 @@ The room's shipped small model, its test split (max_samples poses spread over it
 universal PGD attack (β = 1, γ = 2, fixed speaker), 1 % microphone noise. Defenses:
 - fast: the fast delineation's shifts (choose_shifts(4)), flown one after the other
   (transitions from the linear law of `fast_shift`, 0.1 s settle): the baseline;
-- fast-hop: the same shifts as instantaneous hops (not flyable; the idealization of an
-  evaluation that ignores the flight);
+- fast-hop: the same shifts as instantaneous hops, each recording starting at its hop
+  (not flyable; the idealization of an evaluation that ignores the flight);
 - keyed: `keyed_shifts(key, 16, steps (1, 2, 3))`, each transition `fast_shift` of the
   model's modulation, ending where its recording starts (the race).
 Detector: `misfit_ratio`, threshold at FPR 1 % on clean flights (--detector-seeds noise
@@ -44,6 +44,8 @@ def main() -> None:
     ap.add_argument("--detector-seeds", type=int, default=3)
     ap.add_argument("--taus", default=",".join(f"{t:g}" for t in TAUS), help="τ list [ms]")
     ap.add_argument("--out", default="docs/results/adaptive")
+    ap.add_argument("--defenses", default="fast,fast-hop,keyed", help="which to run")
+    ap.add_argument("--merge", action="store_true", help="add to an existing OUT/ROOM.json")
     args = ap.parse_args()
     import attacks
     from attacks.pgd import rms_error
@@ -52,17 +54,25 @@ def main() -> None:
     t0 = time.perf_counter()
     model = f"assets/models/{args.room}_small.pt"
     prob = attacks.AttackProblem.from_checkpoint(model, max_samples=args.max_samples)
-    res = prob.attack(attacks.PGDConfig(beta=1.0, gamma=2.0, iterations=args.iterations))
-    print(f"attack: clean {res.clean_rms:.4f} attacked {res.attacked_rms:.4f}", flush=True)
-    a = torch.as_tensor(np.asarray(res.a), dtype=torch.float64).reshape(-1)
-    h = adaptive.Harness(prob.inputs, a, None if res.b is None else torch.as_tensor(res.b))
+    od = Path(args.out)
+    prev = None
+    if args.merge and (od / f"{args.room}.json").exists():
+        prev = json.loads((od / f"{args.room}.json").read_text())
+    if prev is not None and prev.get("n_poses") == args.max_samples and "a" in prev:
+        a, attacked = torch.tensor(prev["a"], dtype=torch.float64), prev["attacked_rms_offline"]
+    else:
+        res = prob.attack(attacks.PGDConfig(beta=1.0, gamma=2.0, iterations=args.iterations))
+        a = torch.as_tensor(np.asarray(res.a), dtype=torch.float64).reshape(-1)
+        attacked = res.attacked_rms
+    print(f"attack: attacked {attacked:.4f}", flush=True)
+    h = adaptive.Harness(prob.inputs, a)
     loc = attacks.load_localizer(model, room=args.room)
     base = loc.modulation_schedule()
     fast_js = choose_shifts(4)
     keyed_js = adaptive.keyed_shifts(KEY, 16, (1, 2, 3))
     defenses = {
         "fast": adaptive.flown_timeline(fast_js),
-        "fast-hop": adaptive.flown_timeline(fast_js, durations=lambda R: 0.0),
+        "fast-hop": adaptive.flown_timeline(fast_js, durations=lambda R: 0.0, align_end=True),
         "keyed": adaptive.flown_timeline(
             keyed_js, durations=adaptive.FastShiftDurations(base), align_end=True
         ),
@@ -73,9 +83,12 @@ def main() -> None:
                        for i in range(0, h.clean.shape[0], 32)]), prob.inputs.truth)  # fmt: skip
     out = {"room": args.room, "model": model, "n_poses": int(h.clean.shape[0]),
            "iterations": args.iterations, "detector_seeds": args.detector_seeds,
-           "clean_rms": clean_rms, "attacked_rms_offline": res.attacked_rms,
+           "clean_rms": clean_rms, "attacked_rms_offline": attacked, "a": a.tolist(),
            "noise": h.noise, "defenses": {}}  # fmt: skip
-    for name, tl in defenses.items():
+    if prev is not None:
+        out["defenses"] = prev["defenses"]
+    for name in args.defenses.split(","):
+        tl = defenses[name]
         cal = adaptive.calibrate(h, tl, nseed=args.detector_seeds)
         cells = [adaptive.attack_cell(h, tl, cal, None, "prev")]
         for tau in (float(x) for x in args.taus.split(",")):
@@ -97,7 +110,6 @@ def main() -> None:
         for c in cells:
             print("  ", json.dumps(c), flush=True)
     out["wall_s"] = time.perf_counter() - t0
-    od = Path(args.out)
     od.mkdir(parents=True, exist_ok=True)
     (od / f"{args.room}.json").write_text(json.dumps(out, indent=1))
     (od / f"{args.room}.md").write_text(table(out))
@@ -106,7 +118,14 @@ def main() -> None:
 
 
 def table(out: dict) -> str:
+    cmd = (
+        f"PYTHONPATH=. python benchmarks/adaptive_grid.py --room {out['room']} "
+        f"--max-samples {out['n_poses']} --iterations {out.get('iterations', 100)} "
+        f"--detector-seeds {out.get('detector_seeds', 3)} [--defenses D --merge]"
+    )
     lines = [
+        f'Made by `{cmd}` (docs/attacks.md, "Threat models").',
+        "",
         f"Room `{out['room']}`, {out['n_poses']} test poses, clean {out['clean_rms']:.4f}, "
         f"attacked (offline, no noise) {out['attacked_rms_offline']:.4f}, noise "
         f"{out['noise']:.0%} of the clean std. Cells: recovered scaled RMS / detection rate "
