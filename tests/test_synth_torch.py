@@ -8,7 +8,12 @@ from _fixtures import box_room, random_source_model
 from acoustics import propagate as pr
 from acoustics import synth_torch as st
 from acoustics import synthesis as sy
-from dronesim.constants import NMIC, ROTOR_SPIN, P
+from dronesim.constants import NMIC, P
+
+BASE_WORK_SPIN = (+1, -1, -1, +1)
+"""The base work's spin signs (+1 = counter-clockwise seen from above; Serussi et al. 2024),
+typed here: the reference `sy.source_signals` reads the package's ROTOR_SPIN, so a flip of
+that constant makes the two disagree instead of flipping both."""
 
 # Steady-state synthesis via torch vs via NumPy: the same float64 FFT arithmetic.
 FORWARD_RTOL = 1e-10
@@ -29,7 +34,7 @@ def test_source_signals_fn_gradcheck():
     m = _model(rng)
     theta = _f64(sy.sine_shaft_angles(rng.normal(size=(4, 10)) * 0.1, n=24), True)
     amps, phases = _f64(m.amps, True), _f64(m.phases, True)
-    spin, harm = _f64(ROTOR_SPIN), _f64(m.harmonics)
+    spin, harm = _f64(BASE_WORK_SPIN), _f64(m.harmonics)
     out = st.SourceSignalsFn.apply(theta, amps, phases, spin, harm)
     np.testing.assert_allclose(out.detach().numpy(), sy.source_signals(theta.detach().numpy(), m))
     assert torch.autograd.gradcheck(
