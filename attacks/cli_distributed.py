@@ -10,15 +10,18 @@ spawns N workers here (gloo unless `--backend nccl`), and `--nproc 1` runs in th
 - pgd: `dronesim attack`'s options; each rank synthesizes only its shard of the test split
   (MicSynth), PGD as `attacks.distributed.distributed_universal_pgd`; rank 0 writes
   summary.json, config.json, amplitudes.json, errors.npz, heatmap.png.
-- dataset: synthesizes the pose grid's windows into per-rank shards + manifest.json.
+- dataset: synthesizes the pose grid's windows into per-rank shards + manifest.json;
+  resumable: rerun the same command after a kill and it continues from the finished batches.
 - train: `dronesim train`'s main options; `attacks.distributed.distributed_train`.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -296,8 +299,91 @@ def pgd_job(ctx: D.DistContext, args) -> dict:
     return summary
 
 
+PARTIAL_DIR = ".partial-{rank:05d}-of-{world:05d}"
+"""Directory inside --out holding one rank's finished batches while `dataset` runs."""
+
+
+class ResumableSynth:
+    """A synth that keeps each batch it synthesizes, so a killed `dataset` job resumes.
+
+    `__call__(poses (b, 3), amplitudes (4, 10)) -> (b, nmic, window)` float32 on the CPU
+    (`generate_dataset` stores float32): a batch already in `directory` (file
+    `batch-KEY.npy`, KEY the sha256 of the poses as float64) is read back, bit for bit;
+    otherwise `synth` computes it and it is written there atomically (a `.tmp`, then
+    `os.replace`), so a SIGKILL at any point leaves only whole batches (and perhaps a
+    `.tmp`, removed here). `job` (JSON-safe: room digest, order, modulation digest, ...)
+    identifies what the batches are of: a directory of another job is cleared first.
+    Bit-identical to an uninterrupted run because a batch's windows depend on its poses and
+    the job only (MicSynth's transfers do not depend on its cache's history).
+    """
+
+    def __init__(self, synth, directory: str | os.PathLike, job: dict):
+        self.synth = synth
+        self.dir = Path(directory)
+        self.reused = 0
+        self.computed = 0
+        ident = self.dir / "job.json"
+        if self.dir.is_dir():
+            try:
+                have = json.loads(ident.read_text())
+            except (OSError, ValueError):
+                have = None
+            if have != job:
+                shutil.rmtree(self.dir)
+        self.dir.mkdir(parents=True, exist_ok=True)
+        for p in self.dir.glob("*.tmp"):
+            p.unlink(missing_ok=True)
+        if not ident.is_file():
+            tmp = ident.with_suffix(".tmp")
+            tmp.write_text(json.dumps(job, indent=2) + "\n")
+            os.replace(tmp, ident)
+
+    def _path(self, poses: torch.Tensor) -> Path:
+        raw = np.ascontiguousarray(poses.detach().cpu().numpy(), dtype=np.float64).tobytes()
+        return self.dir / f"batch-{hashlib.sha256(raw).hexdigest()[:32]}.npy"
+
+    def __call__(self, poses: torch.Tensor, amplitudes: torch.Tensor) -> torch.Tensor:
+        path = self._path(poses)
+        if path.is_file():
+            kept = np.load(path, allow_pickle=False)
+            if kept.ndim == 3 and kept.shape[0] == poses.shape[0] and kept.dtype == np.float32:
+                self.reused += 1
+                return torch.from_numpy(kept)
+            path.unlink()  # not one of ours (atomic writes leave only whole batches)
+        out = self.synth(poses, amplitudes).float().cpu()
+        tmp = path.with_suffix(".tmp")
+        with open(tmp, "wb") as f:
+            np.save(f, out.numpy(), allow_pickle=False)
+        os.replace(tmp, path)
+        self.computed += 1
+        return out
+
+
+def dataset_identity(room, args, amplitudes: torch.Tensor, window: int, rank: int, world: int):
+    """What a `dataset` rank's batches are of (`ResumableSynth`'s job): the room's geometry
+    and acoustics, the synthesis and grid settings, the modulation, the shard."""
+    from attacks.checkpoint import room_digest
+
+    amps = np.ascontiguousarray(amplitudes.detach().cpu().numpy(), dtype=np.float64)
+    return {
+        "room": room.name,
+        "room_digest": room_digest(room),
+        "order": int(args.order),
+        "spacing": float(args.spacing),
+        "norient": int(args.norient),
+        "batch": int(args.batch),
+        "window": int(window),
+        "amplitudes_sha256": hashlib.sha256(amps.tobytes()).hexdigest(),
+        "rank": int(rank),
+        "world": int(world),
+    }
+
+
 def dataset_job(ctx: D.DistContext, args) -> dict:
-    """One rank of `dataset`: its slice of the pose grid into its shard file."""
+    """One rank of `dataset`: its slice of the pose grid into its shard file. Resumable: a
+    rerun after a kill reads back the batches the killed run finished (`ResumableSynth`,
+    in OUT/.partial-RANK-of-WORLD, removed when the shard is written) and ends with the
+    shard an uninterrupted run writes."""
     from attacks.train import build_poses
     from dronesim.constants import WINDOW
 
@@ -307,12 +393,23 @@ def dataset_job(ctx: D.DistContext, args) -> dict:
         from attacks.checkpoint import read_checkpoint
 
         amps = read_checkpoint(args.model)["amplitudes"].to(torch.float64)
-    synth = _mic_synth(room, args.order, WINDOW, ctx.device)
+    out = Path(args.out)
+    shard = out / D.SHARD_NAME.format(rank=ctx.rank, world=ctx.world_size)
+    shard.with_suffix(".tmp.npz").unlink(missing_ok=True)  # a kill during the shard's write
+    partial = out / PARTIAL_DIR.format(rank=ctx.rank, world=ctx.world_size)
+    job = dataset_identity(room, args, amps, WINDOW, ctx.rank, ctx.world_size)
+    synth = ResumableSynth(_mic_synth(room, args.order, WINDOW, ctx.device), partial, job)
     poses = build_poses(room, args.spacing, args.norient)
     t0 = time.perf_counter()
     cfg = {k: getattr(args, k) for k in ("room", "order", "spacing", "norient", "model")}
     path = D.generate_dataset(ctx, synth, poses, amps, args.out, args.batch, cfg)
-    return {"shard": str(path), "seconds": time.perf_counter() - t0, "n": len(poses)}
+    shutil.rmtree(partial, ignore_errors=True)
+    return {
+        "shard": str(path),
+        "seconds": time.perf_counter() - t0,
+        "n": len(poses),
+        "batches_resumed": synth.reused,
+    }
 
 
 def train_job(ctx: D.DistContext, args) -> dict:

@@ -1,4 +1,5 @@
-"""SIGKILL at random points, then resume: `train` and `attack-grid` end bit-identical to an
+"""SIGKILL at random points, then resume: `train`, `attack-grid`, the dataset generation
+(`python -m attacks.distributed dataset`) and `naf fit` end bit-identical to an
 uninterrupted run (tiny configs; the real CLI in fresh processes, as a user would run it).
 
 Before the MicSynth transfers were computed on aligned bin blocks, a resumed `train`
@@ -16,6 +17,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -31,10 +33,26 @@ GRID = [
 ]  # fmt: skip
 
 
-def _start(argv):
+DATASET = [
+    "dataset", "--nproc", "1", "--room", "room", "--order", "1", "--spacing", "0.5",
+    "--norient", "2", "--batch", "8",
+]  # fmt: skip
+"""50 poses in 7 batches: a kill after the first batch usually lands mid-run. Order 1: in the
+free field (order 0) every pose hears the same windows, so batches mixed up would pass."""
+
+
+NAF = [
+    "naf", "fit", "--room", "room", "--data", "ism", "--order", "1", "--geo-order", "1",
+    "--train", "4,4", "--test", "2,2", "--steps", "750", "--batch", "16", "--rank", "4",
+    "--width", "16", "--depth", "1", "--nfreq", "8",
+]  # fmt: skip
+"""A field fit checkpointing every 250 steps (acoustics.naf_fit's default), ~4 s of steps."""
+
+
+def _start(argv, module="dronesim"):
     env = dict(os.environ, PYTHONPATH=str(REPO))
     return subprocess.Popen(
-        [sys.executable, "-m", "dronesim", *argv],
+        [sys.executable, "-m", module, *argv],
         cwd=REPO,
         env=env,
         stdout=subprocess.DEVNULL,
@@ -43,25 +61,28 @@ def _start(argv):
     )
 
 
-def _run(argv, timeout=600):
-    p = _start(argv)
+def _run(argv, timeout=600, module="dronesim"):
+    p = _start(argv, module)
     _, err = p.communicate(timeout=timeout)
     assert p.returncode == 0, err[-2000:]
 
 
-def _kill_at(argv, first: Path, pattern: str, delay: float):
+def _kill_at(argv, first: Path, pattern: str, delay: float, module="dronesim") -> bool:
     """Start the command; once a file matching `pattern` exists under `first` (its first
     checkpoint or cell: a resume then has something to continue from), SIGKILL it `delay`
-    seconds later, if it is still running."""
-    p = _start(argv)
+    seconds later, if it is still running. Returns whether it was killed."""
+    p = _start(argv, module)
     while p.poll() is None and not list(first.glob(pattern)):
         time.sleep(0.02)
+    killed = False
     try:
         p.wait(timeout=delay)
     except subprocess.TimeoutExpired:
         p.send_signal(signal.SIGKILL)
         p.wait()
+        killed = True
     p.stderr.close()
+    return killed
 
 
 def _tensors(obj, prefix=""):
@@ -133,3 +154,122 @@ def test_attack_grid_killed_at_a_random_point_resumes_bit_identical(grid_referen
     assert _cells(ref) == _cells(out), f"killed after {delay:.1f} s"
     assert (ref / "grid.csv").read_text() == (out / "grid.csv").read_text()
     assert not list(out.rglob("*.tmp")) and not list(tmp_path.glob(".grid.*"))
+
+
+@pytest.fixture(scope="module")
+def dataset_reference(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ref") / "dataset"
+    t0 = time.perf_counter()
+    _run([*DATASET, "--out", str(out)], module="attacks.distributed")
+    return out, time.perf_counter() - t0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [1, 2])
+def test_dataset_killed_at_a_random_point_resumes_bit_identical(dataset_reference, tmp_path, seed):
+    from attacks.distributed import load_dataset
+
+    ref, wall = dataset_reference
+    out = tmp_path / "dataset"
+    partial = out / ".partial-00000-of-00001"
+    delay = random.Random(seed).uniform(0.0, 0.5) * wall
+    argv = [*DATASET, "--out", str(out)]
+    killed = _kill_at(argv, partial, "batch-*.npy", delay, module="attacks.distributed")
+    if killed:
+        assert not (out / "manifest.json").exists()
+        kept = len(list(partial.glob("batch-*.npy")))
+        assert kept >= 1
+    res = subprocess.run(
+        [sys.executable, "-m", "attacks.distributed", *argv],
+        cwd=REPO,
+        env=dict(os.environ, PYTHONPATH=str(REPO)),
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert res.returncode == 0, res.stderr[-2000:]
+    if killed:  # the rerun read back what the killed run finished, and computed the rest
+        assert json.loads(res.stdout.strip().splitlines()[-1])["batches_resumed"] == kept
+    pa, ma = load_dataset(ref)
+    pb, mb = load_dataset(out)
+    assert np.array_equal(pa, pb)
+    assert np.array_equal(ma, mb), f"killed after {delay:.1f} s"
+    assert (ref / "manifest.json").read_text() == (out / "manifest.json").read_text()
+    assert not partial.exists() and not list(out.rglob("*.tmp*"))
+
+
+def test_resumable_synth_reads_back_only_whole_batches_of_the_same_job(tmp_path):
+    """The dataset's batch store: a batch is computed once and read back bit for bit; a
+    leftover `.tmp` (a kill mid-write) is removed; another job's batches are cleared."""
+    from attacks.cli_distributed import ResumableSynth
+
+    calls = []
+
+    def synth(poses, amplitudes):
+        calls.append(poses.shape[0])
+        return torch.sin(poses.sum(dim=1))[:, None, None] * torch.ones(1, 2, 5) + amplitudes
+
+    d = tmp_path / "partial"
+    poses = torch.tensor([[1.0, 2.0, 0.1], [1.5, 2.5, 0.2]], dtype=torch.float64)
+    first = ResumableSynth(synth, d, {"order": 1})(poses, torch.tensor(0.25))
+    assert first.dtype == torch.float32 and calls == [2]
+    (d / "batch-0.tmp").write_bytes(b"half a batch")
+    again = ResumableSynth(synth, d, {"order": 1})
+    assert not list(d.glob("*.tmp"))
+    assert torch.equal(again(poses, torch.tensor(0.25)), first) and calls == [2]
+    assert again.reused == 1 and again.computed == 0
+    assert torch.equal(again(poses[:1], torch.tensor(0.25)), first[:1])  # other poses: computed
+    assert calls == [2, 1]
+    other = ResumableSynth(synth, d, {"order": 2})  # another job: nothing reused
+    assert len(list(d.glob("batch-*.npy"))) == 0
+    other(poses, torch.tensor(0.25))
+    assert calls == [2, 1, 2] and other.reused == 0
+
+
+def _without_times(obj):
+    """A field's metadata less its timings and its --out (which differ between the runs)."""
+    if isinstance(obj, dict):
+        return {k: _without_times(v) for k, v in obj.items() if "second" not in k and k != "out"}
+    if isinstance(obj, list):
+        return [_without_times(v) for v in obj]
+    return obj
+
+
+@pytest.fixture(scope="module")
+def naf_reference(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ref") / "field.pt"
+    t0 = time.perf_counter()
+    _run([*NAF, "--out", str(out)])
+    return out, time.perf_counter() - t0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [1])
+def test_naf_fit_killed_at_a_random_point_resumes_bit_identical(naf_reference, tmp_path, seed):
+    """`naf fit` already resumed from F.ckpt.pt (tests/test_naf.py interrupts it in-process);
+    here a SIGKILL at a random point after its first checkpoint, in a fresh process."""
+    ref, wall = naf_reference
+    out = tmp_path / "field.pt"
+    delay = random.Random(seed).uniform(0.0, 0.3) * wall
+    killed = _kill_at([*NAF, "--out", str(out)], tmp_path, "field.ckpt.pt", delay)
+    res = subprocess.run(
+        [sys.executable, "-m", "dronesim", *NAF, "--out", str(out)],
+        cwd=REPO,
+        env=dict(os.environ, PYTHONPATH=str(REPO)),
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert res.returncode == 0, res.stderr[-2000:]
+    if killed:  # it had written a checkpoint (atomically): the rerun continues from it
+        assert "resuming from" in res.stdout
+    a = torch.load(ref, weights_only=True)
+    b = torch.load(out, weights_only=True)
+    ta, tb = dict(_tensors(a)), dict(_tensors(b))
+    assert ta.keys() == tb.keys()
+    differ = [k for k in ta if not torch.equal(ta[k], tb[k])]
+    assert not differ, f"killed after {delay:.1f} s: {len(differ)} of {len(ta)} differ"
+    ja = _without_times(json.loads(ref.with_suffix(".json").read_text()))
+    jb = _without_times(json.loads(out.with_suffix(".json").read_text()))
+    assert ja == jb
+    assert not list(tmp_path.glob("*.tmp*"))
