@@ -15,6 +15,7 @@ import numpy as np
 
 from acoustics.wav import HEADROOM, write_wav  # noqa: F401  (HEADROOM: the default scale)
 from dronesim.constants import FLIGHT_HEIGHT, FS, WINDOW
+from dronesim.errors import MAX_COORD
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -50,6 +51,8 @@ def parse_pose(text: str) -> np.ndarray:
         raise ValueError(f"--pose must be three numbers x,y,yaw, got {text!r}") from None
     if pose.shape != (3,) or not np.all(np.isfinite(pose)):
         raise ValueError(f"--pose must be three finite numbers x,y,yaw, got {text!r}")
+    if np.abs(pose).max() > MAX_COORD:
+        raise ValueError(f"--pose must be within ±{MAX_COORD:g} (m, m, rad), got {text!r}")
     return pose
 
 

@@ -21,6 +21,7 @@ import numpy as np
 
 from acoustics.rooms import room_help
 from dronesim.constants import C_SOUND, FS
+from dronesim.errors import MAX_COORD
 
 MIN_DISTANCE = 1e-3
 """Closest source-microphone distance [m] `rir` accepts (the direct path is 1/(4πd))."""
@@ -35,6 +36,8 @@ def _point(text: str) -> np.ndarray:
         raise argparse.ArgumentTypeError(f"expected 3 comma-separated numbers, got {text!r}")
     if not np.isfinite(p).all():
         raise argparse.ArgumentTypeError(f"expected finite x,y,z in metres, got {text!r}")
+    if np.abs(p).max() > MAX_COORD:
+        raise argparse.ArgumentTypeError(f"expected x,y,z within ±{MAX_COORD:g} m, got {text!r}")
     return p
 
 

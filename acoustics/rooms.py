@@ -109,18 +109,30 @@ def _segments_touch(p1, p2, q1, q2) -> bool:
     return False
 
 
+MAX_ROOM_COORD = 1e4
+"""Largest |floor coordinate| and height [m] of a room: a room 1e300 m wide reached exit 2
+only after a burst of overflow warnings (and "Maximum allowed size exceeded"); 10 km is far
+past any room the image-source method is meant for."""
+
+
 def validate_room(room: Room) -> Room:
     """Check a room and return it with a counter-clockwise floor.
 
-    Raises ValueError for: fewer than 3 vertices, non-finite coordinates, repeated vertices,
-    zero area, a self-intersecting (non-simple) polygon, a non-positive height, or an
-    absorption coefficient outside [0, 1). A clockwise floor is reversed, not refused.
+    Raises ValueError for: fewer than 3 vertices, non-finite coordinates or ones past
+    MAX_ROOM_COORD, repeated vertices, zero area, a self-intersecting (non-simple) polygon,
+    a height not in (0, MAX_ROOM_COORD], or an absorption coefficient outside [0, 1). A
+    clockwise floor is reversed, not refused.
     """
     v = np.asarray(room.floor, dtype=np.float64)
     if v.ndim != 2 or v.shape[1] != 2 or v.shape[0] < 3:
         raise ValueError(f"room {room.name!r}: floor must be (V>=3, 2) vertices, got {v.shape}")
     if not np.all(np.isfinite(v)):
         raise ValueError(f"room {room.name!r}: floor has non-finite coordinates")
+    if np.abs(v).max() > MAX_ROOM_COORD:
+        raise ValueError(
+            f"room {room.name!r}: floor coordinates must lie within ±{MAX_ROOM_COORD:g} m, "
+            f"got {np.abs(v).max():g}"
+        )
     nv = v.shape[0]
     for i in range(nv):
         for j in range(i + 1, nv):
@@ -157,8 +169,10 @@ def validate_room(room: Room) -> Room:
                     f"({a1.tolist()}-{a2.tolist()}) and {j} ({b1.tolist()}-{b2.tolist()}) intersect"
                 )
     area = _signed_area(v)
-    if not (math.isfinite(room.height) and room.height > 0):
-        raise ValueError(f"room {room.name!r}: height must be > 0 m, got {room.height}")
+    if not (math.isfinite(room.height) and 0 < room.height <= MAX_ROOM_COORD):
+        raise ValueError(
+            f"room {room.name!r}: height must be in (0, {MAX_ROOM_COORD:g}] m, got {room.height}"
+        )
     for what in ("absorption_walls", "absorption_floor", "absorption_ceiling"):
         alpha = getattr(room, what)
         # α = 1 would make every reflection vanish (anechoic), α < 0 would amplify:

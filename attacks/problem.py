@@ -36,6 +36,7 @@ from attacks.perturbation import (
 )
 from attacks.pgd import SPEAKER_HEIGHT, PGDConfig, evaluate, transfer_on_grid, universal_pgd
 from dronesim.constants import FLIGHT_HEIGHT, FS, P
+from dronesim.errors import MAX_COORD
 
 WAV_SECONDS = 3.0
 """Length of the WAV files written [s] (the signals are periodic; this is for listening)."""
@@ -85,6 +86,8 @@ def parse_xy(text: str) -> tuple[float, float]:
         raise ValueError(f"expected 'x,y' in metres, got {text!r}") from exc
     if not (math.isfinite(x) and math.isfinite(y)):
         raise ValueError(f"expected finite 'x,y' in metres, got {text!r}")
+    if max(abs(x), abs(y)) > MAX_COORD:
+        raise ValueError(f"expected 'x,y' within ±{MAX_COORD:g} m, got {text!r}")
     return x, y
 
 

@@ -91,6 +91,19 @@ CASES: list[tuple[str, str]] = [
     ("train --room room --lr-localizer nan --out {t}/out", "--lr-localizer"),
     ("train --room room --epochs -1 --out {t}/out", "--epochs must be >= 0"),
     ("train --room room --epochs 1 --out {t}/afile", "is a file"),
+    # Inputs that reached exit 2 only after a burst of NumPy/MuJoCo warnings, or a traceback:
+    ("fly --start 1e300,0,1 --duration 0.1 --out {t}/out", "--start must be within"),
+    ("fly --waypoint 1e300,0,1 --duration 0.1 --out {t}/out", "--waypoint must be within"),
+    ("fly --room {t}/huge.json --duration 0.1 --out {t}/out", "floor coordinates must lie"),
+    ("fly --dt 1e-300 --duration 0.1 --out {t}/out", "--dt must be >= 1e-06"),
+    ("fly --duration 1e-300 --out {t}/out", "shorter than one physics step"),
+    ("fly --yaw 1e300 --duration 0.1 --out {t}/out", "--yaw must be <="),
+    ("fly --sensor noisy:1e300 --duration 0.1 --out {t}/out", "sensor noise must be"),
+    ("listen --room room --pose 1e300,2,0 --out {t}/out", "--pose must be within"),
+    ("listen --room room --pose 2,2,0 --height 1e300 --out {t}/out", "--height must be <="),
+    ("listen --room {t}/huge.json --pose 2,2,0 --out {t}/out", "floor coordinates must lie"),
+    ("listen --room room --pose 2,2,0 --noise 1e300 --out {t}/out", "--noise must be <="),
+    ("rir --src 1e300,1,1 --mic 2,2,1 --out {t}/out.npy", "--src"),
 ]
 
 
@@ -109,6 +122,8 @@ def setup(t: Path) -> None:
     (t / "room.json").write_text(json.dumps(room))
     tiny = dict(room, floor=[[0, 0], [1e-6, 0], [1e-6, 1e-6], [0, 1e-6]], height=1e-6)
     (t / "tiny.json").write_text(json.dumps(tiny))
+    huge = dict(room, floor=[[0, 0], [1e300, 0], [1e300, 1e300], [0, 1e300]], height=1e300)
+    (t / "huge.json").write_text(json.dumps(huge))
     (t / "afile").write_text("not a directory\n")
     (t / "held").mkdir(exist_ok=True)
     (t / "held" / "summary.json").write_text("{}\n")

@@ -11,6 +11,8 @@ import importlib.util
 import json
 import os
 import sys
+import time
+import warnings
 from pathlib import Path
 
 from dronesim.errors import UserError
@@ -105,6 +107,55 @@ def _available() -> dict[str, tuple[str, str]]:
     return out
 
 
+WARNING_HOLD_S = 10.0
+"""Python warnings of a command's first WARNING_HOLD_S seconds are held back: shown once it
+passes them or ends without a user error, dropped when it ends with one (exit 2), so a
+bad input that trips NumPy's overflow warnings on its way to the error still prints one
+line. Later warnings are shown as they come."""
+
+
+class HeldWarnings:
+    """Context: hold back warnings (`warnings.showwarning`) for `hold_s` seconds from its
+    start; `drop()` forgets the held ones; leaving the context shows those not dropped."""
+
+    def __init__(self, hold_s: float = WARNING_HOLD_S):
+        self.hold_s = hold_s
+        self.held: list[tuple] = []
+
+    def __enter__(self) -> "HeldWarnings":
+        self._cm = warnings.catch_warnings()  # restores showwarning and the filters on exit
+        self._cm.__enter__()
+        self._show = warnings.showwarning
+        self._t0 = time.monotonic()
+        self._holding = True
+
+        def show(message, category, filename, lineno, file=None, line=None):
+            if self._holding and time.monotonic() - self._t0 < self.hold_s:
+                self.held.append((message, category, filename, lineno, file, line))
+                return
+            self.release()
+            self._show(message, category, filename, lineno, file, line)
+
+        warnings.showwarning = show
+        return self
+
+    def release(self) -> None:
+        """Show the held warnings now and stop holding."""
+        self._holding = False
+        held, self.held = self.held, []
+        for w in held:
+            self._show(*w)
+
+    def drop(self) -> None:
+        """Forget the held warnings (the command ended with a one-line user error)."""
+        self.held = []
+
+    def __exit__(self, *exc) -> bool:
+        self.release()
+        self._cm.__exit__(*exc)
+        return False
+
+
 class OneLineParser(argparse.ArgumentParser):
     """argparse with one-line errors (no usage block): `PROG: error: MESSAGE`, exit 2."""
 
@@ -184,17 +235,19 @@ def main(argv: list[str] | None = None) -> int:
                 for child in action.choices.values():
                     child.formatter_class = HelpFormatter
         args = parser.parse_args(argv)
-        try:
-            from dronesim.validate import check_args
+        with HeldWarnings() as held:
+            try:
+                from dronesim.validate import check_args
 
-            check_args(p, args)
-            return _run_staged(name, module, args)
-        except (UserError, ValueError, OSError) as exc:
-            # User errors (and files that cannot be read or written) are raised with a
-            # message naming the option or file: one line, no traceback.
-            msg = " ".join(str(exc).split()) or type(exc).__name__
-            print(f"dronesim {name}: error: {msg}", file=sys.stderr)
-            return 2
+                check_args(p, args)
+                return _run_staged(name, module, args)
+            except (UserError, ValueError, OSError) as exc:
+                # User errors (and files that cannot be read or written) are raised with a
+                # message naming the option or file: one line, no traceback.
+                held.drop()
+                msg = " ".join(str(exc).split()) or type(exc).__name__
+                print(f"dronesim {name}: error: {msg}", file=sys.stderr)
+                return 2
     for name, (_, help_) in cmds.items():
         sub.add_parser(name, help=help_)
     if not argv:

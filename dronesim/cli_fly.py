@@ -17,7 +17,7 @@ import numpy as np
 
 from dronesim.cli import CLIError
 from dronesim.constants import FLIGHT_HEIGHT
-from dronesim.errors import read_json, write_json
+from dronesim.errors import MAX_COORD, read_json, write_json
 from dronesim.validate import check_schedule
 
 
@@ -105,6 +105,8 @@ def _point(text: str, what: str) -> tuple:
         raise CLIError(f"{what} must be x,y,z numbers, got {text!r}") from None
     if len(v) != 3 or not np.isfinite(v).all():
         raise CLIError(f"{what} must be 3 finite numbers x,y,z, got {text!r}")
+    if max(abs(x) for x in v) > MAX_COORD:
+        raise CLIError(f"{what} must be within ±{MAX_COORD:g} m, got {text!r}")
     return v
 
 
@@ -186,6 +188,10 @@ def run(args: argparse.Namespace) -> int:
 
     if not (np.isfinite(args.duration) and 0 < args.duration <= 3600):
         raise CLIError(f"--duration must be in (0, 3600] s, got {args.duration}")
+    if args.duration < args.dt:  # `--duration 1e-300`: "array of sample points is empty"
+        raise CLIError(
+            f"--duration {args.duration:g} s is shorter than one physics step (--dt {args.dt:g} s)"
+        )
     if not np.isfinite(args.yaw):
         raise CLIError("--yaw must be finite")
     acoustic = args.sensor.strip().lower() == "acoustic"

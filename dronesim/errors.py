@@ -12,6 +12,15 @@ import math
 import os
 from pathlib import Path
 
+MAX_MAGNITUDE = 1e9
+"""Largest |value| of a float option without a range of its own (`dronesim.validate`):
+past ~1e154 a square overflows, and e.g. `--noise 1e300` reached exit 2 only after a burst
+of overflow warnings; no physical setting of this tool comes near 1e9."""
+
+MAX_COORD = 1e6
+"""Largest |coordinate| [m] (or angle [rad]) of a point or pose option (`vector`): a
+position 1e300 m away made MuJoCo and NumPy print warnings before any error."""
+
 
 class UserError(ValueError):
     """A user-facing error: printed as one line, exit status 2."""
@@ -67,8 +76,9 @@ def integer(value, option: str, *, lo: int | None = None, hi: int | None = None)
     return x
 
 
-def vector(text, option: str, n: int) -> tuple[float, ...]:
-    """A comma-separated string (or a sequence) of `n` finite numbers, or a UserError."""
+def vector(text, option: str, n: int, bound: float = MAX_COORD) -> tuple[float, ...]:
+    """A comma-separated string (or a sequence) of `n` finite numbers, each of magnitude at
+    most `bound` (default MAX_COORD [m]), or a UserError."""
     parts = text.split(",") if isinstance(text, str) else list(text)
     try:
         vals = tuple(float(v) for v in parts)
@@ -78,6 +88,8 @@ def vector(text, option: str, n: int) -> tuple[float, ...]:
         raise UserError(f"{option} must be {n} comma-separated numbers, got {text!r}")
     if not all(math.isfinite(v) for v in vals):
         raise UserError(f"{option} must be finite numbers, got {text!r}")
+    if any(abs(v) > bound for v in vals):
+        raise UserError(f"{option} must be numbers of magnitude <= {bound:g}, got {text!r}")
     return vals
 
 

@@ -63,11 +63,12 @@ class NoisySensor(Sensor):
     name = "noisy"
 
     def __init__(self, noise: float = 0.01, latency: float = 0.0, rate: float = 50.0):
-        for k, v in (("noise", noise), ("latency", latency)):
-            if not (np.isfinite(v) and v >= 0):
-                raise ValueError(f"sensor {k} must be finite and >= 0, got {v}")
-        if not (np.isfinite(rate) and rate > 0):
-            raise ValueError(f"sensor rate must be positive, got {rate}")
+        # Upper bounds: `noisy:1e300` flew (exit 0) on fixes 1e300 m off.
+        for k, v, hi in (("noise", noise, 1e6), ("latency", latency, 3600.0)):
+            if not (np.isfinite(v) and 0 <= v <= hi):
+                raise ValueError(f"sensor {k} must be finite and in [0, {hi:g}], got {v}")
+        if not (np.isfinite(rate) and 0 < rate <= 1e6):
+            raise ValueError(f"sensor rate must be in (0, 1e6] Hz, got {rate}")
         self.noise, self.latency, self.rate = float(noise), float(latency), float(rate)
         self.reset(0)
 

@@ -1,8 +1,9 @@
 """The argument checks every `dronesim` command passes through before it runs.
 
 `check_args(parser, args)` is called by `dronesim.cli.main` on the parsed arguments of
-every subcommand: every float option must be finite, and each option named in `RULES`
-must lie in its range (the message names the option as typed, e.g. `--beta`). Commands
+every subcommand: every float option must be finite and of magnitude at most
+`errors.MAX_MAGNITUDE` (1e9), and each option named in `RULES` must lie in its range (the
+message names the option as typed, e.g. `--beta`). Commands
 keep their own checks of what depends on several options or on files (rooms, schedules,
 checkpoints); those raise `dronesim.errors.UserError` too.
 """
@@ -18,6 +19,10 @@ MAX_ORDER = 12
 """Largest image-source order any command accepts: the image count grows as order³ in a
 shoebox and faster in a polygon room, and order 12 of the built-in rooms already takes
 minutes; the paper's synthesis uses 2-6."""
+
+MIN_DT = 1e-6
+"""Smallest physics step `fly` accepts [s]: `--dt 1e-300` ended in a ZeroDivisionError
+traceback, and below a microsecond an hour of flight is billions of MuJoCo steps."""
 
 # dest -> (kind, lo, hi, lo_open): kind "f" finite float, "i" integer. None: no bound.
 RULES: dict[str, tuple[str, float | None, float | None, bool]] = {
@@ -57,7 +62,7 @@ RULES: dict[str, tuple[str, float | None, float | None, bool]] = {
     "speaker_height": ("f", 0.0, None, True),
     "full_scale": ("f", 0.0, None, True),
     "fmax": ("f", 0.0, None, True),
-    "dt": ("f", 0.0, 0.01, True),
+    "dt": ("f", MIN_DT, 0.01, False),
     "control_rate": ("f", 0.0, None, True),
     "fix_latency": ("f", 0.0, None, False),
     "phase_jitter": ("f", 0.0, None, False),
@@ -84,19 +89,22 @@ def check_value(dest: str, value, option: str):
     """The checked value of option `dest` (None passes: an unset optional option)."""
     if value is None or isinstance(value, bool):
         return value
+    big = errors.MAX_MAGNITUDE
     rule = RULES.get(dest)
     if rule is None:
-        if isinstance(value, float) and not math.isfinite(value):
-            raise errors.UserError(f"{option} must be finite, got {value!r}")
+        if isinstance(value, float):
+            return errors.number(value, option, lo=-big, hi=big)
         if isinstance(value, tuple | list):
             for v in value:
-                if isinstance(v, float) and not math.isfinite(v):
-                    raise errors.UserError(f"{option} must be finite numbers, got {value!r}")
+                if isinstance(v, float) and not (math.isfinite(v) and abs(v) <= big):
+                    raise errors.UserError(
+                        f"{option} must be finite numbers of magnitude <= {big:g}, got {value!r}"
+                    )
         return value
     kind, lo, hi, lo_open = rule
     if kind == "i":
         return errors.integer(value, option, lo=lo, hi=hi)
-    return errors.number(value, option, lo=lo, hi=hi, lo_open=lo_open)
+    return errors.number(value, option, lo=lo, hi=big if hi is None else hi, lo_open=lo_open)
 
 
 def check_args(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:

@@ -91,7 +91,7 @@ def test_vector_parses_n_finite_numbers_or_names_the_option(parts, n):
     except errors.UserError as exc:
         assert "--target" in str(exc)
         return
-    assert len(v) == n and all(math.isfinite(x) for x in v)
+    assert len(v) == n and all(math.isfinite(x) and abs(x) <= errors.MAX_COORD for x in v)
 
 
 @settings(max_examples=300, deadline=None)
@@ -108,6 +108,21 @@ def test_every_rule_accepts_in_range_values_only(dest, v):
         return
     assert math.isfinite(x) and (lo is None or x >= lo) and (hi is None or x <= hi)
     assert not (lo_open and x == lo)
+    assert kind == "i" or abs(x) <= errors.MAX_MAGNITUDE
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.one_of(st.floats(), st.lists(st.floats(), max_size=3).map(tuple)))
+def test_an_option_without_a_rule_is_finite_and_bounded(v):
+    """A float option no rule names (e.g. `fly --yaw`): finite, |x| <= MAX_MAGNITUDE
+    (`--yaw 1e300` was accepted; `--noise 1e300` overflowed into a burst of warnings)."""
+    try:
+        x = validate.check_value("yaw", v, "--yaw")
+    except errors.UserError as exc:
+        assert "--yaw" in str(exc) and "\n" not in str(exc)
+        return
+    for y in x if isinstance(x, tuple) else (x,):
+        assert math.isfinite(y) and abs(y) <= errors.MAX_MAGNITUDE
 
 
 json_values = st.recursive(
@@ -258,3 +273,61 @@ def test_grid_cell_that_is_not_json_is_named(tmp_path):
     bad.write_text("{not json")
     with pytest.raises(errors.UserError, match=str(bad)):
         run_cells([cell], lambda c: {}, tmp_path, log=lambda *_: None)
+
+
+def test_warnings_before_a_user_error_are_dropped_and_shown_otherwise():
+    """`dronesim.cli.HeldWarnings`: a bad input that trips overflow warnings on its way to
+    the error prints one line; warnings of a command that succeeds, or that come after the
+    hold period, are still shown."""
+    import warnings
+
+    from dronesim.cli import HeldWarnings
+
+    with warnings.catch_warnings(record=True) as shown:
+        warnings.simplefilter("always")
+        with HeldWarnings(hold_s=60) as held:
+            warnings.warn("overflow on the way to a user error", RuntimeWarning, stacklevel=1)
+            assert shown == []
+            held.drop()
+        assert shown == []
+        with HeldWarnings(hold_s=60):
+            warnings.warn("kept", RuntimeWarning, stacklevel=1)
+            assert shown == []
+        assert [str(w.message) for w in shown] == ["kept"]
+        with HeldWarnings(hold_s=0.0):
+            warnings.warn("late", RuntimeWarning, stacklevel=1)
+            assert [str(w.message) for w in shown] == ["kept", "late"]  # shown at once
+
+
+def test_a_burst_of_overflow_warnings_before_the_error_prints_one_line(monkeypatch, capsys):
+    """A command that trips NumPy's overflow warnings, then raises a UserError: one line on
+    stderr and no warning shown (a planted `schedule` run); the same warnings before a
+    success are shown."""
+    import warnings
+
+    import numpy as np
+
+    import dronesim.cli_schedule
+    from dronesim.cli import main
+
+    def planted(fail):
+        def run(args):
+            with np.errstate(over="warn"):
+                for _ in range(5):
+                    np.float64(1e300) * np.float64(1e300)
+            if fail:
+                raise errors.UserError("--planted is out of range")
+            return 0
+
+        return run
+
+    with warnings.catch_warnings(record=True) as shown:
+        warnings.simplefilter("always")
+        monkeypatch.setattr(dronesim.cli_schedule, "run", planted(True))
+        assert main(["schedule", "check", "none"]) == 2
+        assert shown == []
+        err = capsys.readouterr().err
+        assert err.strip().splitlines() == ["dronesim schedule: error: --planted is out of range"]
+        monkeypatch.setattr(dronesim.cli_schedule, "run", planted(False))
+        assert main(["schedule", "check", "none"]) == 0
+        assert len(shown) == 5 and all(w.category is RuntimeWarning for w in shown)
