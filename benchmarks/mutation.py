@@ -211,7 +211,7 @@ def run_target(
         outcome = (res.test_outcome or res.worker_outcome).value
         if res.output == "timeout":
             outcome = "killed (timeout)"
-        key = (m.module_path, m.operator_name, m.occurrence)
+        key = (Path(m.module_path).as_posix(), m.operator_name, m.occurrence)
         out["mutants"].append(
             {
                 "operator": m.operator_name,
