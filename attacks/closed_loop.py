@@ -508,7 +508,8 @@ def fly_acoustic(
             theta_ref = commanded_shaft_angles(
                 sched, np.arange(theta.shape[1]) / FS if on_clock else ts
             )
-        xy, info = localizer.fix(theta, s0, poses, starts, theta_ref=theta_ref)
+        ref = {} if theta_ref is None else {"theta_ref": theta_ref}
+        xy, info = localizer.fix(theta, s0, poses, starts, **ref)
         info["clock_start"] = k * WINDOW
         t_mid = _real_time(log, s0 + WINDOW / 2, on_clock)
         z = float(np.interp(t_mid, log.t, log.pos[:, 2]))
