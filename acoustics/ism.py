@@ -13,11 +13,13 @@ absorption), and the free-field Green's function gives
 
 Fast path (`transfer_functions`, `rir`): images depend on the source only; they are built for
 all sources at once, level by level. An axis-aligned rectangle uses the closed-form image
-lattice, valid for every receiver, so no visibility test. Other floors build the reflection
-tree with beam-tracing pruning (a child only where its wall meets the parent's beam), then
-run the standard backtracking validity check per (image, mic) in a Warp kernel: from the
-mic, the ray towards the image must hit the generating wall inside its segment, the hit
-point becomes the new receiver for the parent image, and no other wall may block any leg.
+lattice of `acoustics.shoebox` (the one the GPU shoebox kernels use too), valid for every
+receiver, so no visibility test; the floor/ceiling images of every room are its z axis.
+Other floors build the reflection tree with beam-tracing pruning (a child only where its
+wall meets the parent's beam), then run the standard backtracking validity check per
+(image, mic) in a Warp kernel: from the mic, the ray towards the image must hit the
+generating wall inside its segment, the hit point becomes the new receiver for the parent
+image, and no other wall may block any leg.
 H at uniformly spaced bins is a type-1 non-uniform FFT per pair on the CPU (Gaussian
 gridding, ~1e-12 of max|H|) or a direct sum with a phasor recurrence; arbitrary bins are
 a direct sum. The slow reference (`transfer_functions_reference`, `rir_reference`) does the
@@ -39,6 +41,7 @@ import scipy.fft
 import warp as wp
 
 from acoustics import ism_kernels as _k
+from acoustics import shoebox
 from acoustics.parallel import cpu_threads, launch_blocks
 from acoustics.rooms import Room
 from dronesim.constants import C_SOUND, FS
@@ -91,62 +94,6 @@ class ImageSet:
 
 # --------------------------------------------------------------------------------------
 # Image construction (NumPy, vectorized over all sources)
-
-
-def _z_images(room: Room, z: np.ndarray, order: int):
-    """Floor/ceiling image lattice: z' = 2nH + z (n floor and n ceiling hits) and
-    z' = 2nH - z (|n-1| floor and |n| ceiling hits)."""
-    h = room.height
-    rf = math.sqrt(1.0 - room.absorption_floor)
-    rc = math.sqrt(1.0 - room.absorption_ceiling)
-    rows = []
-    for n in range(-order, order + 1):
-        for sign in (1.0, -1.0):
-            nf, nc = (abs(n), abs(n)) if sign > 0 else (abs(n - 1), abs(n))
-            if nf + nc <= order:
-                rows.append((nf + nc, sign, 2.0 * n * h, rf**nf * rc**nc))
-    rows.sort(key=lambda r: (r[0], r[2], r[1]))
-    zn = np.array([r[0] for r in rows], dtype=np.int32)
-    sgn = np.array([r[1] for r in rows])
-    off = np.array([r[2] for r in rows])
-    g = np.array([r[3] for r in rows])
-    return off[None, :] + sgn[None, :] * z[:, None], sgn, g, zn
-
-
-def _images_2d_rect(room: Room, src: np.ndarray, order: int):
-    """Closed-form 2D image lattice of an axis-aligned rectangle (all valid)."""
-    lo, hi = room.bbox
-    rw = math.sqrt(1.0 - room.absorption_walls)
-    per_axis = []
-    for ax in range(2):
-        a, L = lo[ax], hi[ax] - lo[ax]
-        items = []
-        for n in range(-order, order + 1):
-            for sign in (1.0, -1.0):
-                cnt = abs(2 * n) if sign > 0 else abs(2 * n - 1)
-                if cnt <= order:
-                    items.append((cnt, sign, a + 2.0 * n * L - sign * a))
-        per_axis.append(items)
-    rows = [(cx + cy, sx, ox, sy, oy) for cx, sx, ox in per_axis[0] for cy, sy, oy in per_axis[1]]
-    rows = [r for r in rows if r[0] <= order]
-    n2 = np.array([r[0] for r in rows], dtype=np.int32)
-    sx = np.array([r[1] for r in rows])
-    sy = np.array([r[3] for r in rows])
-    ox = np.array([r[2] for r in rows])
-    oy = np.array([r[4] for r in rows])
-    S, K = src.shape[0], len(rows)
-    pos = np.empty((S, K, 2))
-    pos[..., 0] = ox[None] + sx[None] * src[:, 0:1]
-    pos[..., 1] = oy[None] + sy[None] * src[:, 1:2]
-    rot = np.zeros((K, 2, 2))
-    rot[:, 0, 0], rot[:, 1, 1] = sx, sy
-    return (
-        pos.reshape(-1, 2),
-        np.broadcast_to(rot, (S, K, 2, 2)).reshape(-1, 2, 2),
-        np.tile(rw**n2, S),
-        np.tile(n2, S),
-        np.repeat(np.arange(S), K),
-    )
 
 
 _BEAM_EPS = 1e-9
@@ -252,24 +199,38 @@ def _images_2d_tree(room: Room, src: np.ndarray, order: int, prune: bool = True)
 
 
 def _build_images_rect(room: Room, src: np.ndarray, mic: np.ndarray, order: int) -> ImageSet:
-    """build_images for an axis-aligned rectangle: every lattice image is valid for every
-    mic, so the rows in (s, m, i) order are broadcasts of the per-source lattice."""
+    """build_images for an axis-aligned rectangle, from the shoebox lattice
+    (`acoustics.shoebox`, the generator the GPU path uses too), factored as the ISM kernels
+    sum it: the floor-plane images are the lattice's nz = 0 layer, the z images its
+    nx = ny = 0 column; every image is valid for every mic, so the rows in (s, m, i) order
+    are broadcasts of the per-source images."""
     S, M = src.shape[0], mic.shape[0]
-    pos, rot, g, n2, _ = _images_2d_rect(room, src[:, :2], order)
-    K = pos.shape[0] // S
+    lat = shoebox.shoebox_lattice(room, order)
+    n = lat.index
+    layer = np.flatnonzero(n[:, 2] == 0)
+    # the kernels' summation order: per axis by (ceil(m/2), mirrored), x before y
+    kx, ky = (n[layer, 0] + 1) // 2, (n[layer, 1] + 1) // 2
+    layer = layer[np.lexsort((n[layer, 1] % 2, ky, n[layer, 0] % 2, kx))]
+    nxy = n[layer, :2]
+    pos = lat.positions(src)[:, layer, :2]  # (S, K, 2); z = 0 layer: x, y as the lattice's
+    K = layer.size
+    rot = np.zeros((K, 2, 2))
+    rot[:, 0, 0] = np.where(nxy[:, 0] % 2 != 0, -1.0, 1.0)
+    rot[:, 1, 1] = np.where(nxy[:, 1] % 2 != 0, -1.0, 1.0)
+    g, n2 = lat.gain_xy[layer], np.abs(nxy).sum(axis=1).astype(np.int32)
     pos = pos.reshape(S, 1, K, 2)
     dxy = mic[None, :, None, :2] - pos  # (S, M, K, 2)
     counts = np.full((S, M), K, dtype=np.int64)
     end = np.cumsum(counts.ravel()).reshape(S, M)
-    z_img, z_sign, z_g, z_n = _z_images(room, src[:, 2], order)
+    z_img, z_sign, z_g, z_n = shoebox.z_images(room, src[:, 2], order)
     return ImageSet(
         order=order,
         pair_start=(end - counts).astype(np.int32),
         pair_end=end.astype(np.int32),
         vis_img=np.broadcast_to(pos, (S, M, K, 2)).reshape(-1, 2),
-        vis_rot=np.broadcast_to(rot[:K].reshape(1, 1, K, 2, 2), (S, M, K, 2, 2)).reshape(-1, 2, 2),
-        vis_g=np.broadcast_to(g[:K], (S, M, K)).reshape(-1),
-        vis_n=np.broadcast_to(n2[:K].astype(np.int32), (S, M, K)).reshape(-1),
+        vis_rot=np.broadcast_to(rot.reshape(1, 1, K, 2, 2), (S, M, K, 2, 2)).reshape(-1, 2, 2),
+        vis_g=np.broadcast_to(g, (S, M, K)).reshape(-1),
+        vis_n=np.broadcast_to(n2, (S, M, K)).reshape(-1),
         vis_d2xy=np.einsum("smki,smki->smk", dxy, dxy).reshape(-1),
         z_img=np.ascontiguousarray(z_img),
         z_sign=z_sign,
@@ -319,7 +280,7 @@ def build_images(
     end = np.cumsum(counts.ravel()).reshape(S, M)
     start = end - counts
     dxy = mic[mm, :2] - pos[ii]
-    z_img, z_sign, z_g, z_n = _z_images(room, src[:, 2], order)
+    z_img, z_sign, z_g, z_n = shoebox.z_images(room, src[:, 2], order)
     return ImageSet(
         order=order,
         pair_start=start.astype(np.int32),

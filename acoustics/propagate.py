@@ -19,6 +19,8 @@ import warp as wp
 
 from acoustics import propagate_kernels as _k
 from acoustics.parallel import launch_blocks
+from acoustics.shoebox import is_shoebox as is_shoebox  # re-exported
+from acoustics.shoebox import shoebox_lattice
 from acoustics.warp_init import init_warp
 from dronesim.constants import C_SOUND, FS, WINDOW, P
 
@@ -248,80 +250,12 @@ def linear_mic_signals(x: np.ndarray, rir: np.ndarray, device: str = "cpu") -> n
     return y.numpy()
 
 
-def is_shoebox(room) -> bool:
-    """Whether the room is an axis-aligned rectangle (or None, the free field): the rooms
-    that `ShoeboxTransfer` handles."""
-    if room is None:
-        return True
-    if getattr(room, "field", None) is not None:  # acoustics.naf.FieldRoom
-        return False
-    try:
-        _rect_bounds(room)
-    except ValueError:
-        return False
-    return True
-
-
-def _rect_bounds(room) -> tuple[float, float, float, float]:
-    floor = np.asarray(room.floor, dtype=np.float64)
-    x0, y0 = floor.min(axis=0)
-    x1, y1 = floor.max(axis=0)
-    corners = {(x0, y0), (x1, y0), (x1, y1), (x0, y1)}
-    if floor.shape != (4, 2) or {tuple(p) for p in floor} != corners:
-        raise ValueError(
-            f"room {room.name!r} is not an axis-aligned rectangle: shoebox images need one "
-            "(use acoustics.ism.transfer_functions for polygon rooms)"
-        )
-    return x0, y0, x1, y1
-
-
-def shoebox_geometry(room, order: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Shoebox image indices: origin (3,), box size L (3,) [m], indices (I, 3), gains (I,).
-
-    Images are indexed by n = (nx, ny, nz) with |nx|+|ny|+|nz| ≤ order reflections
-    (pyroomacoustics' meaning of order; 377 images at order 6), image 0 the source. On an
-    axis with walls at 0 and L, index n has bounced |n| times, split between the two
-    walls (n > 0: the upper wall first, so ceil(n/2) upper bounces). Each bounce scales the
-    pressure by sqrt(1 − α) (α the energy absorption). `room=None` is the free field
-    (one image, the source, gain 1).
-    """
-    if room is None:
-        return np.zeros(3), np.ones(3), np.zeros((1, 3), dtype=np.int64), np.ones(1)
-    if int(order) != order or order < 0:
-        raise ValueError(f"order must be an integer ≥ 0, got {order}")
-    x0, y0, x1, y1 = _rect_bounds(room)
-    L = np.array([x1 - x0, y1 - y0, float(room.height)])
-    rng = np.arange(-order, order + 1)
-    n = np.stack(np.meshgrid(rng, rng, rng, indexing="ij"), axis=-1).reshape(-1, 3)
-    n = n[np.abs(n).sum(axis=1) <= order]
-    n = n[np.argsort(np.abs(n).sum(axis=1), kind="stable")]
-    rw = np.sqrt(1.0 - room.absorption_walls)
-    rf = np.sqrt(1.0 - room.absorption_floor)
-    rc = np.sqrt(1.0 - room.absorption_ceiling)
-    nz = n[:, 2]
-    n_ceil = np.where(nz > 0, (nz + 1) // 2, (-nz) // 2)
-    n_floor = np.abs(nz) - n_ceil
-    gains = rw ** (np.abs(n[:, 0]) + np.abs(n[:, 1])) * rf**n_floor * rc**n_ceil
-    return np.array([x0, y0, 0.0]), L, n.astype(np.int64), gains.astype(np.float64)
-
-
-def shoebox_images(room, src: np.ndarray, order: int) -> tuple[np.ndarray, np.ndarray]:
-    """Image-source positions (S, I, 3) [m] and pressure gains (I,) of a shoebox room.
-
-    Image i of a source at x has, per axis, coordinate n·L + x (n even) or (n+1)·L − x
-    (n odd), in coordinates with the floor corner at the origin (`shoebox_geometry`).
-    """
-    origin, L, n, gains = shoebox_geometry(room, order)
-    rel = np.asarray(src, dtype=np.float64).reshape(-1, 3) - origin
-    odd = (n % 2) != 0
-    pos = np.where(odd[None], (n + 1)[None] * L - rel[:, None, :], n[None] * L + rel[:, None, :])
-    return pos + origin, gains
-
-
 class ShoeboxTransfer:
     """Shoebox (or free-field) transfer functions on bin runs with the Warp kernel.
 
-    Holds the room's image indices and gains on `device`; `__call__` takes Warp arrays
+    Holds the room's image indices and gains (`acoustics.shoebox.shoebox_lattice`, the
+    lattice the ISM uses too; the kernels compute the positions from the indices with its
+    per-axis formula) on `device`; `__call__` takes Warp arrays
     src (B, S, 3), mics (B, M, 3) in room coordinates and writes H into zeroed Warp arrays
     h_re, h_im (B, S, M, Kb). `room=None` is the free field.
 
@@ -346,12 +280,12 @@ class ShoeboxTransfer:
         self.wt = _f(dtype)
         self.dtype = np.dtype(dtype).type
         self.device = device
-        origin, L, n, gains = shoebox_geometry(room, order)
-        self.origin = origin
-        self.nimage = n.shape[0]
-        self.nimg = wp.array(n.astype(np.int32), dtype=int, device=device)
-        self.gains = wp.array(gains.astype(self.dtype), dtype=self.wt, device=device)
-        box = np.r_[L, fs / period / c].astype(self.dtype)
+        lat = shoebox_lattice(room, order)
+        self.origin = lat.origin
+        self.nimage = lat.nimage
+        self.nimg = wp.array(lat.index.astype(np.int32), dtype=int, device=device)
+        self.gains = wp.array(lat.gains.astype(self.dtype), dtype=self.wt, device=device)
+        box = np.r_[lat.size, fs / period / c].astype(self.dtype)
         self.box = wp.array(box, dtype=self.wt, device=device)
 
     def runs(self, bins: np.ndarray) -> tuple:

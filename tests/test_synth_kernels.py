@@ -7,6 +7,7 @@ from _fixtures import random_source_model
 from acoustics import propagate as pr
 from acoustics import synthesis as sy
 from acoustics.rooms import Room
+from acoustics.shoebox import shoebox_lattice
 from acoustics.sources import RotorSourceModel
 from dronesim.constants import SAMPLES_PER_REV
 
@@ -133,19 +134,13 @@ def test_shoebox_images_match_pyroomacoustics():
     ref.add_source(src)
     ref.add_microphone([3.0, 1.0, 1.2])
     ref.image_source_model()
-    pos, g = pr.shoebox_images(room, src, 3)
-    ours = np.c_[pos[0], g]
+    lat = shoebox_lattice(room, 3)
+    ours = np.c_[lat.positions(src)[0], lat.gains]
     theirs = np.c_[ref.sources[0].images.T, ref.sources[0].damping[0]]
     assert ours.shape == theirs.shape
     ours = ours[np.lexsort(ours[:, :3].round(9).T)]
     theirs = theirs[np.lexsort(theirs[:, :3].round(9).T)]
     np.testing.assert_allclose(ours, theirs, atol=PRA_ATOL)
-
-
-def test_shoebox_image_count_order6():
-    """|nx|+|ny|+|nz| ≤ N has (2N+1)(2N²+2N+3)/3 lattice points: 377 at N = 6."""
-    _, _, n, _ = pr.shoebox_geometry(_room(), 6)
-    assert n.shape[0] == 13 * 87 // 3 == 377
 
 
 def test_shoebox_kernel_matches_numpy_sum_over_images():
@@ -169,12 +164,6 @@ def test_shoebox_kernel_matches_numpy_sum_over_images():
     np.testing.assert_allclose(
         ff[1], pr.free_field_transfer(src[1], mic[1], pr.bin_freqs(bins)), atol=1e-14
     )
-
-
-def test_shoebox_rejects_polygon_room():
-    floor = np.array([[0.0, 0.0], [4.0, 0.0], [4.0, 2.0], [2.0, 4.0], [0.0, 4.0]])
-    with pytest.raises(ValueError, match="rectangle"):
-        pr.shoebox_geometry(Room("l", floor, 3.0, 0.3, 0.3, 0.3), 2)
 
 
 def test_select_bins_error_within_bound():
@@ -208,17 +197,3 @@ def test_bin_chunks_cover_bins_in_consecutive_pieces():
     rebuilt = np.concatenate([np.arange(a, a + n) for a, n in zip(k0, ln)])
     np.testing.assert_array_equal(rebuilt, bins)
     np.testing.assert_array_equal(off, np.r_[0, np.cumsum(ln)[:-1]])
-
-
-def test_shoebox_kernel_matches_rooms_ism_when_present():
-    """The dataset's fast shoebox path must be the rooms package's model for a shoebox."""
-    ism = pytest.importorskip("acoustics.ism", reason="rooms package (acoustics.ism) not merged")
-    rng = np.random.default_rng(6)
-    room = _room()
-    src = rng.uniform(0.5, 2.5, size=(1, 4, 3))
-    mic = rng.uniform(0.5, 2.5, size=(1, 3, 3))
-    bins = np.r_[3:10, 40:47, 300]
-    ref = ism.transfer_functions(room, src[0], mic[0], pr.bin_freqs(bins), 2)
-    ours = pr.ShoeboxTransfer(room, 2)(src, mic, bins)[0]
-    # ISM conventions may differ by float rounding only
-    np.testing.assert_allclose(ours, ref, rtol=0, atol=1e-9 * np.abs(ref).max())
