@@ -98,17 +98,38 @@ def bin_chunks(bins: np.ndarray, chunk: int | None = None) -> tuple[np.ndarray, 
     return ck0.astype(np.int32), coff.astype(np.int32), clen.astype(np.int32)
 
 
-def free_field_transfer(
-    src: np.ndarray, mic: np.ndarray, freqs: np.ndarray, c: float = C_SOUND
-) -> np.ndarray:
-    """Free-field transfer functions H = e^{-i2πf d/c}/(4π d), complex128 (S, M, F)."""
-    src = np.asarray(src, dtype=np.float64).reshape(-1, 3)
-    mic = np.asarray(mic, dtype=np.float64).reshape(-1, 3)
-    d = np.linalg.norm(src[:, None, :] - mic[None, :, :], axis=-1)
-    if np.any(d <= 0.0):
+def free_field_transfer(src, mic, freqs, c: float = C_SOUND):
+    """Free-field transfer functions H = e^{-i2πf d/c}/(4π d) [1/m], d = |src − mic| [m]:
+    the project's one free-field Green's function (rooms add images to it, the speaker's
+    1 m convention scales it: `attacks.perturbation.free_field_transfer`).
+
+    NumPy in, complex128 NumPy out: src (S, 3), mic (M, 3) (or flat) [m], freqs (F,) [Hz]
+    -> (S, M, F). Torch tensors in, a complex tensor out in their dtype and device,
+    differentiable in src and mic: src (..., S, 3), mic (..., M, 3) with broadcasting
+    leading dims -> (..., S, M, F). c: speed of sound [m/s].
+    """
+    if type(src).__module__.startswith("torch") or type(mic).__module__.startswith("torch"):
+        import torch  # only for torch inputs: the NumPy path stays torch-free
+
+        ref = src if isinstance(src, torch.Tensor) else mic
+        src = torch.as_tensor(src, dtype=ref.dtype, device=ref.device)
+        mic = torch.as_tensor(mic, dtype=ref.dtype, device=ref.device)
+        if not isinstance(freqs, torch.Tensor):
+            freqs = torch.as_tensor(np.asarray(freqs, dtype=np.float64))
+        f = freqs.detach().to(dtype=ref.dtype, device=ref.device)
+        xp, cplx = torch, torch.complex
+    else:
+        src = np.asarray(src, dtype=np.float64).reshape(-1, 3)
+        mic = np.asarray(mic, dtype=np.float64).reshape(-1, 3)
+        f = np.asarray(freqs, dtype=np.float64)
+        xp, cplx = np, lambda re, im: re + 1j * im
+    diff = src[..., :, None, :] - mic[..., None, :, :]
+    d = xp.sqrt((diff * diff).sum(-1))[..., None]
+    if bool((d <= 0.0).any()):
         raise ValueError("a source coincides with a microphone (distance 0)")
-    f = np.asarray(freqs, dtype=np.float64)
-    return np.exp(-2j * np.pi * f * d[..., None] / c) / (4.0 * np.pi * d[..., None])
+    ph = (-2.0 * np.pi / c) * f * d
+    a = 1.0 / (4.0 * np.pi * d)
+    return cplx(a * xp.cos(ph), a * xp.sin(ph))
 
 
 def free_field_periodic_rir(

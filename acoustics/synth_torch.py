@@ -250,41 +250,6 @@ def _launch_mix(arrs, x_batched: bool, y_re: wp.array, y_im: wp.array) -> None:
     )
 
 
-class FreeFieldTransferFn(torch.autograd.Function):
-    """(H_re, H_im) (B, S, M, F) of H = e^{-i k d}/(4π d), k = 2πf/c, d = |src − mic|.
-
-    src (B, S, 3), mic (B, M, 3), freqs (F,) [Hz]. Backward from the analytic derivative
-    dH/dd = −H (1/d + i k) and dd/dsrc = (src − mic)/d.
-    """
-
-    @staticmethod
-    def forward(ctx, src, mic, freqs, c):
-        diff = src[:, :, None, :] - mic[:, None, :, :]
-        d = torch.linalg.vector_norm(diff, dim=-1)
-        k = 2.0 * math.pi * freqs / c
-        ph = -k * d[..., None]
-        a = 1.0 / (4.0 * math.pi * d[..., None])
-        h_re = a * torch.cos(ph)
-        h_im = a * torch.sin(ph)
-        ctx.save_for_backward(diff, d, k, h_re, h_im)
-        return h_re, h_im
-
-    @staticmethod
-    def backward(ctx, g_re, g_im):
-        diff, d, k, h_re, h_im = ctx.saved_tensors
-        inv = 1.0 / d[..., None]
-        # dH/dd = −H (1/d + i k): real part −(hr/d − hi k), imaginary −(hi/d + hr k).
-        dre = -(h_re * inv - h_im * k)
-        dim = -(h_im * inv + h_re * k)
-        gd = torch.zeros_like(d)
-        if g_re is not None:
-            gd = gd + (g_re * dre).sum(-1)
-        if g_im is not None:
-            gd = gd + (g_im * dim).sum(-1)
-        gvec = gd[..., None] * diff / d[..., None]
-        return gvec.sum(2), -gvec.sum(1), None, None
-
-
 def sine_theta_torch(amplitudes: torch.Tensor, period: int = P) -> torch.Tensor:
     """θ_i(t) = s_i(Ω t + Σ_τ A_iτ sin(2πτ t fs/P)/τ) (4, period), t = 0..period−1 samples."""
     if amplitudes.shape != (NROTOR, NMOD):
@@ -679,8 +644,7 @@ class MicSynth(torch.nn.Module):
     ) -> torch.Tensor:
         f = torch.as_tensor(freqs, dtype=torch.float64, device=self.device)
         if self.room is None:
-            h_re, h_im = FreeFieldTransferFn.apply(src, mic, f, C_SOUND)
-            return torch.complex(h_re, h_im)
+            return propagate.free_field_transfer(src, mic, f, C_SOUND)
         from acoustics import ism
 
         return torch.stack(

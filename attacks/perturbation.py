@@ -36,7 +36,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from dronesim.constants import FS, REV_RATE, REVS_PER_PERIOD, P
+from acoustics import ism, propagate
+from dronesim.constants import C_SOUND, FS, REV_RATE, REVS_PER_PERIOD, P
 
 FMIN = 50.0
 """Lowest basis frequency allowed [Hz] (paper §3.3.2)."""
@@ -221,26 +222,27 @@ def speaker_transfer(
     """Speaker→mic transfer bins H_p (B, M, K) in this module's convention, differentiable
     in the speaker position (3,), for mic positions (B, M, 3) [m], through the room's ISM.
 
-    Uses acoustics.ism.transfer_functions_torch (built by the rooms helper); the factor
+    Uses acoustics.ism.transfer_functions_torch; the factor
     4π·SPEAKER_REF_DISTANCE makes a speaker signal equal its pressure at 1 m.
     """
-    from acoustics.ism import transfer_functions_torch  # lazy: built in parallel
-
     freqs = basis_freqs() if freqs is None else freqs
     B, M, _ = mics.shape
-    H = transfer_functions_torch(room, speaker.reshape(1, 3), mics.reshape(B * M, 3), freqs, order)
+    H = ism.transfer_functions_torch(
+        room, speaker.reshape(1, 3), mics.reshape(B * M, 3), freqs, order
+    )
     return (4.0 * math.pi * SPEAKER_REF_DISTANCE) * H.reshape(B, M, len(freqs))
 
 
-def free_field_transfer(speaker: torch.Tensor, mics: torch.Tensor, freqs=None, c: float = 343.0):
-    """Free-field H_p (B, M, K) = 4π·1m·e^{-i2πfd/c}/(4πd) (no room): a reference and the
-    fallback path of the benchmark. speaker (3,), mics (B, M, 3) [m]."""
+def free_field_transfer(
+    speaker: torch.Tensor, mics: torch.Tensor, freqs=None, c: float = C_SOUND
+) -> torch.Tensor:
+    """Free-field H_p (B, M, K) = 4π·1m·e^{-i2πfd/c}/(4πd) (no room), in this module's
+    convention (`acoustics.propagate.free_field_transfer` scaled so that a speaker signal
+    is its pressure at 1 m): a reference and the fallback path of the benchmark.
+    speaker (3,), mics (B, M, 3) [m]; freqs [Hz] default to the basis; c [m/s]."""
     freqs = basis_freqs() if freqs is None else freqs
-    f = torch.as_tensor(np.asarray(freqs), dtype=mics.dtype, device=mics.device)
-    d = torch.linalg.norm(mics - speaker.reshape(1, 1, 3), dim=-1)  # (B, M)
-    ph = -2.0 * math.pi * f * d[..., None] / c
-    g = SPEAKER_REF_DISTANCE / d[..., None]
-    return torch.complex(g * torch.cos(ph), g * torch.sin(ph))
+    H = propagate.free_field_transfer(speaker.reshape(1, 1, 3).to(mics.dtype), mics, freqs, c)
+    return (4.0 * math.pi * SPEAKER_REF_DISTANCE) * H[:, 0]
 
 
 TransferFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]

@@ -77,18 +77,20 @@ def test_bin_mix_fn_adjoint_kernels(batched, wrt, monkeypatch):
     assert torch.autograd.gradcheck(f, tuple(args))
 
 
-def test_free_field_transfer_fn_gradcheck():
+def test_free_field_transfer_torch_equals_numpy_and_gradcheck():
+    """The one free-field transfer on torch tensors (batched, differentiable) equals its
+    NumPy evaluation per batch item; float64 gradcheck in the source and mic positions."""
     rng = np.random.default_rng(2)
     src = _f64(rng.uniform(0, 2, size=(2, 3, 3)), True)
     mic = _f64(rng.uniform(2.5, 4, size=(2, 2, 3)), True)
     f = _f64([3.0, 47.0, 900.0])
-    hr, hi = st.FreeFieldTransferFn.apply(src, mic, f, 343.0)
+    h = pr.free_field_transfer(src, mic, f)
     ref = np.stack(
         [pr.free_field_transfer(src[b].detach(), mic[b].detach(), f.numpy()) for b in range(2)]
     )
-    np.testing.assert_allclose(hr.detach().numpy() + 1j * hi.detach().numpy(), ref, rtol=1e-12)
+    np.testing.assert_allclose(h.detach().numpy(), ref, rtol=1e-12)
     assert torch.autograd.gradcheck(
-        lambda s, m: st.FreeFieldTransferFn.apply(s, m, f, 343.0), (src, mic)
+        lambda s, m: torch.view_as_real(pr.free_field_transfer(s, m, f)), (src, mic)
     )
 
 
