@@ -29,6 +29,7 @@ the rank.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -594,6 +595,69 @@ def use_plain_batch_norm(model: torch.nn.Module) -> torch.nn.Module:
     return model
 
 
+class DataParallelStep:
+    """`attacks.train.TrainStep` for one rank of a data-parallel job: rank r takes its
+    `shard_range` slice of every global batch (and of the val split), the localizer's
+    input standardization uses the global batch statistics (`GlobalBatchNorm1d`), and the
+    gradients of the localizer and the modulation amplitudes are summed with one
+    all-reduce per step; the penalty's gradient (which depends on A only) is added once,
+    after it. Only rank 0 writes files (with plain batch norm in the saved model)."""
+
+    def __init__(self, ctx: DistContext):
+        self.ctx = ctx
+        self.is_main = ctx.is_main
+        self.min_batch = max(2, ctx.world_size)
+        self.params: list[torch.Tensor] = []
+
+    def describe(self) -> str:
+        c = self.ctx
+        return f" over {c.world_size} process(es), {c.backend}, {c.device}"
+
+    def prepare(self, model, params) -> None:
+        use_global_batch_norm(model)
+        self.params = list(params)
+
+    def finish(self, model) -> None:
+        use_plain_batch_norm(model)
+
+    @contextlib.contextmanager
+    def saving(self, model):
+        use_plain_batch_norm(model)
+        try:
+            yield
+        finally:
+            use_global_batch_norm(model)
+
+    def shard(self, idx: torch.Tensor) -> torch.Tensor:
+        lo, hi = shard_range(int(idx.numel()), self.ctx.rank, self.ctx.world_size)
+        return idx[lo:hi]
+
+    def backward(self, pred, target, batch: int, pen, weight: float, frozen: bool) -> float:
+        # The global batch's mean over `batch` samples and 2 coordinates, as a local sum.
+        sq = ((pred - target) ** 2).sum() / (2 * batch)
+        sq.backward()
+        grads = [p.grad if p.grad is not None else torch.zeros_like(p) for p in self.params]
+        *grads, sq_all = all_reduce_flat(self.ctx, grads + [sq.detach().to(torch.float64)])
+        for p, g in zip(self.params, grads):
+            p.grad = g
+        if not frozen:
+            (weight * pen).backward()
+        return float(sq_all)
+
+    def mean_std(self, e: torch.Tensor, n: int) -> tuple[float, float]:
+        e = e.cpu()
+        [s] = all_reduce_flat(self.ctx, [e.sum().reshape(1)])
+        mean = float(s[0]) / n
+        [d] = all_reduce_flat(self.ctx, [((e - mean) ** 2).sum().reshape(1)])
+        return mean, math.sqrt(float(d[0]) / n)
+
+    def check_same(self, named: dict[str, torch.Tensor]) -> None:
+        check_same_on_all_ranks(self.ctx, named)
+
+    def extra(self) -> dict:
+        return {"world_size": self.ctx.world_size, "backend": self.ctx.backend}
+
+
 def distributed_train(
     ctx: DistContext,
     synth,
@@ -608,39 +672,21 @@ def distributed_train(
     fly_check: Callable[[np.ndarray], dict] | None = None,
     resume: bool = False,
 ) -> dict:
-    """`attacks.train.train` data-parallel: the same initialization (seed), shuffles and
-    global batches; rank r takes its `shard_range` slice of every global batch, the
-    localizer's input standardization uses the global batch statistics, and the gradients
-    of the localizer and the modulation amplitudes are summed with one all-reduce per step.
-    The penalty's gradient (which depends on A only) is added once, after the all-reduce.
-    Rank 0 writes checkpoint.pt (attacks.train's format, so `dronesim train --resume` can
-    continue it in one process), log.csv, model.pt, config.json and report.json.
-
-    With `resume`, every rank continues from out_dir/checkpoint.pt (written by this
-    function or by attacks.train.train, with any number of processes): weights, A, both Adam
-    states, the shuffle generator, the RNG states and the log rows; `cfg.epochs` may grow,
-    any other changed setting is refused. The result equals the uninterrupted run.
+    """`attacks.train.train` data-parallel: the same loop (`attacks.train.train_loop`) with
+    `DataParallelStep`, so the same initialization (seed), shuffles, global batches,
+    warm-up, checkpoints and resume. Rank 0 writes checkpoint.pt (so `dronesim train
+    --resume` can continue it in one process, and this function any checkpoint of
+    `train`, with any number of processes), log.csv, model.pt, config.json and
+    report.json. The result equals the one-process run up to the order of summation.
 
     A global batch smaller than max(2, world) is skipped (one process skips only batches
     of one, the standardization needing two samples), so with more than two ranks a tiny
-    last batch may be left out where one process would use it. Returns
-    {"model", "amplitudes", "rows", "splits"} (the same on every rank)."""
+    last batch may be left out where one process would use it. Collective or balanced
+    modulation, rotor jitter and the flown modulation are refused (their projections and
+    per-pose delays are not sharded). Returns {"model", "amplitudes", "rows", "splits"}
+    (the same on every rank)."""
     from attacks import train as tr
-    from attacks.checkpoint import pose_digest, save_checkpoint
-    from attacks.evaluate import forward_poses, scale_xy
-    from attacks.localizer import Localizer
-    from dronesim.constants import NMOD, NROTOR
 
-    device = ctx.device
-    out = Path(out_dir)
-    say = (log if ctx.is_main else None) or (lambda _s: None)
-    poses = np.asarray(poses, dtype=np.float64)
-    if poses.ndim != 2 or poses.shape[1] != 3:
-        raise ValueError(f"poses must have shape (n, 3), got {poses.shape}")
-    if meta.pose_digest != pose_digest(poses):
-        raise ValueError("meta.pose_digest does not match the pose array")
-    if loc_cfg.window != meta.window:
-        raise ValueError(f"localizer window {loc_cfg.window} != meta window {meta.window}")
     if cfg.batch < ctx.world_size:
         raise ValueError(f"batch {cfg.batch} is smaller than the {ctx.world_size} processes")
     if cfg.collective_modulation:
@@ -649,200 +695,13 @@ def distributed_train(
         raise ValueError(
             "distributed training does not implement rotor jitter (attacks.train does)"
         )
-    if ctx.is_main:
-        out.mkdir(parents=True, exist_ok=True)
-    splits = tr.split_indices(poses, cfg.split_seed, cfg.split)
-    poses_t = torch.as_tensor(poses, dtype=torch.float64, device=device)
-    targets = torch.as_tensor(scale_xy(poses[:, :2], meta.bbox), dtype=dtype, device=device)
-    train_idx = torch.as_tensor(splits["train"], device=device)
-    val_idx = torch.as_tensor(splits["val"], device=device)
-
-    # Same draws, same order as attacks.train.train.
-    tr._seed_all(cfg.seed)
-    model = Localizer(loc_cfg).to(device=device, dtype=dtype)
-    if cfg.train_modulation:
-        init = cfg.init_amplitude_std * torch.randn(NROTOR, NMOD, dtype=torch.float64)
-    else:
-        init = torch.zeros(NROTOR, NMOD, dtype=torch.float64)
-    amplitudes = torch.nn.Parameter(init.to(device=device, dtype=dtype))
-    amplitudes.requires_grad_(cfg.train_modulation)
-    opt_loc = torch.optim.Adam(model.parameters(), lr=cfg.lr_localizer)
-    opt_mod = torch.optim.Adam([amplitudes], lr=cfg.lr_modulation)
-    shuffle = torch.Generator().manual_seed(cfg.seed + 1)
-    rows: list[dict] = []
-    start_epoch = 0
-    ckpt_path = out / "checkpoint.pt"
-    if resume and ckpt_path.exists():
-        start_epoch, rows = _resume(
-            ckpt_path, model, amplitudes, opt_loc, opt_mod, shuffle, meta, loc_cfg, cfg
-        )
-        say(f"resumed from {ckpt_path} after epoch {start_epoch}")
-    elif resume:
-        say(f"no checkpoint in {out}; starting fresh")
-    use_global_batch_norm(model)
-    check_same_on_all_ranks(ctx, {"initial weights": _flat(model.parameters())})
-    params = list(model.parameters()) + ([amplitudes] if cfg.train_modulation else [])
-
-    n_train = int(train_idx.numel())
-    steps = math.ceil(n_train / cfg.batch)
-    min_batch = max(2, ctx.world_size)
-    say(
-        f"training {model.num_parameters()} parameters on {n_train} poses ({steps} steps/epoch)"
-        f" over {ctx.world_size} process(es), {ctx.backend}, {device}"
-    )
-    for epoch in range(start_epoch, cfg.epochs):
-        t0 = time.perf_counter()
-        # As attacks.train.train: A stays at its initialization during the warm-up epochs.
-        frozen = not cfg.train_modulation or epoch < cfg.modulation_warmup
-        model.train()
-        perm = torch.randperm(n_train, generator=shuffle).to(device)
-        sums = torch.zeros(3, dtype=torch.float64)  # Σ mse·b, Σ pen·b, samples
-        for step in range(steps):
-            gidx = train_idx[perm[step * cfg.batch : (step + 1) * cfg.batch]]
-            B = int(gidx.numel())
-            if B < min_batch:
-                continue
-            lo, hi = shard_range(B, ctx.rank, ctx.world_size)
-            idx = gidx[lo:hi]
-            pred = forward_poses(model, synth, poses_t[idx], amplitudes)
-            # The global batch's mean over B samples and 2 coordinates, as a local sum.
-            sq = ((pred - targets[idx]) ** 2).sum() / (2 * B)
-            opt_loc.zero_grad(set_to_none=True)
-            opt_mod.zero_grad(set_to_none=True)
-            sq.backward()
-            grads = [p.grad if p.grad is not None else torch.zeros_like(p) for p in params]
-            *grads, sq_all = all_reduce_flat(ctx, grads + [sq.detach().to(torch.float64)])
-            for p, g in zip(params, grads):
-                p.grad = g
-            pen, _, _ = tr.modulation_penalty(
-                amplitudes, cfg.rate_limit, cfg.accel_limit, cfg.fs, cfg.P
-            )
-            if not frozen:
-                (cfg.penalty_weight * pen).backward()
-            opt_loc.step()
-            if not frozen:
-                opt_mod.step()
-            sums += torch.tensor([float(sq_all) * B, pen.item() * B, B], dtype=torch.float64)
-        with torch.no_grad():
-            _, peak_rate, peak_accel = tr.modulation_penalty(
-                amplitudes, cfg.rate_limit, cfg.accel_limit, cfg.fs, cfg.P
-            )
-        val = _val_rms(ctx, model, synth, poses_t, targets, val_idx, amplitudes, cfg.batch)
-        n_seen = max(float(sums[2]), 1.0)
-        row = {
-            "epoch": epoch + 1,
-            "train_mse": float(sums[0]) / n_seen,
-            "train_penalty": float(sums[1]) / n_seen,
-            "val_rms_mean": val[0],
-            "val_rms_std": val[1],
-            "peak_rate": float(peak_rate.max()),
-            "peak_accel": float(peak_accel.max()),
-            "epoch_s": time.perf_counter() - t0,
-        }
-        rows.append(row)
-        if ctx.is_main:
-            extra = {
-                "epoch": epoch + 1,
-                "train_config": cfg.to_dict(),
-                "opt_loc": opt_loc.state_dict(),
-                "opt_mod": opt_mod.state_dict(),
-                "shuffle": shuffle.get_state(),
-                "rng": tr._rng_state(),
-                "rows": rows,
-                "world_size": ctx.world_size,
-            }
-            use_plain_batch_norm(model)
-            save_checkpoint(out / "checkpoint.pt", model, meta, amplitudes, extra)
-            use_global_batch_norm(model)
-            tr._write_csv(out / "log.csv", rows)
-        say(
-            f"epoch {epoch + 1}/{cfg.epochs}: train mse {row['train_mse']:.3e} val scaled RMS "
-            f"{val[0]:.4f} ± {val[1]:.4f} ({row['epoch_s']:.2f} s)"
-        )
-    check_same_on_all_ranks(
-        ctx, {"weights": _flat(model.parameters()), "amplitudes": amplitudes.detach()}
-    )
-    use_plain_batch_norm(model)
-    model.eval()
-    amp = amplitudes.detach().to("cpu", torch.float64)
-    if ctx.is_main:
-        save_checkpoint(
-            out / "model.pt", model, meta, amp, {"train_config": cfg.to_dict(), "epoch": len(rows)}
-        )
-        report = {
-            "epochs_done": len(rows),
-            "world_size": ctx.world_size,
-            "backend": ctx.backend,
-            "val_rms_mean": rows[-1]["val_rms_mean"] if rows else None,
-            "amplitudes": amp.tolist(),
-            "flight_check": fly_check(amp.numpy()) if fly_check else {"status": "not run"},
-        }
-        cfg_json = {"localizer": loc_cfg.to_dict(), "train": cfg.to_dict(), "meta": meta.to_dict()}
-        (out / "config.json").write_text(json.dumps(cfg_json, indent=2) + "\n")
-        (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
-    return {"model": model, "amplitudes": amp, "rows": rows, "splits": splits}
-
-
-def _resume(path, model, amplitudes, opt_loc, opt_mod, shuffle, meta, loc_cfg, cfg):
-    """Load a training checkpoint into the fresh objects (as attacks.train.train does);
-    returns (epochs done, log rows). Refuses changed settings, naming them."""
-    from dataclasses import fields
-
-    from attacks import train as tr
-    from attacks.checkpoint import CheckpointMeta, read_checkpoint
-
-    obj = read_checkpoint(path)
-    extra = obj["extra"]
-    saved = tr.TrainConfig.from_dict(extra["train_config"])
-    diff = [
-        f.name
-        for f in fields(tr.TrainConfig)
-        if f.name != "epochs" and getattr(saved, f.name) != getattr(cfg, f.name)
-    ]
-    if diff:
-        raise ValueError(f"cannot resume {path}: training settings differ in {diff}")
-    if obj["config"] != loc_cfg.to_dict():
-        raise ValueError(f"cannot resume {path}: localizer config differs")
-    if CheckpointMeta.from_dict(obj["meta"]) != meta:
-        raise ValueError(f"cannot resume {path}: room/mic array/window/pose grid differ")
-    p0 = next(model.parameters())
-    model.load_state_dict(obj["state_dict"])
-    model.to(device=p0.device, dtype=p0.dtype)
-    with torch.no_grad():
-        amplitudes.copy_(obj["amplitudes"].to(amplitudes.device, amplitudes.dtype))
-    opt_loc.load_state_dict(extra["opt_loc"])
-    opt_mod.load_state_dict(extra["opt_mod"])
-    shuffle.set_state(extra["shuffle"])
-    tr._set_rng_state(extra["rng"])
-    return int(extra["epoch"]), list(extra["rows"])
-
-
-def _flat(tensors) -> torch.Tensor:
-    return torch.cat([t.detach().reshape(-1) for t in tensors])
-
-
-def _val_rms(ctx, model, synth, poses_t, targets, idx, amplitudes, batch) -> tuple[float, float]:
-    """Mean and population std of the per-sample scaled RMS over the val split, each rank
-    predicting its shard (eval mode: running statistics, no collectives inside)."""
-    from attacks.evaluate import predict, scaled_rms
-
-    n = int(idx.numel())
-    if n == 0:
-        return (float("nan"), float("nan"))
-    lo, hi = shard_range(n, ctx.rank, ctx.world_size)
-    s = torch.zeros(2, dtype=torch.float64)
-    if hi > lo:
-        part = idx[lo:hi]
-        pred = predict(model, synth, poses_t[part], amplitudes.detach(), batch)
-        e = scaled_rms(pred.double(), targets[part].double()).cpu()
-        s[0] = e.sum()
-    [s] = all_reduce_flat(ctx, [s])
-    mean = float(s[0]) / n
-    d = torch.zeros(1, dtype=torch.float64)
-    if hi > lo:
-        d[0] = ((e - mean) ** 2).sum()
-    [d] = all_reduce_flat(ctx, [d])
-    return mean, math.sqrt(float(d[0]) / n)
+    res = tr.train_loop(
+        synth, poses, meta, loc_cfg, cfg, out_dir, DataParallelStep(ctx), resume=resume,
+        device=ctx.device, dtype=dtype, log=log, fly_check=fly_check,
+    )  # fmt: skip
+    return {
+        "model": res.model, "amplitudes": res.amplitudes, "rows": res.rows, "splits": res.splits
+    }  # fmt: skip
 
 
 # ----------------------------------------------------------------------------------------

@@ -10,6 +10,7 @@ window)` differentiable in the amplitudes; `build_signal_source` makes the real 
 (`acoustics.synth_torch.MicSynth`).
 """
 
+import contextlib
 import csv
 import math
 import os
@@ -513,6 +514,61 @@ def _tensorboard(out: Path):
     return SummaryWriter(str(out / "tb"))
 
 
+class TrainStep:
+    """How this process takes part in the training loop `train_loop`: the one-process
+    default. The data-parallel job (`attacks.distributed.DataParallelStep`) overrides it:
+    each rank takes a shard of every global batch, the gradients are summed across ranks,
+    only rank 0 writes files. Everything else (initialization, shuffles, warm-up, frozen
+    windows, penalties, projections, checkpoints and resume, the log and the report) is
+    the loop's, once for both."""
+
+    is_main = True
+    """is_main: this process writes the files and the log."""
+    min_batch = 2
+    """min_batch: global batches smaller than this are skipped (the input standardization
+    needs two samples)."""
+
+    def describe(self) -> str:
+        """Appended to the loop's opening line (where the job runs)."""
+        return ""
+
+    def prepare(self, model: torch.nn.Module, params: list[torch.Tensor]) -> None:
+        """Before the first epoch: the model and the parameters the optimizers update."""
+
+    def finish(self, model: torch.nn.Module) -> None:
+        """After the last epoch, before the model is saved and returned."""
+
+    @contextlib.contextmanager
+    def saving(self, model: torch.nn.Module):
+        """Around each write of the model (checkpoint.pt, model.pt)."""
+        yield
+
+    def shard(self, idx: torch.Tensor) -> torch.Tensor:
+        """This process's part of a global batch (or of the val split) of pose indices."""
+        return idx
+
+    def backward(self, pred, target, batch: int, pen, weight: float, frozen: bool) -> float:
+        """Gradients of one step into .grad: the batch MSE of the scaled position plus
+        `weight`·pen (the modulation penalty; not while A is frozen). pred, target: this
+        process's (b, 2) rows of a global batch of `batch`. Returns the global batch MSE."""
+        mse = ((pred - target) ** 2).mean()
+        loss = mse if frozen else mse + weight * pen
+        loss.backward()
+        return mse.item()
+
+    def mean_std(self, e: torch.Tensor, n: int) -> tuple[float, float]:
+        """Mean and population std of the per-sample errors of the whole val split of n
+        poses, from this process's part e (float64)."""
+        return float(e.mean()), float(e.std(unbiased=False))
+
+    def check_same(self, named: dict[str, torch.Tensor]) -> None:
+        """Raise if these tensors differ between processes (no-op in one process)."""
+
+    def extra(self) -> dict:
+        """Entries added to the checkpoint's `extra` and to report.json."""
+        return {}
+
+
 def train(
     synth: SignalSource,
     poses: np.ndarray,
@@ -540,9 +596,40 @@ def train(
     With `progress`, a bar over the epochs (steps within the epoch, ETA; dronesim.progress)
     replaces the per-step log lines; the per-epoch lines are printed above it.
     """
+    return train_loop(
+        synth, poses, meta, loc_cfg, cfg, out_dir, TrainStep(), resume=resume, device=device,
+        dtype=dtype, log=log, fly_check=fly_check, time_budget_s=time_budget_s,
+        progress=progress,
+    )  # fmt: skip
+
+
+def train_loop(
+    synth: SignalSource,
+    poses: np.ndarray,
+    meta: CheckpointMeta,
+    loc_cfg: LocalizerConfig,
+    cfg: TrainConfig,
+    out_dir: str | os.PathLike,
+    step: TrainStep,
+    *,
+    resume: bool = False,
+    device: str = "cpu",
+    dtype: torch.dtype = torch.float32,
+    log: Callable[[str], None] | None = print,
+    fly_check: Callable[[np.ndarray], dict] | None = fly_learned_schedule,
+    time_budget_s: float | None = None,
+    progress: bool = False,
+) -> TrainResult:
+    """The one training loop (`train`'s documentation), with `step` deciding how this
+    process takes part (`TrainStep`: one process; `attacks.distributed`: one rank of a
+    data-parallel job, which passes time_budget_s=None so that every rank runs every
+    epoch). Only the main process logs, writes files and runs `fly_check`."""
     t_start = time.perf_counter()
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    main = step.is_main
+    if main:
+        out.mkdir(parents=True, exist_ok=True)
+    log = log if main else None
     say = log or (lambda _s: None)
     poses = np.asarray(poses, dtype=np.float64)
     if poses.ndim != 2 or poses.shape[1] != 3:
@@ -561,7 +648,7 @@ def train(
     train_idx = torch.as_tensor(splits["train"], device=device)
     val_idx = torch.as_tensor(splits["val"], device=device)
     ckpt_path = out / "checkpoint.pt"
-    for stale in out.glob("*.tmp"):  # a job killed mid-write (SIGKILL runs no cleanup)
+    for stale in out.glob("*.tmp") if main else ():  # a job killed mid-write (SIGKILL)
         stale.unlink(missing_ok=True)
 
     _seed_all(cfg.seed)
@@ -622,19 +709,22 @@ def train(
     elif resume:
         say(f"no checkpoint in {out}; starting fresh")
 
-    tb = _tensorboard(out)
+    step.prepare(model, list(model.parameters()) + ([amplitudes] if cfg.train_modulation else []))
+    step.check_same({"initial weights": _flat(model.parameters())})
+    tb = _tensorboard(out) if main else None
     n_train = int(train_idx.numel())
     steps = math.ceil(n_train / cfg.batch)
     say(
         f"training {model.num_parameters()} parameters on {n_train} poses "
         f"({steps} steps/epoch), val {val_idx.numel()}, test {len(splits['test'])}"
+        f"{step.describe()}"
     )
     frozen_windows = FrozenWindows(synth, poses_t, dtype, window_cache_bytes())
     if cfg.flown_modulation and not hasattr(synth, "set_theta_offset"):
         raise ValueError("flown_modulation needs a signal source with set_theta_offset (MicSynth)")
     ripple_key = None
     bar = None
-    if progress:
+    if progress and main:
         from dronesim.progress import bar as progress_bar
 
         bar = progress_bar(
@@ -654,23 +744,24 @@ def train(
         model.train()
         perm = torch.randperm(n_train, generator=shuffle).to(device)
         sum_mse = sum_pen = 0.0
-        for step in range(steps):
-            idx = train_idx[perm[step * cfg.batch : (step + 1) * cfg.batch]]
-            if idx.numel() < 2:  # the input standardization needs two samples
+        n_seen = 0
+        for k in range(steps):
+            gidx = train_idx[perm[k * cfg.batch : (k + 1) * cfg.batch]]
+            batch = int(gidx.numel())
+            if batch < step.min_batch:  # the input standardization needs two samples
                 continue
+            idx = step.shard(gidx)
             p = poses_t[idx]
             if frozen:  # A does not move this epoch: reuse the synthesized windows
                 pred = model(frozen_windows.windows(idx, amplitudes), p[:, 2].to(dtype))
             else:
                 pred = forward_poses(model, synth, p, amplitudes)
-            mse = ((pred - targets[idx]) ** 2).mean()
             pen, _, _ = modulation_penalty(
                 amplitudes, cfg.rate_limit, cfg.accel_limit, cfg.fs, cfg.P
             )
-            loss = mse if frozen else mse + cfg.penalty_weight * pen
             opt_loc.zero_grad(set_to_none=True)
             opt_mod.zero_grad(set_to_none=True)
-            loss.backward()
+            mse = step.backward(pred, targets[idx], batch, pen, cfg.penalty_weight, frozen)
             opt_loc.step()
             if not frozen:
                 opt_mod.step()
@@ -680,21 +771,19 @@ def train(
                 if cfg.balanced_modulation:
                     with torch.no_grad():
                         amplitudes.copy_(balance_rows(amplitudes))
-            sum_mse += mse.item() * idx.numel()
-            sum_pen += pen.item() * idx.numel()
+            sum_mse += mse * batch
+            sum_pen += pen.item() * batch
+            n_seen += batch
             if bar is not None:
-                bar.set_postfix(epoch=f"{epoch + 1}/{cfg.epochs}", mse=f"{mse.item():.2e}")
+                bar.set_postfix(epoch=f"{epoch + 1}/{cfg.epochs}", mse=f"{mse:.2e}")
                 bar.update(1)
-            elif log and (step + 1) % max(1, steps // 10) == 0 and steps > 1:
-                say(
-                    f"  epoch {epoch + 1}/{cfg.epochs} step {step + 1}/{steps} mse {mse.item():.3e}"
-                )
+            elif log and (k + 1) % max(1, steps // 10) == 0 and steps > 1:
+                say(f"  epoch {epoch + 1}/{cfg.epochs} step {k + 1}/{steps} mse {mse:.3e}")
         with torch.no_grad():
             _, peak_rate, peak_accel = modulation_penalty(
                 amplitudes, cfg.rate_limit, cfg.accel_limit, cfg.fs, cfg.P
             )
-        val = _val_rms(model, frozen_windows, targets, val_idx, amplitudes, cfg.batch)
-        n_seen = n_train - (1 if n_train % cfg.batch == 1 else 0)
+        val = _val_rms(step, model, frozen_windows, targets, val_idx, amplitudes, cfg.batch)
         row = {
             "epoch": epoch + 1,
             "train_mse": sum_mse / max(n_seen, 1),
@@ -714,9 +803,12 @@ def train(
             "shuffle": shuffle.get_state(),
             "rng": _rng_state(),
             "rows": rows,
+            **step.extra(),
         }
-        save_checkpoint(ckpt_path, model, meta, amplitudes, extra)
-        _write_csv(out / "log.csv", rows)
+        if main:
+            with step.saving(model):
+                save_checkpoint(ckpt_path, model, meta, amplitudes, extra)
+            _write_csv(out / "log.csv", rows)
         if tb is not None:
             for k in CSV_FIELDS[1:]:
                 tb.add_scalar(k, row[k], epoch + 1)
@@ -734,14 +826,18 @@ def train(
     if bar is not None:
         bar.close()
         say = log or (lambda _s: None)
-    if rows:  # a job killed between its last checkpoint and log.csv: the log from the rows
+    if rows and main:  # a job killed between its last checkpoint and log.csv: log from rows
         _write_csv(out / "log.csv", rows)
-
+    step.check_same({"weights": _flat(model.parameters()), "amplitudes": amplitudes.detach()})
+    step.finish(model)
     model.eval()
     amp = amplitudes.detach().to("cpu", torch.float64)
-    save_checkpoint(
-        out / "model.pt", model, meta, amp, {"train_config": cfg.to_dict(), "epoch": len(rows)}
-    )
+    if not main:
+        return TrainResult(model, amp, rows, splits, {})
+    with step.saving(model):
+        save_checkpoint(
+            out / "model.pt", model, meta, amp, {"train_config": cfg.to_dict(), "epoch": len(rows)}
+        )
     with torch.no_grad():
         _, peak_rate, peak_accel = modulation_penalty(
             amp, cfg.rate_limit, cfg.accel_limit, cfg.fs, cfg.P
@@ -764,6 +860,7 @@ def train(
             "within": analytic_ok,
         },
         "flight_check": fly_check(amp.numpy()) if fly_check is not None else {"status": "not run"},
+        **step.extra(),
     }
     config = {"localizer": loc_cfg.to_dict(), "train": cfg.to_dict(), "meta": meta.to_dict()}
     write_json(out / "config.json", config)
@@ -776,19 +873,28 @@ def train(
 
 
 @torch.no_grad()
-def _val_rms(model, windows: FrozenWindows, targets, idx, amplitudes, batch):
+def _val_rms(step: TrainStep, model, windows: FrozenWindows, targets, idx, amplitudes, batch):
     """Mean and std of the scaled RMS over poses idx, as `evaluate.predict` computes it
-    (eval mode, batches of `batch`), through the window store (A is fixed here)."""
-    if idx.numel() == 0:
+    (eval mode, batches of `batch`), through the window store (A is fixed here); each
+    process predicts its `step.shard` of idx."""
+    n = int(idx.numel())
+    if n == 0:
         return (float("nan"), float("nan"))
-    was_training = model.training
-    model.eval()
-    pred = torch.cat(
-        [
-            model(windows.windows(b, amplitudes), windows.poses_t[b, 2].to(windows.dtype))
-            for b in torch.split(idx, batch)
-        ]
-    )
-    model.train(was_training)
-    e = scaled_rms(pred.double(), targets[idx].double())
-    return float(e.mean()), float(e.std(unbiased=False))
+    part = step.shard(idx)
+    e = torch.zeros(0, dtype=torch.float64)
+    if part.numel():
+        was_training = model.training
+        model.eval()
+        pred = torch.cat(
+            [
+                model(windows.windows(b, amplitudes), windows.poses_t[b, 2].to(windows.dtype))
+                for b in torch.split(part, batch)
+            ]
+        )
+        model.train(was_training)
+        e = scaled_rms(pred.double(), targets[part].double())
+    return step.mean_std(e, n)
+
+
+def _flat(tensors) -> torch.Tensor:
+    return torch.cat([t.detach().reshape(-1) for t in tensors])
