@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from dronesim.constants import FLIGHT_HEIGHT
+from dronesim.floorplan import point_in_polygon, room_centre
 
 
 def fly(
@@ -38,7 +39,6 @@ def fly(
     dt: physics step [s]; control_rate [Hz] divides 1/dt.
     out: also write out/log.npz, out/summary.json (with the feasibility verdicts) and, with
     plots, the flight plots (`dronesim.plots`)."""
-    from dronesim.cli_fly import point_in_polygon, room_centre
     from dronesim.episode import EpisodeConfig, run_episode
     from dronesim.feasibility import check_analytic, check_simulated
     from dronesim.schedule import load_schedule

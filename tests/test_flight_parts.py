@@ -7,9 +7,9 @@ import types
 import numpy as np
 import pytest
 
-from dronesim.cli_fly import point_in_polygon, room_centre
 from dronesim.controller import LeeGains, ScalarLee, lee_control, mixer_matrix, yaw_differential
 from dronesim.episode import EpisodeLog, run_episode
+from dronesim.floorplan import point_in_polygon, room_centre
 from dronesim.model import load_quadrotor
 from dronesim.schedule import SampledSchedule, load_schedule
 from dronesim.sensors import CallableSensor, NoisySensor, make_sensor
