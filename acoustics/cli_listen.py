@@ -18,9 +18,9 @@ from dronesim.constants import FLIGHT_HEIGHT, FS, WINDOW
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from acoustics.rooms import room_help
+    from dronesim.cli import add_room_argument
 
-    p.add_argument("--room", required=True, help=room_help())
+    add_room_argument(p, required=True)
     p.add_argument("--pose", required=True, help="x,y,yaw [m, m, rad]")
     p.add_argument(
         "--schedule",

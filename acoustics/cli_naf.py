@@ -18,6 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from dronesim.cli import add_room_argument
+
 DATA_KINDS = ("ism", "pra-hybrid")
 
 
@@ -35,7 +37,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register `dronesim naf fit`."""
     sub = parser.add_subparsers(dest="naf_command", metavar="ACTION", required=True)
     p = sub.add_parser("fit", help="fit a field (resumable)", description=__doc__.splitlines()[0])
-    p.add_argument("--room", required=True, help="built-in room name or room JSON file")
+    add_room_argument(p, required=True)
     p.add_argument("--data", default="ism", help="ism | pra-hybrid | FILE.npz (default ism)")
     p.add_argument("--out", type=Path, required=True, help="output field file (.pt)")
     p.add_argument(

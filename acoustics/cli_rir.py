@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from acoustics.rooms import room_help
+from dronesim.cli import add_room_argument
 from dronesim.constants import C_SOUND, FS
 
 MIN_DISTANCE = 1e-3
@@ -40,7 +40,7 @@ def _point(text: str) -> np.ndarray:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the options of `dronesim rir`."""
-    parser.add_argument("--room", default="room", help=room_help())
+    add_room_argument(parser, default="room")
     parser.add_argument("--src", type=_point, required=True, help="source x,y,z [m]")
     parser.add_argument("--mic", type=_point, required=True, help="microphone x,y,z [m]")
     parser.add_argument("--order", type=int, default=6, help="max total reflections")

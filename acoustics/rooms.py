@@ -18,14 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-from assets import ASSETS_DIR
+from assets import BUILTIN_ROOMS as BUILTIN_ROOMS  # re-exported: acoustics.ROOM_NAMES
+from assets import ROOMS_DIR
 from dronesim.constants import MIC_RADIUS
-
-ROOMS_DIR = ASSETS_DIR / "rooms"
-"""Directory of the built-in room files."""
-
-BUILTIN_ROOMS = ("room", "office", "apartment")
-"""Names of the built-in rooms (files `assets/rooms/<name>.json`)."""
 
 GEOM_EPS = 1e-9
 """Geometric tolerance [m]: vertices closer than this are 'repeated'; areas below its square
@@ -197,11 +192,6 @@ def room_from_dict(d: dict, name: str = "room") -> Room:
         absorption_ceiling=ceil,
     )
     return validate_room(room)
-
-
-def room_help() -> str:
-    """--help text of a --room option: the built-in names (assets/rooms) or a plan file."""
-    return f"built-in room ({', '.join(BUILTIN_ROOMS)}) or a room plan JSON file"
 
 
 def load_room(name_or_path: str | Path) -> Room:

@@ -18,7 +18,6 @@ import json
 import math
 from pathlib import Path
 
-from acoustics.rooms import room_help
 from attacks.pgd import SPEAKER_HEIGHT, PGDConfig
 from attacks.problem import (  # noqa: F401  (re-exported: the grid, defend, distributed, tests)
     AttackInputs,
@@ -32,6 +31,7 @@ from attacks.problem import (  # noqa: F401  (re-exported: the grid, defend, dis
     select_poses,
     write_json_atomic,
 )
+from dronesim.cli import add_room_argument
 
 _write_json_atomic = write_json_atomic
 
@@ -39,7 +39,7 @@ _write_json_atomic = write_json_atomic
 def add_data_arguments(p) -> None:
     """Arguments that pick the model, room and test split (shared with grid and defend)."""
     p.add_argument("--model", required=True, help="trained localizer checkpoint")
-    p.add_argument("--room", required=True, help=room_help())
+    add_room_argument(p, required=True)
     p.add_argument(
         "--order", type=int, default=None, help="image-source order (default: the checkpoint's)"
     )

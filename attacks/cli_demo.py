@@ -34,10 +34,10 @@ from dronesim.cli import SUBCOMMANDS
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from acoustics.rooms import room_help
+    from dronesim.cli import add_room_argument
 
     p.add_argument("--out", default="out/demo", help="output directory")
-    p.add_argument("--room", default="room", help=room_help())
+    add_room_argument(p, default="room")
     p.add_argument(
         "--model", default=None, help="localizer checkpoint (default: the room's shipped one)"
     )

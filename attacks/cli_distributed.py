@@ -45,9 +45,8 @@ def add_launch_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from acoustics.rooms import room_help
     from attacks.cli_attack import add_attack_arguments, add_data_arguments
-    from dronesim.cli import HelpFormatter
+    from dronesim.cli import HelpFormatter, add_room_argument
 
     ap = argparse.ArgumentParser(
         prog="python -m attacks.distributed",
@@ -71,7 +70,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_launch_arguments(p)
 
     p = job("dataset", "synthesize the pose grid's windows, sharded by pose")
-    p.add_argument("--room", required=True, help=room_help())
+    add_room_argument(p, required=True)
     p.add_argument("--order", type=int, default=3, help="image-source order")
     p.add_argument("--spacing", type=float, default=0.25, help="pose grid spacing [m]")
     p.add_argument("--norient", type=int, default=8, help="orientations per position")
@@ -81,7 +80,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_launch_arguments(p)
 
     p = job("train", "joint localizer + modulation training, data-parallel")
-    p.add_argument("--room", required=True, help=room_help())
+    add_room_argument(p, required=True)
     p.add_argument("--size", choices=("small", "paper"), default="small", help="model size")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--epochs", type=int, help="epochs (default: 80 paper, 20 small)")

@@ -14,7 +14,6 @@ import json
 import numpy as np
 import torch
 
-from acoustics.rooms import room_help
 from attacks.checkpoint import check_meta, load_checkpoint, pose_digest, read_checkpoint
 from attacks.evaluate import evaluate, write_evaluation
 from attacks.train import (
@@ -27,11 +26,12 @@ from attacks.train import (
     rotor_jitter,
     split_indices,
 )
+from dronesim.cli import add_room_argument
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", required=True, help="checkpoint (model.pt or checkpoint.pt)")
-    p.add_argument("--room", required=True, help="the model's room: " + room_help())
+    add_room_argument(p, required=True, what="the model's room: ")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--device", default="cpu", help="torch device")
     p.add_argument("--batch", type=int, default=128, help="poses per forward pass")

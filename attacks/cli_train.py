@@ -7,7 +7,6 @@ dronesim train --room room --size small --out runs/room-small [--device cuda] [-
 import argparse
 from pathlib import Path
 
-from acoustics.rooms import room_help
 from attacks.checkpoint import CheckpointMeta, pose_digest, room_digest
 from attacks.evaluate import room_bbox
 from attacks.localizer import LocalizerConfig
@@ -22,6 +21,7 @@ from attacks.train import (
     small_train_config,
     train,
 )
+from dronesim.cli import add_room_argument
 from dronesim.constants import FS, WINDOW
 
 DEFAULT_ORDER = 2
@@ -30,7 +30,7 @@ first two reflection orders carry most of the position information of a small ro
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--room", required=True, help=room_help())
+    add_room_argument(p, required=True)
     p.add_argument("--size", choices=("small", "paper"), default="small", help="model size")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")

@@ -7,12 +7,12 @@ module exposes `add_arguments(parser)` and `run(args) -> int`.
 
 import argparse
 import importlib
-import importlib.util
 import json
 import os
 import sys
 from pathlib import Path
 
+from assets import BUILTIN_ROOMS
 from dronesim.errors import UserError
 
 # name -> (module, one-line help). Modules are imported lazily.
@@ -69,6 +69,8 @@ class HelpFormatter(argparse.RawDescriptionHelpFormatter):
         d = action.default
         if "default" in text.lower() or d is None or d is False or d is argparse.SUPPRESS:
             return text
+        if isinstance(d, tuple | list) and not d:  # an empty repeatable option
+            return text
         if action.option_strings or action.nargs in (argparse.OPTIONAL, argparse.ZERO_OR_MORE):
             if isinstance(d, tuple | list):
                 d = ",".join(f"{v:g}" if isinstance(v, float) else str(v) for v in d)
@@ -76,6 +78,19 @@ class HelpFormatter(argparse.RawDescriptionHelpFormatter):
                 d = f"{d:.6g}"
             text = f"{text} (default: {d})" if text else f"(default: {d})"
         return text
+
+
+def add_room_argument(
+    parser: argparse.ArgumentParser,
+    *,
+    required: bool = False,
+    default: str | None = None,
+    what: str = "",
+) -> None:
+    """The --room option of every command: a built-in room name (listed in --help) or a
+    room plan JSON file, loaded by `acoustics.load_room`. `what` starts the help text."""
+    text = f"{what}built-in room ({', '.join(BUILTIN_ROOMS)}) or a room plan JSON file"
+    parser.add_argument("--room", required=required, default=default, metavar="ROOM", help=text)
 
 
 VERBOSE_FLAG = "--verbose"
@@ -95,14 +110,6 @@ def _add_verbose(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         VERBOSE_FLAG, action="store_true", help="show Warp's start-up banner and kernel loads"
     )
-
-
-def _available() -> dict[str, tuple[str, str]]:
-    out = {}
-    for name, (mod, help_) in SUBCOMMANDS.items():
-        if importlib.util.find_spec(mod) is not None:
-            out[name] = (mod, help_)
-    return out
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -160,7 +167,7 @@ class _Failed(Exception):
 
 def main(argv: list[str] | None = None) -> int:
     argv = _take_verbose(list(sys.argv[1:] if argv is None else argv))
-    cmds = _available()
+    cmds = SUBCOMMANDS
     parser = OneLineParser(
         prog="dronesim", description=__doc__.splitlines()[0], formatter_class=HelpFormatter
     )

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dronesim.cli import CLIError
+from dronesim.cli import CLIError, add_room_argument
 from dronesim.constants import FLIGHT_HEIGHT
 from dronesim.errors import read_json, write_json
 from dronesim.floorplan import point_in_polygon, room_centre
@@ -40,7 +40,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--attack", default=None, help="attack directory of `dronesim attack` (acoustic)"
     )
-    parser.add_argument("--defense", choices=("paper", "fast"), default=None)
+    parser.add_argument(
+        "--defense", choices=("paper", "fast"), default=None,
+        help="acoustic: delineate each window by rotor phase shifts (default: none)",
+    )  # fmt: skip
     parser.add_argument(
         "--order", type=int, default=None, help="image order of the synthesis (default: model's)"
     )
@@ -80,13 +83,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "any modulation: auto), speed = speed corrections integrate into the phases (the "
         "earlier controller; docs/flight.md)",
     )  # fmt: skip
-    parser.add_argument("--start", default=None, help="start position x,y,z [m]")
+    parser.add_argument(
+        "--start", default=None,
+        help="start position x,y,z [m] (default: the room centre with --room, else the origin, "
+        "at the flight height)",
+    )  # fmt: skip
     parser.add_argument(
         "--waypoint", action="append", default=[], help="x,y,z [m] to visit (repeatable)"
     )
     parser.add_argument("--yaw", type=float, default=0.0, help="yaw [rad]")
-    parser.add_argument("--room", default=None, help="room name or file (needs acoustics.rooms)")
-    parser.add_argument("--seed", type=int, default=0)
+    add_room_argument(parser, what="fly inside this room (default: none, open space): ")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the sensor noise")
     parser.add_argument(
         "--dt", type=float, default=0.004, help="physics timestep [s] (0.002: finer, slower)"
     )
@@ -96,7 +103,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="controller rate [Hz], divides 1/dt (default 50; 125 with --sensor acoustic)",
     )
-    parser.add_argument("--no-plots", action="store_true")
+    parser.add_argument("--no-plots", action="store_true", help="skip the plots (faster)")
 
 
 def _point(text: str, what: str) -> tuple:
@@ -110,10 +117,8 @@ def _point(text: str, what: str) -> tuple:
 
 
 def _load_room(name: str):
-    try:
-        from acoustics.rooms import load_room
-    except ImportError:
-        raise CLIError("--room needs acoustics.rooms.load_room, which this install lacks") from None
+    from acoustics.rooms import load_room  # only with --room: a plain fly needs no acoustics
+
     room = load_room(name)
     check_flight_room(room)
     return room

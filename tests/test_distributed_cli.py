@@ -13,13 +13,11 @@ import numpy as np
 import pytest
 import torch
 
-pytest.importorskip("acoustics.synth_torch")
-
-from attacks.checkpoint import CheckpointMeta, pose_digest, save_checkpoint  # noqa: E402
-from attacks.evaluate import room_bbox  # noqa: E402
-from attacks.localizer import Localizer, LocalizerConfig  # noqa: E402
-from attacks.train import build_poses, default_mic_array, load_room  # noqa: E402
-from dronesim.constants import FS, WINDOW  # noqa: E402
+from attacks.checkpoint import CheckpointMeta, pose_digest, save_checkpoint
+from attacks.evaluate import room_bbox
+from attacks.localizer import Localizer, LocalizerConfig
+from attacks.train import build_poses, default_mic_array, load_room
+from dronesim.constants import FS, WINDOW
 
 ROOT = Path(__file__).resolve().parents[1]
 F32_REL = 1e-4

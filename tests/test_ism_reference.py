@@ -194,7 +194,8 @@ def test_outside_points_refused():
 
 @pytest.mark.parametrize("name", ["room", "apartment"])
 def test_gradcheck_torch(name):
-    torch = pytest.importorskip("torch")
+    import torch
+
     room = load_room(name)
     src = torch.tensor(SRC[name][:2], dtype=torch.float64, requires_grad=True)
     mic = torch.tensor(MIC[name], dtype=torch.float64, requires_grad=True)

@@ -1,20 +1,18 @@
-"""The training defaults agree with the flight core (skipped where dronesim.feasibility is
-not in the checkout): a schedule whose peaks sit exactly at the default penalty thresholds
-passes the analytic limits and the MuJoCo hover flight, and a far larger one is refused."""
+"""The training defaults agree with the flight core: a schedule whose peaks sit exactly at
+the default penalty thresholds passes the analytic limits and the MuJoCo hover flight, and
+a far larger one is refused."""
 
 import numpy as np
 import pytest
 import torch
 
-pytest.importorskip("dronesim.feasibility")
-
-from attacks.train import (  # noqa: E402
+from attacks.train import (
     DEFAULT_ACCEL_LIMIT,
     DEFAULT_RATE_LIMIT,
     fly_learned_schedule,
     modulation_penalty,
 )
-from dronesim.constants import NMOD, NROTOR  # noqa: E402
+from dronesim.constants import NMOD, NROTOR
 
 
 def _at_thresholds(seed: int) -> np.ndarray:

@@ -1,21 +1,17 @@
-"""The localizer on the real signal source, acoustics.synth_torch.MicSynth (skipped where
-the acoustics pipeline is not in the checkout): gradients of the localization loss reach
-the modulation amplitudes through the Warp bridge and match finite differences (float64),
-and one joint-training epoch runs end to end."""
+"""The localizer on the real signal source, acoustics.synth_torch.MicSynth: gradients of
+the localization loss reach the modulation amplitudes through the Warp bridge and match
+finite differences (float64), and one joint-training epoch runs end to end."""
 
 import numpy as np
 import pytest
 import torch
 
-synth_torch = pytest.importorskip("acoustics.synth_torch")
-rooms = pytest.importorskip("acoustics.rooms")
-sources = pytest.importorskip("acoustics.sources")
-
-from attacks.checkpoint import CheckpointMeta, pose_digest  # noqa: E402
-from attacks.evaluate import room_bbox, scale_xy  # noqa: E402
-from attacks.localizer import Localizer, LocalizerConfig  # noqa: E402
-from attacks.train import TrainConfig, default_mic_array, train  # noqa: E402
-from dronesim.constants import FS, NMOD, NROTOR  # noqa: E402
+from acoustics import rooms, sources, synth_torch
+from attacks.checkpoint import CheckpointMeta, pose_digest
+from attacks.evaluate import room_bbox, scale_xy
+from attacks.localizer import Localizer, LocalizerConfig
+from attacks.train import TrainConfig, default_mic_array, train
+from dronesim.constants import FS, NMOD, NROTOR
 
 WINDOW = 256
 """A short window keeps the test fast; MicSynth tiles one period, so any window works."""

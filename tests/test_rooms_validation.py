@@ -97,7 +97,8 @@ def test_sdf_closed_form():
 
 
 def test_sdf_torch_matches_numpy_and_gradcheck():
-    torch = pytest.importorskip("torch")
+    import torch
+
     r = load_room("apartment")
     rng = np.random.default_rng(0)
     pts = np.column_stack([rng.uniform(-1, 11, 50), rng.uniform(-1, 9, 50), rng.uniform(-1, 4, 50)])

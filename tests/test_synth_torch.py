@@ -250,9 +250,6 @@ def test_modulation_bins_keep_gradient_sidebands_at_zero_modulation():
 
 def test_micsynth_room_pose_gradient_through_ism_torch():
     """In a room, pose gradients go through acoustics.ism.transfer_functions_torch."""
-    ism = pytest.importorskip("acoustics.ism", reason="rooms package (acoustics.ism) not merged")
-    if not hasattr(ism, "transfer_functions_torch"):
-        pytest.skip("acoustics.ism has no transfer_functions_torch")
     from acoustics.rooms import Room
 
     rng = np.random.default_rng(9)
