@@ -17,7 +17,7 @@ import os
 import random
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -31,326 +31,33 @@ from attacks.checkpoint import (
 )
 from attacks.evaluate import SignalSource, forward_poses, scale_xy, scaled_rms
 from attacks.localizer import Localizer, LocalizerConfig
-from dronesim.constants import FS, NMOD, NROTOR, OMEGA, WINDOW, P
+from attacks.modulation import (  # noqa: F401  (re-exported: the training API in one place)
+    apply_flown_modulation,
+    balance_rows,
+    flown_ripple,
+    fly_learned_schedule,
+    modulation_derivatives,
+    modulation_penalty,
+    rotor_jitter,
+)
+from attacks.train_config import (  # noqa: F401
+    DEFAULT_ACCEL_LIMIT,
+    DEFAULT_RATE_LIMIT,
+    LIMIT_MARGIN,
+    TrainConfig,
+    small_train_config,
+)
+from attacks.train_data import (  # noqa: F401
+    FrozenWindows,
+    build_poses,
+    build_signal_source,
+    default_mic_array,
+    load_room,
+    split_indices,
+    window_cache_bytes,
+)
+from dronesim.constants import NMOD, NROTOR
 from dronesim.errors import write_json
-from dronesim.feasibility import THRUST_RIPPLE_MAX, TORQUE_MARGIN
-from dronesim.model import load_quadrotor
-
-LIMIT_MARGIN = 0.9
-"""The soft penalty starts at this fraction of an analytic limit: a soft penalty lets the
-optimum sit slightly past its threshold, and the flight check must still pass."""
-
-DEFAULT_RATE_LIMIT = LIMIT_MARGIN * (math.sqrt(1.0 + THRUST_RIPPLE_MAX) - 1.0) * OMEGA
-"""Default peak |φ'| [rad/s] = 15.7: speed Ω + φ' keeps thrust (∝ speed²) within +25 % of
-hover (the tighter side of ±25 %: φ' ≤ 0.118 Ω = 17.4 rad/s), with LIMIT_MARGIN."""
-
-
-def _accel_limit() -> float:
-    """LIMIT_MARGIN × the largest φ'' [rad/s²] whose torque J φ'' + k_Q ψ'² stays inside
-    TORQUE_MARGIN of the motor's peak torque at the fastest allowed speed; J, k_Q and the
-    peak torque are read from the quadrotor model (assets/quadrotor.xml)."""
-    p = load_quadrotor().params
-    speed = (1.0 + DEFAULT_RATE_LIMIT / OMEGA) * OMEGA
-    J = float(np.max(p.J_rotor))
-    return LIMIT_MARGIN * (TORQUE_MARGIN * p.tau_max - p.k_Q * speed**2) / J
-
-
-DEFAULT_ACCEL_LIMIT = _accel_limit()
-"""Default peak |φ''| [rad/s²] ≈ 2.3e3 (`_accel_limit`). The real bounds are
-dronesim.feasibility's (speed, torque with the motor lag, thrust ripple); these defaults
-only keep the optimizer near them, and the final flight check decides."""
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """Optimization settings of the joint training (defaults: the paper's)."""
-
-    epochs: int = 80
-    """epochs: passes over the training split."""
-    batch: int = 128
-    """batch: poses per optimizer step."""
-    lr_localizer: float = 1e-5
-    """lr_localizer: Adam learning rate of the localizer."""
-    lr_modulation: float = 0.05
-    """lr_modulation: Adam learning rate of the modulation amplitudes [rad per step scale]."""
-    train_modulation: bool = True
-    """train_modulation: optimize A jointly; False keeps A frozen at zero (the baseline)."""
-    init_amplitude_std: float = 0.1
-    """init_amplitude_std: std of the seeded normal initialization of A [rad]."""
-    rate_limit: float = DEFAULT_RATE_LIMIT
-    """rate_limit: peak |φ'| allowed before the soft penalty acts [rad/s]."""
-    accel_limit: float = DEFAULT_ACCEL_LIMIT
-    """accel_limit: peak |φ''| allowed before the soft penalty acts [rad/s²]."""
-    penalty_weight: float = 1.0
-    """penalty_weight: weight of the kinematic penalty against the MSE."""
-    modulation_warmup: int = 0
-    """modulation_warmup: epochs at the start during which A stays at its (random, seeded)
-    initialization and only the localizer learns; joint training follows. A localizer that
-    has not learned yet gives A no useful gradient, while Adam still moves every A_iτ by
-    about lr_modulation per step, so the input changes under it faster than it learns: in
-    `office` and `apartment` joint training from step 0 stayed at the mean predictor,
-    while a localizer trained on a frozen random A localized (docs/localizer.md). Frozen
-    epochs also reuse the synthesized windows (`FrozenWindows`), so they cost little."""
-    collective_modulation: bool = False
-    """collective_modulation: one modulation row shared by the 4 rotors (projected after
-    every step). It exerts no torque on the body, so in hover the rotors keep their
-    relative phases (docs/flight.md); per-rotor modulation is the paper's."""
-    phase_jitter: float = 0.0
-    """phase_jitter: D [samples]; each grid pose gets its own per-rotor delays of the
-    rotors' sound, uniform in [-D, D] (drawn once, seeded by `seed`), in training and
-    validation. In flight the attitude loop moves single rotors off the schedule by several
-    samples per second, and a localizer trained at D = 0 fails on a 1-sample offset
-    (docs/closed-loop.md); D > 0 trains it to tolerate them. Test evaluations
-    (`dronesim evaluate`) stay at D = 0 unless `--phase-jitter` asks."""
-    flown_modulation: bool = False
-    """flown_modulation: synthesize from the schedule's shaft angles plus the rotors'
-    periodic deviation in hover flight (`flown_ripple`, recomputed whenever A has moved
-    since, at an epoch's start), i.e. train on the sound the drone makes when flying the
-    schedule rather than on the commanded schedule's. Needs a signal source with
-    `set_theta_offset` (MicSynth)."""
-    time_jitter: float = 0.0
-    """time_jitter: T [samples]; each grid pose also gets one delay uniform in [-T, T]
-    common to all rotors (a time shift of the drone's whole sound: what a window timed
-    off the rotors' common drift sees), drawn like `phase_jitter`."""
-    balanced_modulation: bool = False
-    """balanced_modulation: rows of A rescaled to their RMS norm at initialization and after
-    every step (`balance_rows`), so every rotor's ⟨φ_i'²⟩ is the same: in hover the rotors
-    then drift together rather than apart (docs/closed-loop.md: ±1.5 instead of ±4 samples
-    per window for the shipped room model's A)."""
-    init_from: str = ""
-    """init_from: a localizer checkpoint (model.pt or checkpoint.pt of the same localizer
-    size) whose weights and modulation A start the training instead of a random init (A
-    then balanced and projected as the options below say): fine-tuning a trained model for a
-    changed modulation, e.g. the balanced rows phase-locked flight needs, costs a fraction
-    of training it afresh. "" trains from scratch."""
-    seed: int = 0
-    """seed: seeds model init, A init, batch order (torch, numpy and python RNGs)."""
-    split_seed: int = 0
-    """split_seed: seed of the train/val/test split (kept apart from `seed`, so retraining
-    with another seed keeps the same test set)."""
-    split: tuple[float, float, float] = (0.8, 0.1, 0.1)
-    """split: fractions of grid positions for train, val, test."""
-    fs: float = FS
-    """fs: sample rate [Hz] of the modulation's time axis."""
-    P: int = P
-    """P: modulation period [samples]."""
-
-    def __post_init__(self) -> None:
-        if self.epochs < 0 or self.batch < 1:
-            raise ValueError(f"epochs must be >= 0 and batch >= 1, got {self.epochs}, {self.batch}")
-        for name in ("phase_jitter", "time_jitter"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v >= 0):
-                raise ValueError(f"TrainConfig.{name} must be finite and >= 0 samples, got {v}")
-        if self.modulation_warmup < 0:
-            raise ValueError(f"modulation_warmup must be >= 0, got {self.modulation_warmup}")
-        for name in ("lr_localizer", "lr_modulation", "rate_limit", "accel_limit"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"TrainConfig.{name} must be > 0, got {getattr(self, name)}")
-        if len(self.split) != 3 or min(self.split) < 0 or abs(sum(self.split) - 1) > 1e-9:
-            raise ValueError(
-                f"split must be three non-negative fractions summing to 1: {self.split}"
-            )
-
-    def to_dict(self) -> dict:
-        """Plain dict (JSON and checkpoint safe)."""
-        d = asdict(self)
-        d["split"] = list(self.split)
-        return d
-
-    @staticmethod
-    def from_dict(d: dict) -> "TrainConfig":
-        """Inverse of `to_dict` (a checkpoint written before a field existed gets its
-        default, which is what that run used)."""
-        d = dict(d)
-        d.setdefault("modulation_warmup", 0)
-        d.setdefault("collective_modulation", False)
-        d.setdefault("phase_jitter", 0.0)
-        d.setdefault("time_jitter", 0.0)
-        d.setdefault("flown_modulation", False)
-        d.setdefault("balanced_modulation", False)
-        d.setdefault("init_from", "")
-        d["split"] = tuple(d["split"])
-        return TrainConfig(**d)
-
-
-def small_train_config(**overrides) -> TrainConfig:
-    """The `small` preset: lr 1e-3 for the localizer (1e-5 is the paper's for width 1024 and
-    80 epochs of ~40 000 samples; a width-128 model on a CPU budget needs larger steps) and
-    20 epochs. Everything else as the paper."""
-    base = {"lr_localizer": 1e-3, "epochs": 20}
-    base.update(overrides)
-    return TrainConfig(**base)
-
-
-# ----------------------------------------------------------------------------------------
-# Modulation kinematics in closed form
-
-
-def modulation_derivatives(
-    amplitudes: torch.Tensor, fs: float = FS, period: int = P, n: int | None = None
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """φ'_i(t) [rad/s] and φ''_i(t) [rad/s²] (nrotor, n) of the sine schedule
-    φ_i(t) = Σ_τ A_iτ sin(2πτ t fs/P)/τ on n samples t = k/fs spanning one period:
-
-        φ'_i(t)  =  Σ_τ A_iτ (2π fs/P)      cos(2πτ t fs/P)
-        φ''_i(t) = −Σ_τ A_iτ (2π fs/P)² τ   sin(2πτ t fs/P)
-    """
-    n = period if n is None else n
-    tau = torch.arange(
-        1, amplitudes.shape[-1] + 1, dtype=amplitudes.dtype, device=amplitudes.device
-    )
-    t = torch.arange(n, dtype=amplitudes.dtype, device=amplitudes.device) * (period / n) / fs
-    w = 2.0 * math.pi * fs / period
-    arg = w * tau[:, None] * t[None, :]  # (nmod, n)
-    rate = amplitudes @ (w * torch.cos(arg))
-    accel = amplitudes @ (-(w**2) * tau[:, None] * torch.sin(arg))
-    return rate, accel
-
-
-def modulation_penalty(
-    amplitudes: torch.Tensor,
-    rate_limit: float = DEFAULT_RATE_LIMIT,
-    accel_limit: float = DEFAULT_ACCEL_LIMIT,
-    fs: float = FS,
-    period: int = P,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Soft kinematic penalty Σ_i relu(max_t|φ'_i|/rate_limit − 1)² + relu(max_t|φ''_i|/
-    accel_limit − 1)² (zero inside the limits), with the peaks (nrotor,) of |φ'| and |φ''|.
-    One period sampled at fs (P points) resolves the peaks: the top harmonic has P/NMOD =
-    410 samples per cycle, so a peak is missed by at most 1 − cos(π/410) ≈ 3e-5 relative."""
-    rate, accel = modulation_derivatives(amplitudes, fs, period)
-    peak_rate = rate.abs().amax(dim=-1)
-    peak_accel = accel.abs().amax(dim=-1)
-    pen = (torch.relu(peak_rate / rate_limit - 1.0) ** 2).sum() + (
-        torch.relu(peak_accel / accel_limit - 1.0) ** 2
-    ).sum()
-    return pen, peak_rate, peak_accel
-
-
-# ----------------------------------------------------------------------------------------
-# Data: the pose grid, its fixed split, and the real signal source
-
-
-def split_indices(
-    poses: np.ndarray, seed: int, fractions: tuple[float, float, float] = (0.8, 0.1, 0.1)
-) -> dict[str, np.ndarray]:
-    """Fixed train/val/test split of a pose grid (n, 3) by grid *position*: all orientations
-    of one (x, y) fall in the same split, so the test set holds positions never seen in
-    training. Deterministic in `seed`; returns sorted int64 index arrays."""
-    poses = np.asarray(poses, dtype=np.float64)
-    if poses.ndim != 2 or poses.shape[1] != 3 or poses.shape[0] == 0:
-        raise ValueError(f"poses must be a non-empty (n, 3) array, got {poses.shape}")
-    _, group = np.unique(np.round(poses[:, :2], 6), axis=0, return_inverse=True)
-    group = group.reshape(-1)
-    ngroup = int(group.max()) + 1
-    order = np.random.default_rng(seed).permutation(ngroup)
-    n_test = int(round(fractions[2] * ngroup))
-    n_val = int(round(fractions[1] * ngroup))
-    if ngroup >= 3:
-        n_test = max(n_test, 1) if fractions[2] > 0 else 0
-        n_val = max(n_val, 1) if fractions[1] > 0 else 0
-    n_train = ngroup - n_test - n_val
-    if n_train < 1:
-        raise ValueError(f"pose grid has {ngroup} positions: too few for split {fractions}")
-    part = np.empty(ngroup, dtype=np.int64)
-    part[order[:n_train]] = 0
-    part[order[n_train : n_train + n_val]] = 1
-    part[order[n_train + n_val :]] = 2
-    p = part[group]
-    return {name: np.flatnonzero(p == k) for k, name in enumerate(("train", "val", "test"))}
-
-
-def default_mic_array() -> np.ndarray:
-    """Microphone positions in the body frame (nmic, 3) [m]: `acoustics.mics.mic_positions`
-    of a drone at the origin, in the rotor plane."""
-    from acoustics.mics import mic_positions
-
-    return np.asarray(mic_positions(np.zeros(3), 0.0), dtype=np.float64)
-
-
-def load_room(name_or_path: str):
-    """The `Room` for a built-in name or plan path (`acoustics.rooms.load_room`)."""
-    from acoustics.rooms import load_room as _load_room
-
-    return _load_room(name_or_path)
-
-
-def build_signal_source(room, order: int, window: int, device: str = "cpu") -> SignalSource:
-    """The real signal source for a room: `acoustics.synth_torch.MicSynth` with the default
-    rotor source model."""
-    from acoustics.sources import load_default_source_model
-    from acoustics.synth_torch import MicSynth
-
-    return MicSynth(room, load_default_source_model(), order, window=window, device=device)
-
-
-def build_poses(room, spacing: float, norient: int) -> np.ndarray:
-    """The room's training pose grid (n, 3) [x, y, yaw] (`acoustics.rooms.pose_grid`)."""
-    from acoustics.rooms import pose_grid
-
-    return np.asarray(pose_grid(room, spacing=spacing, norient=norient), dtype=np.float64)
-
-
-# ----------------------------------------------------------------------------------------
-# The flight check of the learned schedule
-
-
-def fly_learned_schedule(amplitudes: np.ndarray) -> dict:
-    """Check the learned schedule with the flight core: `dronesim.feasibility.check(
-    SineSchedule(A))` runs the analytic limits and, if they hold, flies the schedule in
-    MuJoCo while hovering. Returns {"status": "passed" | "failed", "flown": ..., "detail": ...}
-    (train() reports "not run" when it is given no fly_check)."""
-    from dronesim.feasibility import check
-    from dronesim.schedule import SineSchedule
-
-    result = check(SineSchedule(np.asarray(amplitudes, dtype=np.float64)))
-    simulated = result.get("simulated")
-    if simulated is None:  # the analytic check failed, so the flight was not attempted
-        return {"status": "failed", "flown": False, "detail": result}
-    return {"status": "passed" if result["feasible"] else "failed", "flown": True, "detail": result}
-
-
-def flown_ripple(
-    amplitudes: np.ndarray, settle_windows: int = 2, phase_control: str = "speed"
-) -> np.ndarray:
-    """The rotors' periodic deviation from the schedule SineSchedule(A) in hover flight,
-    (NROTOR, P) [rad of signed shaft angle], to add to the schedule's angles
-    (`MicSynth.set_theta_offset`).
-
-    Flown in MuJoCo with the flight controller (truth sensor, hover at the default start),
-    the modulation faded in over one window (`Schedule.ramped`); the period starting at
-    sample settle_windows·WINDOW (a multiple of P: the schedule's period start) is taken
-    from `EpisodeLog.shaft_angles_at_fs`, minus the commanded angles, minus the line
-    through its values at the period's two ends (the slow common and differential drift,
-    which encoder-timed windows and `phase_jitter` cover; a least-squares line would also
-    take the ripple's own projection on a line), minus its mean. What is left is the
-    attitude loop's periodic answer to the modulation's torques: ±10-16 samples per rotor
-    for the shipped room model's A (docs/closed-loop.md), linear in A, the same wherever
-    the drone hovers. That is the speed-only rotor control's ripple (`phase_control`
-    "speed", the default here); phase-locked rotors ("angle", the flight default) leave a
-    small fraction of it (docs/flight.md)."""
-    from dronesim.episode import EpisodeConfig, run_episode
-    from dronesim.schedule import SineSchedule, commanded_shaft_angles
-
-    if settle_windows < 2:
-        raise ValueError("flown_ripple needs the fade-in window and one more to settle")
-    a = np.asarray(amplitudes, dtype=np.float64)
-    base = SineSchedule(a)
-    n0 = settle_windows * WINDOW
-    cfg = EpisodeConfig(phase_control=phase_control)
-    log = run_episode(base.ramped(WINDOW / FS), duration=(n0 + 2 * P) / FS, config=cfg)
-    _, theta = log.shaft_angles_at_fs()
-    n = np.arange(n0, n0 + P + 1)
-    dev = theta[:, n0 : n0 + P + 1] - commanded_shaft_angles(base, n / FS)
-    u = (n - n0) / P
-    dev = dev - (dev[:, -1:] - dev[:, :1]) * u[None, :]  # periodic: equal ends
-    dev = dev[:, :P]
-    return dev - dev.mean(1, keepdims=True)
-
-
-# ----------------------------------------------------------------------------------------
-# Training
 
 
 @dataclass
@@ -423,87 +130,6 @@ def _seed_all(seed: int) -> None:
     torch.manual_seed(seed)
     np.random.seed(seed)
     random.seed(seed)
-
-
-def balance_rows(a: torch.Tensor) -> torch.Tensor:
-    """A with every row rescaled to the rows' RMS norm: ⟨φ_i'²⟩ = (w0²/2) Σ_τ A_iτ² is then
-    the same for every rotor (all-zero rows stay zero)."""
-    n = a.norm(dim=1, keepdim=True)
-    target = n.pow(2).mean().sqrt()
-    return torch.where(n > 0, a * (target / n.clamp_min(1e-300)), a)
-
-
-def apply_flown_modulation(synth, amplitudes) -> None:
-    """Give `synth` the flown ripple of these amplitudes (`flown_ripple`)."""
-    a = torch.as_tensor(amplitudes).detach().to("cpu", torch.float64).numpy()
-    synth.set_theta_offset(flown_ripple(a))
-
-
-def rotor_jitter(n: int, d: float, seed: int, common: float = 0.0) -> np.ndarray:
-    """Per-rotor delays (n, NROTOR) [samples]: independent uniform draws in [-d, d] plus one
-    per pose in [-common, common] shared by its rotors; seeded (its own stream: the same for
-    every run with this seed, whatever else draws random numbers)."""
-    rng = np.random.default_rng([int(seed), 0x6A17])
-    own = rng.uniform(-d, d, size=(n, NROTOR))
-    return own + rng.uniform(-common, common, size=(n, 1))
-
-
-def window_cache_bytes() -> int:
-    """Memory cap of `FrozenWindows` [bytes]: DRONESIM_WINDOW_CACHE_GB (default 4)."""
-    gb = os.environ.get("DRONESIM_WINDOW_CACHE_GB", "4")
-    try:
-        value = float(gb)
-    except ValueError:
-        raise ValueError(f"DRONESIM_WINDOW_CACHE_GB must be a number, got {gb!r}") from None
-    if value < 0:
-        raise ValueError(f"DRONESIM_WINDOW_CACHE_GB must be >= 0, got {value}")
-    return int(value * 2**30)
-
-
-class FrozenWindows:
-    """Synthesized windows of a pose grid, kept while the modulation is frozen.
-
-    With A fixed (the warm-up epochs, or the frozen baseline) each pose's window is a pure
-    function of the pose, so it is synthesized once, stored in the model's dtype, and
-    reused: every later step costs only the localizer. `windows(idx, amplitudes)` returns
-    exactly `synth(poses[idx], amplitudes).to(dtype)` (the synthesis is per pose, so
-    batch composition does not change a window; tests/test_localizer_train.py checks the
-    training result is the same with and without). A noisy source (`synth.noise > 0`)
-    draws fresh noise each call and is never cached; neither is a grid past `max_bytes`.
-    """
-
-    def __init__(self, synth, poses_t: torch.Tensor, dtype: torch.dtype, max_bytes: int):
-        self.synth, self.poses_t, self.dtype = synth, poses_t, dtype
-        self.max_bytes = max_bytes
-        self.enabled = not getattr(synth, "noise", 0.0)
-        self._key: bytes | None = None
-        self._store: dict[int, torch.Tensor] = {}
-        self._bytes = 0
-
-    def windows(self, idx: torch.Tensor, amplitudes: torch.Tensor) -> torch.Tensor:
-        """(B, nmic, window) windows of poses_t[idx] for the frozen `amplitudes`."""
-        a = amplitudes.detach()
-        if not self.enabled:
-            return self.synth(self.poses_t[idx], a).to(self.dtype)
-        key = a.cpu().numpy().tobytes()
-        if key != self._key:
-            self._key, self._store, self._bytes = key, {}, 0
-        ids = idx.tolist()
-        missing = [i for i in dict.fromkeys(ids) if i not in self._store]
-        if missing:
-            new = self.synth(self.poses_t[torch.as_tensor(missing, device=idx.device)], a)
-            new = new.to(self.dtype)
-            if self._bytes + new.numel() * new.element_size() > self.max_bytes:
-                fetched = dict(zip(missing, new))  # past the cap: used once, not kept
-                return torch.stack([self._store.get(i, fetched.get(i)) for i in ids])
-            for i, w in zip(missing, new):
-                self._store[i] = w
-            self._bytes += new.numel() * new.element_size()
-        return torch.stack([self._store[i] for i in ids])
-
-    def clear(self) -> None:
-        """Drop the stored windows (A is about to move: they would never be used again)."""
-        self._key, self._store, self._bytes = None, {}, 0
 
 
 def _tensorboard(out: Path):

@@ -406,7 +406,7 @@ def test_rotor_jitter_is_seeded_bounded_and_reaches_the_synth(tmp_path):
 def test_flown_modulation_sets_the_ripple_of_the_current_A(tmp_path, monkeypatch):
     """flown_modulation: the source gets flown_ripple(A) at the first epoch and again at
     the start of each epoch after A moved; a source without set_theta_offset is refused."""
-    import attacks.train as T
+    import attacks.modulation as T
 
     calls = []
     monkeypatch.setattr(T, "flown_ripple", lambda a: calls.append(a.copy()) or np.zeros((4, P)))
