@@ -32,16 +32,16 @@ from attacks.cli_attack import (
     load_inputs,
     run_attack,
 )
+from attacks.grid import (  # noqa: F401  (re-exported: the paper comparison, tests)
+    BETAS,
+    GAMMAS,
+    NOISE_CELLS,
+    NOISE_SIGMAS,
+    cell_key,
+    grid_cells,
+)
 from dronesim.errors import read_json
 
-BETAS = (0.01, 0.1, 0.5, 1.0)
-"""The paper's amplitude bounds (§4.1)."""
-GAMMAS = (0.1, 0.25, 0.5, 1.0, 2.0)
-"""The paper's power bounds (§4.1)."""
-NOISE_SIGMAS = (0.01, 0.025, 0.05, 0.075, 0.1)
-"""The paper's Table 2 noise levels (σ / clean std)."""
-NOISE_CELLS = ((0.1, 0.25), (0.5, 0.5), (1.0, 2.0))
-"""The paper's Table 2 (β, γ) rows."""
 EXIT_INCOMPLETE = 75
 """Exit status when --time-budget stopped the grid with cells left (rerun to resume)."""
 
@@ -81,19 +81,6 @@ def add_arguments(p) -> None:
         help="also DIR/paper_compare.md: the cells beside the paper's tables",
     )
     p.add_argument("--out", required=True, help="output directory (resumable)")
-
-
-def cell_key(location: str, beta: float, gamma: float, noise: float) -> str:
-    """File-safe unique name of a cell."""
-    return f"{location}_b{beta:g}_g{gamma:g}_n{noise:g}"
-
-
-def grid_cells(betas, gammas, locations, noise_table: bool, base_noise: float = 0.0):
-    """The cells to run: (location, beta, gamma, noise)."""
-    cells = [(loc, b, g, base_noise) for loc in locations for b in betas for g in gammas]
-    if noise_table:
-        cells += [("fixed", b, g, s) for (b, g) in NOISE_CELLS for s in NOISE_SIGMAS]
-    return cells
 
 
 def warm_start_for(cell: tuple, out: Path, targeted: bool = False) -> Path | None:

@@ -158,7 +158,7 @@ def _rel(ours: float | None, paper: float) -> str:
 
 def compare_rows(results: dict[str, dict], tables: dict) -> list[dict]:
     """One row per compared number: table, row, column, paper value, ours, ratio."""
-    from attacks.cli_attack_grid import cell_key
+    from attacks.grid import cell_key
 
     rows = []
     t = tables["text"]
