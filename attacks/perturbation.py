@@ -36,7 +36,6 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from acoustics import ism, propagate
 from dronesim.constants import C_SOUND, FS, REV_RATE, REVS_PER_PERIOD, P
 
 FMIN = 50.0
@@ -225,6 +224,8 @@ def speaker_transfer(
     Uses acoustics.ism.transfer_functions_torch; the factor
     4π·SPEAKER_REF_DISTANCE makes a speaker signal equal its pressure at 1 m.
     """
+    from acoustics import ism  # lazy: Warp starts only where a transfer is computed
+
     freqs = basis_freqs() if freqs is None else freqs
     B, M, _ = mics.shape
     H = ism.transfer_functions_torch(
@@ -240,6 +241,8 @@ def free_field_transfer(
     convention (`acoustics.propagate.free_field_transfer` scaled so that a speaker signal
     is its pressure at 1 m): a reference and the fallback path of the benchmark.
     speaker (3,), mics (B, M, 3) [m]; freqs [Hz] default to the basis; c [m/s]."""
+    from acoustics import propagate  # lazy: Warp starts only where a transfer is computed
+
     freqs = basis_freqs() if freqs is None else freqs
     H = propagate.free_field_transfer(speaker.reshape(1, 1, 3).to(mics.dtype), mics, freqs, c)
     return (4.0 * math.pi * SPEAKER_REF_DISTANCE) * H[:, 0]
