@@ -166,7 +166,8 @@ class TrainStep:
 
     @contextlib.contextmanager
     def saving(self, model: torch.nn.Module):
-        """Around each write of the model (checkpoint.pt, model.pt)."""
+        """Around each checkpoint.pt written during training (model.pt is written after
+        `finish`)."""
         yield
 
     def shard(self, idx: torch.Tensor) -> torch.Tensor:
@@ -460,10 +461,9 @@ def train_loop(
     amp = amplitudes.detach().to("cpu", torch.float64)
     if not main:
         return TrainResult(model, amp, rows, splits, {})
-    with step.saving(model):
-        save_checkpoint(
-            out / "model.pt", model, meta, amp, {"train_config": cfg.to_dict(), "epoch": len(rows)}
-        )
+    save_checkpoint(  # after step.finish: the model as handed back
+        out / "model.pt", model, meta, amp, {"train_config": cfg.to_dict(), "epoch": len(rows)}
+    )
     with torch.no_grad():
         _, peak_rate, peak_accel = modulation_penalty(
             amp, cfg.rate_limit, cfg.accel_limit, cfg.fs, cfg.P

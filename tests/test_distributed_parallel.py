@@ -362,6 +362,18 @@ def test_training_with_modulation_warmup_matches_one_process(two_ranks, tmp_path
     assert float((ref.amplitudes - init).abs().max()) > 0  # trained after the warm-up
 
 
+def test_model_handed_back_has_plain_batch_norm(tmp_path):
+    """The trained model comes back (and is saved) with plain BatchNorm1d on the process
+    that writes the files too, though every checkpoint write swaps the class and back."""
+    poses, meta, loc, cfg = train_setup()
+    res = D.distributed_train(
+        D.single_process(), TinySynth(), poses, meta, loc, replace(cfg, epochs=1), tmp_path,
+        dtype=torch.float64, log=None,
+    )  # fmt: skip
+    kinds = {type(m) for m in res["model"].modules()}
+    assert torch.nn.BatchNorm1d in kinds and D.GlobalBatchNorm1d not in kinds
+
+
 N_SMALL = 8
 """Samples for the 3-rank job: two batches of 4, so rank 2 holds no batch at all."""
 
