@@ -15,9 +15,10 @@ from pathlib import Path
 
 import numpy as np
 
-from dronesim.cli import CLIError
+from dronesim.cli import CLIError, add_room_argument
 from dronesim.constants import FLIGHT_HEIGHT
 from dronesim.errors import MAX_COORD, read_json, write_json
+from dronesim.floorplan import point_in_polygon, room_centre
 from dronesim.validate import check_schedule
 
 
@@ -39,7 +40,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--attack", default=None, help="attack directory of `dronesim attack` (acoustic)"
     )
-    parser.add_argument("--defense", choices=("paper", "fast"), default=None)
+    parser.add_argument(
+        "--defense", choices=("paper", "fast"), default=None,
+        help="acoustic: delineate each window by rotor phase shifts (default: none)",
+    )  # fmt: skip
     parser.add_argument(
         "--order", type=int, default=None, help="image order of the synthesis (default: model's)"
     )
@@ -89,13 +93,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="phase-locked rotors: largest turn rate of the thrust direction [rad/s] (default: "
         "0.05, 0.025 with --sensor acoustic; docs/flight.md)",
     )  # fmt: skip
-    parser.add_argument("--start", default=None, help="start position x,y,z [m]")
+    parser.add_argument(
+        "--start", default=None,
+        help="start position x,y,z [m] (default: the room centre with --room, else the origin, "
+        "at the flight height)",
+    )  # fmt: skip
     parser.add_argument(
         "--waypoint", action="append", default=[], help="x,y,z [m] to visit (repeatable)"
     )
     parser.add_argument("--yaw", type=float, default=0.0, help="yaw [rad]")
-    parser.add_argument("--room", default=None, help="room name or file (needs acoustics.rooms)")
-    parser.add_argument("--seed", type=int, default=0)
+    add_room_argument(parser, what="fly inside this room (default: none, open space): ")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the sensor noise")
     parser.add_argument(
         "--dt", type=float, default=0.004, help="physics timestep [s] (0.002: finer, slower)"
     )
@@ -105,7 +113,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="controller rate [Hz], divides 1/dt (default 50; 125 with --sensor acoustic)",
     )
-    parser.add_argument("--no-plots", action="store_true")
+    parser.add_argument("--no-plots", action="store_true", help="skip the plots (faster)")
 
 
 def _point(text: str, what: str) -> tuple:
@@ -120,56 +128,9 @@ def _point(text: str, what: str) -> tuple:
     return v
 
 
-def point_in_polygon(pt, poly: np.ndarray) -> bool:
-    """Even-odd ray casting test of a 2-D point against a polygon (V, 2)."""
-    x, y = float(pt[0]), float(pt[1])
-    inside = False
-    n = len(poly)
-    for i in range(n):
-        (x1, y1), (x2, y2) = poly[i], poly[(i + 1) % n]
-        if (y1 > y) != (y2 > y):
-            xc = x1 + (y - y1) * (x2 - x1) / (y2 - y1)
-            if xc > x:
-                inside = not inside
-    return inside
-
-
-def _edge_distance(pt, poly: np.ndarray) -> float:
-    a, b = poly, np.roll(poly, -1, axis=0)
-    ab = b - a
-    u = np.clip(((pt - a) * ab).sum(1) / np.maximum((ab * ab).sum(1), 1e-300), 0.0, 1.0)
-    return float(np.min(np.linalg.norm(a + u[:, None] * ab - pt, axis=1)))
-
-
-def room_centre(poly: np.ndarray) -> np.ndarray:
-    """The floor polygon's area centroid, or, where that falls outside (an L-shaped room),
-    the interior point of a 5 cm grid farthest from the walls."""
-    x, y = poly[:, 0], poly[:, 1]
-    xn, yn = np.roll(x, -1), np.roll(y, -1)
-    cross = x * yn - xn * y
-    A = cross.sum() / 2
-    c = np.array([((x + xn) * cross).sum(), ((y + yn) * cross).sum()]) / (6 * A)
-    if point_in_polygon(c, poly):
-        return c
-    lo, hi = poly.min(axis=0), poly.max(axis=0)
-    best, bd = None, -1.0
-    for gx in np.arange(lo[0], hi[0], 0.05):
-        for gy in np.arange(lo[1], hi[1], 0.05):
-            q = np.array([gx, gy])
-            if point_in_polygon(q, poly):
-                dist = _edge_distance(q, poly)
-                if dist > bd:
-                    best, bd = q, dist
-    if best is None:
-        raise CLIError("the room's floor polygon has no interior point on a 5 cm grid")
-    return best
-
-
 def _load_room(name: str):
-    try:
-        from acoustics.rooms import load_room
-    except ImportError:
-        raise CLIError("--room needs acoustics.rooms.load_room, which this install lacks") from None
+    from acoustics.rooms import load_room  # only with --room: a plain fly needs no acoustics
+
     room = load_room(name)
     check_flight_room(room)
     return room
