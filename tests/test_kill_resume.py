@@ -175,8 +175,10 @@ def test_dataset_killed_at_a_random_point_resumes_bit_identical(dataset_referenc
     delay = random.Random(seed).uniform(0.0, 0.5) * wall
     argv = [*DATASET, "--out", str(out)]
     killed = _kill_at(argv, partial, "batch-*.npy", delay, module="attacks.distributed")
+    # A kill can also land after the shard and manifest are written, while the process
+    # cleans up and exits: then there is nothing to resume, only the rerun to check.
+    killed = killed and not (out / "manifest.json").exists()
     if killed:
-        assert not (out / "manifest.json").exists()
         kept = len(list(partial.glob("batch-*.npy")))
         assert kept >= 1
     res = subprocess.run(

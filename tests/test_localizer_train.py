@@ -380,8 +380,10 @@ def test_limited_modulation_stays_within_the_limits_and_flies(tmp_path):
 
 
 def test_limit_rows_makes_the_shipped_room_modulation_feasible():
-    """The balanced A of assets/models/room_small.pt peaks above the rate limit and fails the
-    flight core's thrust-ripple check; limited, it passes (the flight core is the reference)."""
+    """The shipped room model was trained with --limit-modulation: its A passes the flight
+    core's analytic check with its peak rate at the limit. Scaled up 15 % (about where the
+    fifth session's balanced A was: 17.7 against 15.6 rad/s) it fails the thrust-ripple
+    check; limited, it passes again (the flight core is the reference)."""
     from assets import ASSETS_DIR
     from attacks.checkpoint import read_checkpoint
     from attacks.train import DEFAULT_ACCEL_LIMIT, DEFAULT_RATE_LIMIT, limit_rows
@@ -389,11 +391,14 @@ def test_limit_rows_makes_the_shipped_room_modulation_feasible():
     from dronesim.schedule import SineSchedule
 
     a = read_checkpoint(ASSETS_DIR / "models" / "room_small.pt")["amplitudes"].double()
-    a = balance_rows(a)
-    assert not check_analytic(SineSchedule(a.numpy())).feasible
-    lim = limit_rows(a, DEFAULT_RATE_LIMIT, DEFAULT_ACCEL_LIMIT)
+    assert check_analytic(SineSchedule(a.numpy())).feasible
+    _, peak, _ = modulation_penalty(a)
+    assert float(peak.max()) == pytest.approx(DEFAULT_RATE_LIMIT, rel=1e-5)
+    big = 1.15 * a
+    assert not check_analytic(SineSchedule(big.numpy())).feasible
+    lim = limit_rows(big, DEFAULT_RATE_LIMIT, DEFAULT_ACCEL_LIMIT)
     assert check_analytic(SineSchedule(lim.numpy())).feasible
-    assert float((lim / a)[a != 0].std()) < 1e-12  # one common factor
+    assert float((lim / big)[big != 0].std()) < 1e-12  # one common factor
 
 
 def test_time_budget_stops_on_a_checkpoint_and_resume_finishes(tmp_path):
