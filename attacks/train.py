@@ -220,7 +220,8 @@ def train(
     Writes into out_dir: checkpoint.pt (atomically after every epoch, with optimizer and
     RNG states), log.csv (one row per epoch), and at the end model.pt (weights, A, meta),
     config.json and report.json. With `resume`, continues from checkpoint.pt and gives the
-    same result as an uninterrupted run; `cfg.epochs` may grow, nothing else may change.
+    same result as an uninterrupted run; `cfg.epochs` may grow (not under `lr_decay`, whose
+    schedule runs over them), nothing else may change.
     With `time_budget_s`, stops after the first epoch that ends past the budget (a device
     call with a wall-clock limit then ends on a checkpoint; `--resume` goes on from it).
     With `progress`, a bar over the epochs (steps within the epoch, ETA; dronesim.progress)
