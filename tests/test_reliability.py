@@ -236,8 +236,14 @@ def test_shipped_models_load_with_their_rooms_and_refuse_a_changed_copy(scratch)
 
     for name in ("room", "office", "apartment"):
         path = MODEL.replace("room_small", f"{name}_small")
-        assert "room_digest" not in read_checkpoint(path)["meta"]  # shipped before digests
+        # the sixth session's models carry the digest of the room they were trained in
+        assert read_checkpoint(path)["meta"]["room_digest"] == room_digest(load_room(name))
         load_checkpoint(path, room=load_room(name))
+    # a checkpoint from before the digests (none in its meta) still loads with its room
+    obj = torch.load(MODEL, weights_only=True)
+    obj["meta"] = {k: v for k, v in obj["meta"].items() if k != "room_digest"}
+    torch.save(obj, scratch / "legacy.pt")
+    load_checkpoint(scratch / "legacy.pt", room=load_room("room"))
     other = load_room(scratch / "room.json")
     assert other.name == "room" and room_digest(other) != room_digest(load_room("room"))
     with pytest.raises(errors.UserError, match="another room"):
