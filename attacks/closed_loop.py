@@ -47,7 +47,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dronesim.constants import FS, OMEGA, WINDOW, P
+from dronesim.constants import FS, NROTOR, OMEGA, WINDOW, P
 from dronesim.sensors import Measurement, Sensor
 
 WINDOW_S = WINDOW / FS
@@ -451,6 +451,7 @@ def fly_acoustic(
     nsub = int(round(1.0 / (cfg.dt * cfg.control_rate)))
     ep = Episode([spec], cfg)
     fixes, runs = [], []
+    sched_angles = np.empty((NROTOR, 0))  # commanded_shaft_angles on k / FS, k < its length
 
     def flown_to(k_stop: int):
         """The log up to step k_stop: the stepped episode, or a fresh one (rerun)."""
@@ -501,14 +502,16 @@ def fly_acoustic(
         elif timing == "encoder-period":
             starts = [encoder_window_start(log, s0 + p * P) for p in range(3)]
         poses = _period_poses(log, s0, clock=on_clock)
-        theta_ref = None
+        ref = {}
         if localizer.compensate:
-            # The schedule's angles on theta's grid: the drone's clock runs the schedule
-            # (sample n at clock time n / FS), real time under speed control.
-            theta_ref = commanded_shaft_angles(
-                sched, np.arange(theta.shape[1]) / FS if on_clock else ts
-            )
-        ref = {} if theta_ref is None else {"theta_ref": theta_ref}
+            # The schedule's angles on theta's grid, sample n at n / FS (of the drone's clock,
+            # which runs the schedule; of real time under speed control). The grid only grows
+            # from window to window: extend the cached angles rather than recompute them.
+            n, m = theta.shape[1], sched_angles.shape[1]
+            if n > m:
+                extra = commanded_shaft_angles(sched, np.arange(m, n) / FS)
+                sched_angles = np.concatenate([sched_angles, extra], axis=1)
+            ref = {"theta_ref": sched_angles[:, :n]}
         xy, info = localizer.fix(theta, s0, poses, starts, **ref)
         info["clock_start"] = k * WINDOW
         t_mid = _real_time(log, s0 + WINDOW / 2, on_clock)

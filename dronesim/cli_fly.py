@@ -294,11 +294,10 @@ def _run_acoustic(args: argparse.Namespace) -> int:
     if args.ramp_windows:
         sched = sched.ramped(args.ramp_windows * WINDOW_S)
     start, wps = _start_and_waypoints(args, room)
-    rate = {} if args.control_rate is None else {"control_rate": args.control_rate}
-    if args.phase_tilt_rate is not None:
-        rate["phase_tilt_rate"] = args.phase_tilt_rate
+    given = {"control_rate": args.control_rate, "phase_tilt_rate": args.phase_tilt_rate}
     cfg = acoustic_episode_config(
-        duration=args.duration, dt=args.dt, phase_control=args.phase_control, **rate
+        duration=args.duration, dt=args.dt, phase_control=args.phase_control,
+        **{k: v for k, v in given.items() if v is not None},
     )  # fmt: skip
     locked = resolve_phase_control(cfg, sched) == "angle"
     if args.window_timing is None:
