@@ -516,7 +516,11 @@ class MicSynth(torch.nn.Module):
                 amps=self.source_amps.detach().cpu().numpy(),
                 phases=self.source_phases.detach().cpu().numpy(),
             )
-            self._bins = modulation_bins(model, a, self.energy_fraction, theta_offset=off)
+            # On this module's device: the source-signal kernel is the cost of a step
+            # whose amplitudes changed (a paper-size epoch spent 56 of 65 s in it on the CPU).
+            self._bins = modulation_bins(
+                model, a, self.energy_fraction, device=self._wp_device, theta_offset=off
+            )
             self._bins_key = key
         return self._bins
 

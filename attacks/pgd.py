@@ -443,6 +443,7 @@ def evaluate(
     peak, power = peak_and_power(a, b)
     out["peak_beta_units"] = (peak / scale.amplitude).tolist()
     out["power_gamma_units"] = (power / scale.power).tolist()
+    truth = truth.detach().cpu()  # predictions are gathered on the CPU
     for k, v in preds.items():
         if not v:
             continue

@@ -12,7 +12,7 @@ from assets import ASSETS_DIR
 from attacks.checkpoint import load_checkpoint
 from attacks.cli_attack import AttackInputs
 from attacks.cli_defend import defend, on_model_device
-from attacks.perturbation import free_field_transfer
+from attacks.perturbation import basis_freqs, free_field_transfer
 
 pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 
@@ -42,7 +42,7 @@ def _inputs(device):
 
 
 def test_defend_with_the_localizer_on_cuda_equals_cpu(tmp_path):
-    a = 0.01 * torch.randn(1, 10, generator=torch.Generator().manual_seed(1))
+    a = 0.01 * torch.randn(1, len(basis_freqs()), generator=torch.Generator().manual_seed(1))
     got = {}
     for dev in ("cpu", "cuda"):
         inp = _inputs(dev)

@@ -9,6 +9,7 @@ import torch
 from _fixtures import box_room, random_source_model
 
 from acoustics import synth_torch as st
+from acoustics import synthesis
 from acoustics.dataset import DatasetConfig, PoseDataset
 from dronesim.constants import P
 
@@ -49,6 +50,21 @@ def test_micsynth_cuda_forward_and_gradient_equal_cpu():
         out[dev] = (y.detach().cpu(), a.grad.cpu())
     torch.testing.assert_close(out["cuda"][0], out["cpu"][0], rtol=1e-9, atol=1e-12)
     torch.testing.assert_close(out["cuda"][1], out["cpu"][1], rtol=1e-8, atol=1e-10)
+
+
+def test_modulation_bins_on_cuda_equal_cpu():
+    """MicSynth selects bins with the source-signal kernel on its own device: the bins and
+    the source signals behind them equal the CPU's (float64 cos to a few ulp)."""
+    rng, model, _, _ = _setup()
+    amp = rng.normal(size=(4, 10)) * 0.3
+    theta = synthesis.sine_shaft_angles(amp, P)
+    x_cpu = synthesis.source_signals(theta, model, "cpu")
+    x_gpu = synthesis.source_signals(theta, model, "cuda")
+    np.testing.assert_allclose(x_gpu, x_cpu, rtol=0, atol=1e-12 * np.abs(x_cpu).max())
+    for frac in (1e-8, 1e-4):
+        cpu = st.modulation_bins(model, amp, frac, device="cpu")
+        gpu = st.modulation_bins(model, amp, frac, device="cuda")
+        assert np.array_equal(cpu, gpu), frac
 
 
 @pytest.mark.parametrize("room_name", ["room", "office"])
