@@ -5,7 +5,13 @@ their relative difference from fp32 (goal: within 1 %), and the PGD seconds per 
 
     PYTHONPATH=. python benchmarks/precision_check.py --model assets/models/room_small.pt \\
         --room room [--device cuda] [--precision bf16,tf32] [--betas 0.1,1] [--gammas 0.25,2]
-        [--locations fixed,optimized] [--max-samples 0] [--iterations 100] --out DIR
+        [--locations fixed,optimized] [--max-samples 0] [--iterations 100]
+        [--reference-batch-size 32] --out DIR
+
+--reference-batch-size B adds a second fp32 grid whose PGD batches hold B samples instead of
+--batch-size: the same arithmetic summed in another order (float32 rounding alone). Its
+difference from fp32 is PGD's own floor: how far the found attack moves when nothing but the
+last bits of the gradient change; a precision cannot be held to less.
 
 Each precision's grid is DIR/<precision>/ (resumable like any attack grid); DIR/check.json
 holds the table's rows.
@@ -35,18 +41,28 @@ def main(argv=None) -> int:
     ap.add_argument("--iterations", default="100")
     ap.add_argument("--order", default=None)
     ap.add_argument("--batch-size", default="64")
+    ap.add_argument("--reference-batch-size", default=None,
+                    help="also fp32 at this PGD batch size (the rounding-only floor)")  # fmt: skip
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
     out = Path(args.out)
-    precs = ["fp32"] + [p for p in args.precision.split(",") if p and p != "fp32"]
+    # label -> (precision, PGD batch size)
+    runs = {"fp32": ("fp32", args.batch_size)}
+    for p in args.precision.split(","):
+        if p and p != "fp32":
+            runs[p] = (p, args.batch_size)
+    if args.reference_batch_size:
+        if args.reference_batch_size == args.batch_size:
+            ap.error("--reference-batch-size must differ from --batch-size")
+        runs[f"fp32-b{args.reference_batch_size}"] = ("fp32", args.reference_batch_size)
+    precs = list(runs)
     base = [
         "attack-grid", "--model", args.model, "--room", args.room, "--device", args.device,
         "--betas", args.betas, "--gammas", args.gammas, "--locations", args.locations,
         "--max-samples", args.max_samples, "--iterations", args.iterations, "--defend",
-        "--batch-size", args.batch_size,
     ] + (["--order", args.order] if args.order else [])  # fmt: skip
-    for p in precs:
-        rc = dronesim(base + ["--precision", p, "--out", str(out / p)])
+    for p, (prec, batch) in runs.items():
+        rc = dronesim(base + ["--batch-size", batch, "--precision", prec, "--out", str(out / p)])
         if rc != 0:
             print(f"precision_check: attack-grid --precision {p} exited {rc}", file=sys.stderr)
             return rc
