@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-from _fixtures import random_source_model
 
 from acoustics import propagate as pr
 from acoustics import synthesis as sy
@@ -29,8 +28,14 @@ H32_RTOL = 3e-4
 PRA_ATOL = 1e-6
 
 
-def _model(rng, nsrc=3, harmonics=(2, 4, 6, 8)):
-    return random_source_model(rng, nsrc, harmonics, spread=0.1)
+@pytest.fixture(scope="module")
+def kernel_model(random_source_model):
+    """`kernel_model(rng, nsrc=3, harmonics=(2, 4, 6, 8))`: random sources 0.1 m apart."""
+
+    def model(rng, nsrc=3, harmonics=(2, 4, 6, 8)):
+        return random_source_model(rng, nsrc, harmonics, spread=0.1)
+
+    return model
 
 
 def _room():
@@ -38,9 +43,9 @@ def _room():
     return Room("box", floor, 3.0, 0.3, 0.2, 0.5)
 
 
-def test_source_signals_match_numpy_loop():
+def test_source_signals_match_numpy_loop(kernel_model):
     rng = np.random.default_rng(0)
-    model = _model(rng)
+    model = kernel_model(rng)
     theta = rng.uniform(-500, 500, size=(4, 37))
     x = sy.source_signals(theta, model)
     nsrc = model.offsets.shape[0]
@@ -56,9 +61,9 @@ def test_source_signals_match_numpy_loop():
     np.testing.assert_allclose(x, ref, rtol=0, atol=SIGNAL_ATOL)
 
 
-def test_source_signals_reject_bad_input():
+def test_source_signals_reject_bad_input(kernel_model):
     rng = np.random.default_rng(0)
-    model = _model(rng)
+    model = kernel_model(rng)
     with pytest.raises(ValueError, match="theta"):
         sy.source_signals(np.zeros((3, 10)), model)
     with pytest.raises(ValueError, match="non-finite"):
@@ -82,7 +87,7 @@ def test_periodic_rir_dft_equals_free_field_transfer():
     np.testing.assert_allclose(D[..., -1], H[..., -1].real, rtol=0, atol=1e-12)
 
 
-def test_periodic_mode_equals_linear_convolution_after_transient():
+def test_periodic_mode_equals_linear_convolution_after_transient(kernel_model):
     """Steady state = linear convolution once t ≥ L − 1 (the RIR length), for a periodic x.
 
     Period 512 (one revolution): unmodulated shaft angles make every source periodic.
@@ -91,7 +96,7 @@ def test_periodic_mode_equals_linear_convolution_after_transient():
     """
     rng = np.random.default_rng(2)
     n = SAMPLES_PER_REV
-    model = _model(rng, nsrc=2)
+    model = kernel_model(rng, nsrc=2)
     theta = sy.sine_shaft_angles(np.zeros((4, 10)), n=3 * n)
     x = sy.source_signals(theta, model)
     src = rng.uniform(0.5, 4.0, size=(x.shape[0], 3))
@@ -166,11 +171,11 @@ def test_shoebox_kernel_matches_numpy_sum_over_images():
     )
 
 
-def test_select_bins_error_within_bound():
+def test_select_bins_error_within_bound(kernel_model):
     """Dropping bins holding a fraction δ of the energy: x's relative RMS error ≤ √δ, and
     the mic error energy ≤ max_k Σ_{s,m}|H|² · δ · E_x (Cauchy–Schwarz per bin)."""
     rng = np.random.default_rng(5)
-    model = _model(rng, nsrc=4, harmonics=tuple(range(2, 42, 2)))
+    model = kernel_model(rng, nsrc=4, harmonics=tuple(range(2, 42, 2)))
     amp = rng.normal(size=(4, 10)) * 0.03
     x = sy.source_signals(sy.sine_shaft_angles(amp), model)
     src = rng.uniform(0.5, 4.0, size=(x.shape[0], 3))

@@ -17,7 +17,7 @@ from attacks.paper_compare import (
 )
 from dronesim.cli import main
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 PAPER_GLOB = "seeds/000_*.txt"
 
 

@@ -310,7 +310,7 @@ def test_geo_pairs_matches_outer():
 
 SHIPPED = sorted(
     p
-    for p in (Path(__file__).resolve().parents[1] / "assets" / "naf").glob("*.pt")
+    for p in (Path(__file__).resolve().parents[2] / "assets" / "naf").glob("*.pt")
     if not p.name.endswith(".ckpt.pt")  # a fit's checkpoint (not shipped)
 )
 

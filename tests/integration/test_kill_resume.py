@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 import torch
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 MODEL = REPO / "assets" / "models" / "room_small.pt"
 
 TRAIN = "train --room room --epochs 2 --spacing 0.5 --norient 2 --order 0 --batch 16".split()

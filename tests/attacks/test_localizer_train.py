@@ -39,14 +39,7 @@ FIXTURE_BBOX = (0.0, 0.0, 2.0, 2.0)
 FIXTURE_WINDOW = 128
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """These tiny tensors gain nothing from intra-op threads, and on a shared 2-core machine
-    two threads per process thrash (10x slower); restore the setting afterwards."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 class BoxRoomFixtureSynth:
@@ -379,18 +372,17 @@ def test_limited_modulation_stays_within_the_limits_and_flies(tmp_path):
     assert float(peak.max()) > rate_limit  # the unlimited draw was outside
 
 
-def test_limit_rows_makes_the_shipped_room_modulation_feasible():
+def test_limit_rows_makes_the_shipped_room_modulation_feasible(shipped_model):
     """The shipped room model was trained with --limit-modulation: its A passes the flight
     core's analytic check with its peak rate at the limit. Scaled up 15 % (about where the
     fifth session's balanced A was: 17.7 against 15.6 rad/s) it fails the thrust-ripple
     check; limited, it passes again (the flight core is the reference)."""
-    from assets import ASSETS_DIR
     from attacks.checkpoint import read_checkpoint
     from attacks.train import DEFAULT_ACCEL_LIMIT, DEFAULT_RATE_LIMIT, limit_rows
     from dronesim.feasibility import check_analytic
     from dronesim.schedule import SineSchedule
 
-    a = read_checkpoint(ASSETS_DIR / "models" / "room_small.pt")["amplitudes"].double()
+    a = read_checkpoint(shipped_model)["amplitudes"].double()
     assert check_analytic(SineSchedule(a.numpy())).feasible
     _, peak, _ = modulation_penalty(a)
     assert float(peak.max()) == pytest.approx(DEFAULT_RATE_LIMIT, rel=1e-5)

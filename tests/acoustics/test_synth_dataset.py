@@ -3,7 +3,6 @@
 import numpy as np
 import pytest
 import torch
-from _fixtures import box_room, random_source_model
 
 from acoustics import mics
 from acoustics import synth_torch as st
@@ -18,11 +17,16 @@ F64_RTOL = 1e-10
 F32_RTOL = 1e-3
 
 
-def _setup(rng):
-    model = random_source_model(rng)
-    room = box_room()
-    poses = np.c_[rng.uniform(1.5, 3.5, size=(10, 2)), rng.uniform(-np.pi, np.pi, 10)]
-    return model, room, poses
+@pytest.fixture(scope="module")
+def case_of(random_source_model, box_room):
+    """`case_of(rng)`: a random source model, the box room and 10 poses, drawn from `rng`."""
+
+    def case(rng):
+        model = random_source_model(rng)
+        poses = np.c_[rng.uniform(1.5, 3.5, size=(10, 2)), rng.uniform(-np.pi, np.pi, 10)]
+        return model, box_room(), poses
+
+    return case
 
 
 def test_split_is_fixed_disjoint_and_covering():
@@ -39,9 +43,9 @@ def test_split_is_fixed_disjoint_and_covering():
         split_indices(10, 0, (0.5, 0.5, 0.5))
 
 
-def test_batches_equal_per_pose_mic_signals():
+def test_batches_equal_per_pose_mic_signals(case_of):
     rng = np.random.default_rng(0)
-    model, room, poses = _setup(rng)
+    model, room, poses = case_of(rng)
     amp = rng.normal(size=(4, 10)) * 0.02
     cfg = DatasetConfig(order=2, batch_size=4, window=P + 7, fractions=(1.0, 0.0, 0.0))
     ds = PoseDataset(room, model, "train", cfg, poses=poses, amplitudes=amp, dtype=torch.float64)
@@ -67,9 +71,9 @@ def test_batches_equal_per_pose_mic_signals():
     assert np.abs(y32[0].numpy() - ref).max() < F32_RTOL * np.abs(ref).max()
 
 
-def test_transfer_output_synthesizes_the_same_signals():
+def test_transfer_output_synthesizes_the_same_signals(case_of):
     rng = np.random.default_rng(1)
-    model, room, poses = _setup(rng)
+    model, room, poses = case_of(rng)
     cfg = DatasetConfig(order=1, batch_size=3, window=P, shuffle=False)
     kw = dict(poses=poses, dtype=torch.float64)
     sig = PoseDataset(room, model, "train", cfg, **kw)
@@ -82,9 +86,9 @@ def test_transfer_output_synthesizes_the_same_signals():
     np.testing.assert_allclose(y1.numpy(), y2.numpy(), atol=F64_RTOL * y1.abs().max().item())
 
 
-def test_cache_dir_round_trip(tmp_path):
+def test_cache_dir_round_trip(tmp_path, case_of):
     rng = np.random.default_rng(2)
-    model, room, poses = _setup(rng)
+    model, room, poses = case_of(rng)
     cfg = DatasetConfig(order=1, batch_size=4, window=P, fractions=(0.6, 0.2, 0.2))
     ds = PoseDataset(room, model, "train", cfg, poses=poses, cache_dir=tmp_path)
     first = list(ds)
@@ -95,9 +99,9 @@ def test_cache_dir_round_trip(tmp_path):
         torch.testing.assert_close(ya, yb, rtol=0, atol=0)
 
 
-def test_dataset_rejects_bad_arguments():
+def test_dataset_rejects_bad_arguments(case_of):
     rng = np.random.default_rng(3)
-    model, room, poses = _setup(rng)
+    model, room, poses = case_of(rng)
     with pytest.raises(ValueError, match="split"):
         PoseDataset(room, model, "dev", poses=poses)
     with pytest.raises(ValueError, match="poses"):

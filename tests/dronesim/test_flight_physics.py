@@ -6,18 +6,13 @@ import pytest
 
 from dronesim.constants import FS, OMEGA, ROTOR_RADIUS, ROTOR_SPIN
 from dronesim.episode import EpisodeConfig, EpisodeSpec, run_episode, run_episodes
-from dronesim.model import MODEL_PATH, load_quadrotor
+from dronesim.model import MODEL_PATH
 from dronesim.schedule import schedule_from_name
 
 # Float64 round-off over a few thousand steps of quantities of size ~1e3 rad.
 ROUNDOFF = 1e-9
 ONE_SAMPLE = 2 * np.pi / 512  # rad of shaft angle per audio sample
 SPEED = EpisodeConfig(phase_control="speed")  # the speed-only rotor control these tests pin
-
-
-@pytest.fixture(scope="module")
-def quad():
-    return load_quadrotor()
 
 
 def test_hover_thrust_equals_weight_at_documented_speed(quad):

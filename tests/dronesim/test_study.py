@@ -227,10 +227,8 @@ def test_study_on_a_local_ray_cluster(tmp_path, capsys):
     assert "4 finished before, 0 to run" in capsys.readouterr().out
 
 
-def test_shipped_example_spec_expands(tmp_path, capsys):
-    from pathlib import Path
-
-    spec = Path(__file__).resolve().parent.parent / "docs" / "examples" / "study_budgets.toml"
+def test_shipped_example_spec_expands(tmp_path, capsys, repo_root):
+    spec = repo_root / "docs" / "examples" / "study_budgets.toml"
     jobs = expand(load_spec(spec), tmp_path)
     assert len(jobs) == 18 + 18 + 8
     defend = [j for j in jobs if j.group == "defend"]

@@ -16,18 +16,12 @@ from dronesim.episode import (
     run_episode,
     run_episodes,
 )
-from dronesim.model import load_quadrotor
 from dronesim.schedule import SineSchedule
 
 ONE_SAMPLE = 2 * np.pi / 512  # rad of shaft angle per audio sample
 HOVER_RMS_SAMPLES = 2.0
 """Goal of the phase loop in hover (issue 12): per-rotor RMS deviation from the schedule on
 the drone's clock; measured 0.55-0.87 for a balanced A of this size (docs/flight.md)."""
-
-
-@pytest.fixture(scope="module")
-def quad():
-    return load_quadrotor()
 
 
 def balanced_amplitudes(seed: int = 3, norm: float = 0.34) -> np.ndarray:

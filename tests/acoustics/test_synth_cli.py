@@ -8,7 +8,6 @@ import json
 
 import numpy as np
 import pytest
-from _fixtures import box_room, random_source_model
 
 from acoustics import cli_listen
 from acoustics import synthesis as sy
@@ -17,7 +16,7 @@ from dronesim.constants import FS, NMIC, P
 
 
 @pytest.fixture
-def standins(monkeypatch):
+def standins(monkeypatch, box_room, random_source_model):
     rng = np.random.default_rng(0)
     model = random_source_model(rng)
     room = box_room(0.3, 0.3, 0.3)

@@ -19,7 +19,7 @@ from attacks.localizer import Localizer, LocalizerConfig
 from attacks.train import build_poses, default_mic_array, load_room
 from dronesim.constants import FS, WINDOW
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 F32_REL = 1e-4
 """float32 end to end: the two runs differ only in how the split's gradient is summed
 (two shard sums + an all-reduce in float64 vs one running sum), ~1e-7 relative per

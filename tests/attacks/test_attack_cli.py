@@ -12,7 +12,7 @@ from attacks.cli_defend import defend
 from attacks.perturbation import free_field_transfer
 from attacks.pgd import PGDConfig
 from dronesim.cli import main
-from tests.test_attack_doubles import ROOM, TinyLocalizer, box_sdf, fit_tiny, scenario
+from tests.attacks.test_attack_doubles import ROOM, TinyLocalizer, box_sdf, fit_tiny, scenario
 
 N_WIN = 1536
 """3 revolutions: periodic content for the defense with period 512 (the basis's period)."""

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _env(**extra):
@@ -88,7 +88,7 @@ def test_fly_hovers_in_a_room_and_refuses_a_start_outside():
         dronesim.fly("none", duration=0.2, room="room")
 
 
-def test_listen_with_the_learned_schedule_is_what_the_localizer_was_trained_on():
+def test_listen_with_the_learned_schedule_is_what_the_localizer_was_trained_on(shipped_model):
     """acoustics.listen(schedule = the checkpoint's SineSchedule(A)) against MicSynth with A:
     two routes (flight schedule -> shaft angles -> numpy synthesis; torch modulation bins)
     of the same sound. Tolerance: listen keeps the bins holding all but 1e-8 of the energy
@@ -99,7 +99,7 @@ def test_listen_with_the_learned_schedule_is_what_the_localizer_was_trained_on()
     import attacks
     from dronesim.constants import P
 
-    loc = attacks.load_localizer(ROOT / "assets" / "models" / "room_small.pt", room="room")
+    loc = attacks.load_localizer(shipped_model, room="room")
     room = acoustics.load_room("room")
     pose = (1.5, 3.0, 0.4)
     y = acoustics.listen(room, pose, loc.modulation_schedule(), order=1, window=P)
@@ -115,8 +115,8 @@ def problem():
     """AttackProblem on the free-field fixture of tests/test_attack_cli.py (tiny model)."""
     from attacks import AttackInputs, AttackProblem
     from attacks.perturbation import free_field_transfer
-    from tests.test_attack_cli import N_WIN
-    from tests.test_attack_doubles import ROOM, TinyLocalizer, box_sdf, fit_tiny, scenario
+    from tests.attacks.test_attack_cli import N_WIN
+    from tests.attacks.test_attack_doubles import ROOM, TinyLocalizer, box_sdf, fit_tiny, scenario
 
     poses, clean, yaw, truth, mics = scenario(N=12, n=N_WIN)
     model = fit_tiny(TinyLocalizer(N_WIN, stride=8), clean, yaw, truth)

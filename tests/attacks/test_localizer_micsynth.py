@@ -22,12 +22,7 @@ FD_ATOL = 1e-12
 """Absolute floor for a direction whose derivative is near zero (float64 rounding)."""
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

@@ -4,17 +4,23 @@ edge case separately (benchmarks/mutation.py found mutants of these checks, e.g.
 
 import numpy as np
 import pytest
-from _fixtures import random_source_model
 
 from acoustics import synthesis as sy
 from acoustics.sources import RotorSourceModel
 
 
-def _model(**change):
-    m = random_source_model(np.random.default_rng(0), nsrc=2, harmonics=(2, 4, 6))
-    parts = dict(offsets=m.offsets, harmonics=m.harmonics, amps=m.amps, phases=m.phases)
-    parts.update(change)
-    return RotorSourceModel(**parts)
+@pytest.fixture(scope="module")
+def model_with(random_source_model):
+    """`model_with(**change)`: a well-formed random source model (seed 0) with the given
+    fields replaced."""
+
+    def model(**change):
+        m = random_source_model(np.random.default_rng(0), nsrc=2, harmonics=(2, 4, 6))
+        parts = dict(offsets=m.offsets, harmonics=m.harmonics, amps=m.amps, phases=m.phases)
+        parts.update(change)
+        return RotorSourceModel(**parts)
+
+    return model
 
 
 BAD_MODELS = {
@@ -36,15 +42,15 @@ BAD_MODELS = {
 
 
 @pytest.mark.parametrize("case", sorted(BAD_MODELS))
-def test_each_malformed_source_model_is_refused(case):
+def test_each_malformed_source_model_is_refused(case, model_with):
     change, match = BAD_MODELS[case]
     with pytest.raises(ValueError, match=match):
-        sy.validate_source_model(_model(**change))
+        sy.validate_source_model(model_with(**change))
 
 
-def test_a_well_formed_model_passes_and_a_non_model_is_refused():
-    sy.validate_source_model(_model())
-    sy.validate_source_model(_model(offsets=np.zeros((1, 3)), amps=np.ones((1, 3)),
+def test_a_well_formed_model_passes_and_a_non_model_is_refused(model_with):
+    sy.validate_source_model(model_with())
+    sy.validate_source_model(model_with(offsets=np.zeros((1, 3)), amps=np.ones((1, 3)),
                                     phases=np.zeros((1, 3))))  # fmt: skip
     with pytest.raises(ValueError, match="expected a RotorSourceModel"):
         sy.validate_source_model({"offsets": np.zeros((2, 3))})
@@ -61,14 +67,14 @@ def test_a_well_formed_model_passes_and_a_non_model_is_refused():
         (np.full((4, 3), np.inf), "non-finite"),
     ],
 )
-def test_each_malformed_theta_is_refused(theta, match):
+def test_each_malformed_theta_is_refused(theta, match, model_with):
     with pytest.raises(ValueError, match=match):
-        sy.source_signals(theta, _model())
+        sy.source_signals(theta, model_with())
 
 
-def test_theta_of_one_sample_is_accepted():
-    x = sy.source_signals(np.zeros((4, 1)), _model())
-    m = _model()
+def test_theta_of_one_sample_is_accepted(model_with):
+    x = sy.source_signals(np.zeros((4, 1)), model_with())
+    m = model_with()
     # psi = 0: each source is sum_h a_qh cos(phi_qh), the same for every rotor.
     want = (m.amps * np.cos(m.phases)).sum(axis=1)
     np.testing.assert_allclose(x[:, 0], np.tile(want, 4), rtol=0, atol=1e-12)

@@ -3,7 +3,6 @@
 import numpy as np
 import pytest
 import torch
-from _fixtures import box_room, random_source_model
 
 from acoustics import propagate as pr
 from acoustics import synth_torch as st
@@ -21,17 +20,23 @@ FORWARD_RTOL = 1e-10
 # of smooth functions with O(1) derivatives.
 
 
-def _model(rng, nsrc=2, harmonics=(2, 4)):
-    return random_source_model(rng, nsrc, harmonics)
+@pytest.fixture(scope="module")
+def small_model(random_source_model):
+    """`small_model(rng, nsrc=2, harmonics=(2, 4))`: a random source model on 2 harmonics."""
+
+    def model(rng, nsrc=2, harmonics=(2, 4)):
+        return random_source_model(rng, nsrc, harmonics)
+
+    return model
 
 
 def _f64(a, grad=False):
     return torch.tensor(np.asarray(a), dtype=torch.float64, requires_grad=grad)
 
 
-def test_source_signals_fn_gradcheck():
+def test_source_signals_fn_gradcheck(small_model):
     rng = np.random.default_rng(0)
-    m = _model(rng)
+    m = small_model(rng)
     theta = _f64(sy.sine_shaft_angles(rng.normal(size=(4, 10)) * 0.1, n=24), True)
     amps, phases = _f64(m.amps, True), _f64(m.phases, True)
     spin, harm = _f64(BASE_WORK_SPIN), _f64(m.harmonics)
@@ -99,11 +104,11 @@ def test_free_field_transfer_torch_equals_numpy_and_gradcheck():
     )
 
 
-def test_positions_torch_match_numpy():
+def test_positions_torch_match_numpy(small_model):
     from acoustics import mics
 
     rng = np.random.default_rng(3)
-    m = _model(rng, nsrc=3)
+    m = small_model(rng, nsrc=3)
     poses = rng.uniform(0, 3, size=(2, 3))
     pt = _f64(poses)
     for b in range(2):
@@ -117,16 +122,23 @@ def test_positions_torch_match_numpy():
         )
 
 
-def _synth(rng, window=P, **kw):
-    m = _model(rng)
-    amp0 = rng.normal(size=(4, 10)) * 0.02
-    bins = st.modulation_bins(m, amp0, 1e-8)
-    return st.MicSynth(None, m, 0, window=window, bins=bins, **kw), m, amp0, bins
+@pytest.fixture(scope="module")
+def synth_of(small_model):
+    """`synth_of(rng, window=P, **kw)`: a free-field MicSynth on a small random model and
+    random amplitudes drawn from `rng`, with its bins: (synth, model, amplitudes, bins)."""
+
+    def synth(rng, window=P, **kw):
+        m = small_model(rng)
+        amp0 = rng.normal(size=(4, 10)) * 0.02
+        bins = st.modulation_bins(m, amp0, 1e-8)
+        return st.MicSynth(None, m, 0, window=window, bins=bins, **kw), m, amp0, bins
+
+    return synth
 
 
-def test_micsynth_forward_matches_numpy_path():
+def test_micsynth_forward_matches_numpy_path(synth_of):
     rng = np.random.default_rng(4)
-    syn, m, amp0, bins = _synth(rng, window=P + 100)
+    syn, m, amp0, bins = synth_of(rng, window=P + 100)
     poses = rng.uniform(1, 4, size=(2, 3))
     y = syn(_f64(poses), _f64(amp0)).detach().numpy()
     assert y.shape == (2, NMIC, P + 100)
@@ -147,13 +159,13 @@ def test_micsynth_forward_matches_numpy_path():
     assert h.shape == (2, 4 * m.offsets.shape[0], NMIC, bins.size)
 
 
-def test_micsynth_rotor_delays_match_shaft_angles_sampled_late():
+def test_micsynth_rotor_delays_match_shaft_angles_sampled_late(synth_of):
     """Per-rotor delays (poses' extra columns) against the obviously right reference: the
     source signals computed from each rotor's shaft angles sampled d_r samples earlier
     (θ_r(t - d_r); fractional d too: the sound is a finite sum of harmonics, so sampling it
     at shifted times is the exact delay), then the NumPy propagation."""
     rng = np.random.default_rng(14)
-    syn, m, amp0, bins = _synth(rng, window=P)
+    syn, m, amp0, bins = synth_of(rng, window=P)
     pose = rng.uniform(1, 4, size=3)
     delays = np.array([3.0, -17.0, 0.0, 2.5])
     y = syn(_f64(np.r_[pose, delays][None]), _f64(amp0)).detach().numpy()[0]
@@ -177,11 +189,11 @@ def test_micsynth_rotor_delays_match_shaft_angles_sampled_late():
         syn(_f64(np.r_[pose, [0, np.nan, 0, 0]][None]), _f64(amp0))
 
 
-def test_micsynth_theta_offset_adds_to_the_schedule_angles():
+def test_micsynth_theta_offset_adds_to_the_schedule_angles(small_model):
     """set_theta_offset (the flown ripple): the same as the NumPy path fed the schedule's
     shaft angles plus the offset; its bins follow the offset; bad offsets are refused."""
     rng = np.random.default_rng(15)
-    m = _model(rng)
+    m = small_model(rng)
     amp0 = rng.normal(size=(4, 10)) * 0.02
     syn = st.MicSynth(None, m, 0, window=P, energy_fraction=1e-8)
     off = 0.05 * np.sin(2 * np.pi * np.outer([1, 2, 3, 1], np.arange(P)) / P)
@@ -205,9 +217,9 @@ def test_micsynth_theta_offset_adds_to_the_schedule_angles():
             syn.set_theta_offset(bad)
 
 
-def test_micsynth_gradcheck_amplitudes_source_amps_and_poses():
+def test_micsynth_gradcheck_amplitudes_source_amps_and_poses(synth_of):
     rng = np.random.default_rng(5)
-    syn, m, amp0, bins = _synth(rng, window=P)
+    syn, m, amp0, bins = synth_of(rng, window=P)
     proj = torch.randn(3, NMIC, P, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
     poses = _f64(rng.uniform(1, 4, size=(1, 3)))
 
@@ -222,9 +234,9 @@ def test_micsynth_gradcheck_amplitudes_source_amps_and_poses():
     assert torch.autograd.gradcheck(lambda p_: f(a.detach(), sa.detach(), p_), (pg,))
 
 
-def test_micsynth_noise_relative_std():
+def test_micsynth_noise_relative_std(synth_of):
     rng = np.random.default_rng(6)
-    syn, m, amp0, bins = _synth(rng, noise=0.1, seed=3)
+    syn, m, amp0, bins = synth_of(rng, noise=0.1, seed=3)
     clean = st.MicSynth(None, m, 0, window=P, bins=bins)
     poses = _f64(rng.uniform(1, 4, size=(1, 3)))
     y = syn(poses, _f64(amp0))
@@ -234,31 +246,31 @@ def test_micsynth_noise_relative_std():
     assert abs(ratio - 0.1) < 0.1 * 0.03
 
 
-def test_micsynth_rejects_bad_input():
+def test_micsynth_rejects_bad_input(synth_of):
     rng = np.random.default_rng(7)
-    syn, m, amp0, bins = _synth(rng)
+    syn, m, amp0, bins = synth_of(rng)
     with pytest.raises(ValueError, match="poses"):
         syn(_f64(np.zeros((2, 2))), _f64(amp0))
     with pytest.raises(ValueError, match="amplitudes"):
         syn(_f64(np.ones((1, 3))), _f64(np.zeros((4, 9))))
 
 
-def test_modulation_bins_keep_gradient_sidebands_at_zero_modulation():
+def test_modulation_bins_keep_gradient_sidebands_at_zero_modulation(small_model):
     """At A = 0 the sidebands carry no energy but the gradient lives there."""
     rng = np.random.default_rng(8)
-    m = _model(rng)
+    m = small_model(rng)
     bins = st.modulation_bins(m, np.zeros((4, 10)), 1e-10)
     lines = pr.select_bins(sy.source_signals(sy.sine_shaft_angles(np.zeros((4, 10))), m), 1e-10)
     assert set(lines) <= set(bins)
     assert {int(lines[0]) + 1, int(lines[0]) + 10} <= set(bins)
 
 
-def test_micsynth_room_pose_gradient_through_ism_torch():
+def test_micsynth_room_pose_gradient_through_ism_torch(small_model):
     """In a room, pose gradients go through acoustics.ism.transfer_functions_torch."""
     from acoustics.rooms import Room
 
     rng = np.random.default_rng(9)
-    m = _model(rng, nsrc=1)
+    m = small_model(rng, nsrc=1)
     floor = np.array([[0.0, 0.0], [5.0, 0.0], [5.0, 5.0], [0.0, 5.0]])
     room = Room("room", floor, 3.0, 0.3, 0.3, 0.3)
     amp = _f64(rng.normal(size=(4, 10)) * 0.02)
@@ -272,12 +284,12 @@ def test_micsynth_room_pose_gradient_through_ism_torch():
     assert torch.autograd.gradcheck(lambda p_: (syn(p_, amp)[0][None] * proj).sum((1, 2)), (p,))
 
 
-def test_micsynth_transfer_cache_is_bounded_and_exact_after_eviction():
+def test_micsynth_transfer_cache_is_bounded_and_exact_after_eviction(small_model):
     """Regression: the per-pose transfer cache grew without bound (OOM-killed at 23 GB while
     training on 776 poses). With a cap of about two poses, evicted poses are recomputed and
     the result is unchanged."""
     rng = np.random.default_rng(9)
-    model = _model(rng)
+    model = small_model(rng)
     poses = _f64([[0.0, 0.0, 0.0], [0.3, 0.1, 0.5], [-0.2, 0.4, 1.0]])
     full = st.MicSynth(None, model, 0)
     amps = torch.zeros(4, 10, dtype=torch.float64)
@@ -292,9 +304,9 @@ def test_micsynth_transfer_cache_is_bounded_and_exact_after_eviction():
     torch.testing.assert_close(y[3], ref[0], rtol=0, atol=0)
 
 
-def test_cache_cap_from_environment(monkeypatch):
+def test_cache_cap_from_environment(monkeypatch, small_model):
     """DRONESIM_SYNTH_CACHE_GB sets the default cap; nonsense is refused by name."""
-    model = _model(np.random.default_rng(3))
+    model = small_model(np.random.default_rng(3))
     monkeypatch.setenv("DRONESIM_SYNTH_CACHE_GB", "0.5")
     assert st.MicSynth(None, model, 0).cache_bytes == 1 << 29
     assert st.MicSynth(None, model, 0, cache_bytes=7).cache_bytes == 7
@@ -305,7 +317,7 @@ def test_cache_cap_from_environment(monkeypatch):
     assert st.MicSynth(None, model, 0).cache_bytes == st.DEFAULT_CACHE_BYTES
 
 
-def test_micsynth_batched_shoebox_path_equals_per_pose_ism():
+def test_micsynth_batched_shoebox_path_equals_per_pose_ism(random_source_model, box_room):
     """The batched shoebox kernel (the CUDA default) and the per-pose image-source path
     (the CPU default) give the same transfers and signals (both sum the same images in
     float64; ~1e-13 relative observed), with a cache hit in the batch; a polygon room is
@@ -329,7 +341,7 @@ def test_micsynth_batched_shoebox_path_equals_per_pose_ism():
         st.MicSynth(box_room(), m, 1, transfer_path="fast")
 
 
-def test_dedicated_adjoints_equal_warp_tape_adjoints(monkeypatch):
+def test_dedicated_adjoints_equal_warp_tape_adjoints(monkeypatch, random_source_model, box_room):
     """A joint step's gradients (modulation amplitudes and poses' upstream signals) through
     the dedicated adjoint kernels equal Warp's generated adjoints on a Tape."""
     rng = np.random.default_rng(5)
@@ -347,7 +359,7 @@ def test_dedicated_adjoints_equal_warp_tape_adjoints(monkeypatch):
     torch.testing.assert_close(grads[False], grads[True], rtol=1e-10, atol=1e-12)
 
 
-def test_transfer_cache_merges_new_bins_exactly():
+def test_transfer_cache_merges_new_bins_exactly(random_source_model, box_room):
     """When the modulation's bins move, only the new bins are computed and merged into the
     cached pose (in bin order): the transfers equal a fresh computation."""
     rng = np.random.default_rng(6)
@@ -364,7 +376,7 @@ def test_transfer_cache_merges_new_bins_exactly():
     assert np.array_equal(syn._cache[key][0], st.canonical_bins(np.union1d(b1, b2)))
 
 
-def test_transfer_values_do_not_depend_on_the_cache_history():
+def test_transfer_values_do_not_depend_on_the_cache_history(random_source_model, box_room):
     """A pose's transfer on runs of consecutive bins (the phasor recurrence and NUFFT paths,
     whose values depend on the grid a bin is computed in) is bit-identical whatever bins
     were asked for before: a training run resumed in a fresh process (empty cache) then

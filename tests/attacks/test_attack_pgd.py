@@ -7,7 +7,7 @@ import torch
 
 from attacks.perturbation import basis_freqs, budget_scale, free_field_transfer
 from attacks.pgd import PGDConfig, attack_loss, evaluate, penalty, universal_pgd
-from tests.test_attack_doubles import ROOM, TinyLocalizer, box_sdf, fit_tiny, scenario
+from tests.attacks.test_attack_doubles import ROOM, TinyLocalizer, box_sdf, fit_tiny, scenario
 
 SOFT_BUDGET_SLACK = 0.25
 """The penalties are soft (hinge, λ = 1): the data term's gradient pushes past the bound by

@@ -18,7 +18,7 @@ from attacks.pgd import (
 )
 from attacks.precision import precision_context, with_precision
 from dronesim.cli import main
-from tests.test_attack_doubles import ROOM, TinyLocalizer, fit_tiny, scenario
+from tests.attacks.test_attack_doubles import ROOM, TinyLocalizer, fit_tiny, scenario
 
 N_WIN = 1536
 
@@ -126,12 +126,12 @@ def test_bf16_gradient_and_attacked_rms_within_one_percent_of_fp32(fitted):
     assert l16 != l32  # bf16 did run
 
 
-def test_attack_cli_takes_precision(tmp_path, capsys):
+def test_attack_cli_takes_precision(tmp_path, capsys, shipped_model):
     rc = main(
         [
             "attack",
             "--model",
-            "assets/models/room_small.pt",
+            str(shipped_model),
             "--room",
             "room",
             "--beta",
@@ -177,7 +177,7 @@ def test_data_parallel_pgd_runs_the_localizer_at_the_precision():
     from dataclasses import replace
 
     import attacks.distributed as D
-    from tests.test_distributed_parallel import (
+    from tests.attacks.test_distributed_parallel import (
         N_PGD,
         PGD_CFG,
         SPEAKER,

@@ -16,7 +16,7 @@ def _run(*args):
         [sys.executable, "-m", "dronesim", "rir", *args],
         capture_output=True,
         text=True,
-        cwd=Path(__file__).resolve().parents[1],  # `-m` finds the packages from the repo root
+        cwd=Path(__file__).resolve().parents[2],  # `-m` finds the packages from the repo root
     )
 
 

@@ -266,21 +266,18 @@ def test_commanded_angles_feed_the_schedule_and_settle_windows_give_no_fix(room)
         fly_acoustic(loc, sch, WINDOW / 12000, START, settle_windows=1)
 
 
-def test_shipped_model_holds_a_hover_on_flown_angles(room):
+def test_shipped_model_holds_a_hover_on_flown_angles(room, shipped_model):
     """Issue 12's CI check: the shipped room model, flown on the angles the phase-locked
     rotors really fly (the default), localizes the hovering drone window after window:
     fixes within HOVER_FIX_M and rotors within HOVER_PHASE_SAMPLES of the schedule on the
     drone's clock, with rotor compensation (the CLI's default on flown angles). (Measured
     on the full 8.192 s hover: docs/closed-loop.md.)"""
-    from pathlib import Path
-
     from attacks.checkpoint import load_checkpoint
     from attacks.closed_loop import WINDOW_S
     from attacks.train import default_mic_array
     from dronesim.schedule import SineSchedule
 
-    ckpt = Path(__file__).resolve().parents[1] / "assets" / "models" / "room_small.pt"
-    model, meta, amps = load_checkpoint(ckpt, room="room", mic_array=default_mic_array())
+    model, meta, amps = load_checkpoint(shipped_model, room="room", mic_array=default_mic_array())
     sched = SineSchedule(amps.numpy()).ramped(WINDOW_S)
     loc = WindowLocalizer(room, model, tuple(meta.bbox), meta.order, compensate=True)
     res = fly_acoustic(loc, sched, 4 * WINDOW_S, START, settle_windows=1)
