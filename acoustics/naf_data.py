@@ -8,7 +8,7 @@ RIR the emission time). Three sources:
 - `ism_data`: the project's image-source model at a high order (`DATA_ORDER`).
 - `pra_hybrid_data`: pyroomacoustics' hybrid simulator (ISM up to `ism_order` + ray
   tracing with scattering), the stand-in for measured RIRs. Its conventions are undone as
-  in tests/test_ism_pyroomacoustics.py: RIR / 4π, its 40-sample fractional-delay offset
+  in tests/acoustics/test_ism_pyroomacoustics.py: RIR / 4π, its 40-sample fractional-delay offset
   removed (an exact phase factor per bin), its 10 Hz high-pass off.
 - `npz_data`: user RIRs in an `.npz` file (format in `load_rir_npz`), resampled to 12 kHz.
 

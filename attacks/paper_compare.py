@@ -6,7 +6,7 @@ source (Shor, Baskin, Bronstein, TMLR 2026) and
     PYTHONPATH=. python -m attacks.paper_compare extract PAPER.txt --out assets/paper/tables.json
 
 writes them, each with the table (number in the paper, LaTeX label, caption) or sentence
-(section) it comes from; tests/test_paper_compare.py re-extracts them from the paper when
+(section) it comes from; tests/attacks/test_paper_compare.py re-extracts them from the paper when
 it is at hand and checks the file. What the paper gives as numbers:
 
 - Table 1 (`tab:attack_noise`, §4.4 Noise Modeling): attack RMS under white noise σ for

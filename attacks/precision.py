@@ -14,7 +14,7 @@ gradient reaches σ through autocast's casts (the backward of a cast is a cast b
 attack's evaluation (`pgd.evaluate`) always runs in float32, so the reported RMS errors are
 those of the real model; the accuracy check of a lower precision is the attacked and
 recovered RMS of its found attack against the fp32 attack's on the same seed
-(`benchmarks/attack.py --check-iterations`, tests/test_attack_precision.py).
+(`benchmarks/attack.py --check-iterations`, tests/attacks/test_attack_precision.py).
 """
 
 from __future__ import annotations

@@ -88,7 +88,7 @@ class FrozenWindows:
     function of the pose, so it is synthesized once, stored in the model's dtype, and
     reused: every later step costs only the localizer. `windows(idx, amplitudes)` returns
     exactly `synth(poses[idx], amplitudes).to(dtype)` (the synthesis is per pose, so
-    batch composition does not change a window; tests/test_localizer_train.py checks the
+    batch composition does not change a window; tests/attacks/test_localizer_train.py checks the
     training result is the same with and without). A noisy source (`synth.noise > 0`)
     draws fresh noise each call and is never cached; neither is a grid past `max_bytes`.
     """

@@ -6,7 +6,7 @@ Run: PYTHONPATH=. python -m benchmarks.closed_loop_cost [--windows 4,8]
 Room "room", image order 0 (the synthesis as cheap as it gets, so the flight's share shows),
 a constant localizer (a real small Localizer with zero head weights), the shipped model's
 modulation faded in over one window, hover at (2.5, 2.5). Both modes give bit-identical
-fixes and flights (tests/test_closedloop_fly.py); the table gives wall seconds and the
+fixes and flights (tests/attacks/test_closedloop_fly.py); the table gives wall seconds and the
 physics steps flown.
 """
 

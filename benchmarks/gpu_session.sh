@@ -67,8 +67,8 @@ if part 1; then
     --localizer "$LOCALIZER" --out "$OUT/pgd.json"
 fi
 if part 2; then
-  run tests 100 "$PY" -m pytest -q -p no:cacheprovider tests/test_synth_cuda.py \
-    tests/test_defend_cuda.py tests/test_localizer_train.py tests/test_attack_precision.py \
+  run tests 100 "$PY" -m pytest -q -p no:cacheprovider tests/acoustics/test_synth_cuda.py \
+    tests/attacks/test_defend_cuda.py tests/attacks/test_localizer_train.py tests/attacks/test_attack_precision.py \
     -k "cuda or CUDA"
   # the same grid at fp32 and bf16 on a trained (shipped) localizer, 100 iterations, --defend
   run precision_check 220 "$PY" -P benchmarks/precision_check.py \

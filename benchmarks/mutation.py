@@ -49,37 +49,37 @@ TARGETS: dict[str, tuple[str, tuple[str, ...], int | None]] = {
     "physics": (
         "dronesim/motors.py",
         (
-            "tests/test_motor_limits.py",
-            "tests/test_flight_physics.py",
-            "tests/test_spin_convention.py",
+            "tests/dronesim/test_motor_limits.py",
+            "tests/dronesim/test_flight_physics.py",
+            "tests/dronesim/test_spin_convention.py",
         ),
         None,
     ),
     "synthesis": (
         "acoustics/synthesis.py",
         (
-            "tests/test_synth_validation.py",
-            "tests/test_synth_kernels.py",
-            "tests/test_synth_mics.py",
+            "tests/acoustics/test_synth_validation.py",
+            "tests/acoustics/test_synth_kernels.py",
+            "tests/acoustics/test_synth_mics.py",
         ),
         None,
     ),
     "perturbation": (
         "attacks/perturbation.py",
-        ("tests/test_attack_perturbation.py", "tests/test_perturbation_edges.py"),
+        ("tests/attacks/test_attack_perturbation.py", "tests/attacks/test_perturbation_edges.py"),
         None,
     ),
     "pgd": (
         "attacks/pgd.py",
         (
-            "tests/test_pgd_objective.py",
-            "tests/test_attack_pgd.py",
+            "tests/attacks/test_pgd_objective.py",
+            "tests/attacks/test_attack_pgd.py",
             "-k",
             "config_validation or gradients_match or penalty or attack_loss_is",
         ),
         6,
     ),
-    "defense": ("attacks/defense.py", ("tests/test_defense_delineation.py",), None),
+    "defense": ("attacks/defense.py", ("tests/attacks/test_defense_delineation.py",), None),
 }
 
 EQUIVALENT: dict[tuple[str, str, int], str] = {
@@ -94,7 +94,7 @@ EQUIVALENT: dict[tuple[str, str, int], str] = {
     ),
     ("attacks/perturbation.py", "core/ReplaceBinaryOperator_Mul_Div", 17): (
         "`4π / SPEAKER_REF_DISTANCE` for `4π · SPEAKER_REF_DISTANCE`: the distance is 1 m, so "
-        "both are the same number (tests/test_perturbation_edges.py pins the product's value)"
+        "both are the same number (tests/attacks/test_perturbation_edges.py pins the product's value)"
     ),
 }
 """(module path, operator, occurrence) -> why the mutant behaves exactly like the original

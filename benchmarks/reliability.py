@@ -5,7 +5,7 @@ process each), measured: exit status, stderr lines, traceback or not, output lef
 
 rewrites the table between docs/reliability.md's `<!-- cases -->` markers (and prints it;
 `--out FILE` writes it alone). The same
-CASES run in-process in tests/test_reliability.py (exit 2, one line naming the option or
+CASES run in-process in tests/integration/test_reliability.py (exit 2, one line naming the option or
 file, no output left).
 """
 

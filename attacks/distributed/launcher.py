@@ -76,7 +76,7 @@ def _worker(
         if ctx.distributed:
             # Leave together: a rank that tears its gloo pairs down while a peer still uses
             # them makes that peer abort (SIGABRT, "terminate called without an active
-            # exception"; seen about 1 run in 8 of tests/test_distributed_parallel.py).
+            # exception"; seen about 1 run in 8 of tests/attacks/test_distributed_parallel.py).
             dist.barrier()
     except BaseException:
         shutdown(ctx)
