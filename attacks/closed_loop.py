@@ -31,8 +31,8 @@ microphone positions, added to the drone's sound. Defense on each window:
   log holds them) at its pose plus the steady perturbation there; each period's recovered
   σ̂ is subtracted from it.
 - ``paper``: Alg. 1's closed form on steady recordings (`defense.paper_defense_map`,
-  tested against the loop in tests/attacks/test_defense_delineation.py): the window minus σ plus σ(0);
-  4096 syntheses per window would be too slow.
+  tested against the loop in tests/attacks/test_defense_delineation.py): the window minus
+  σ plus σ(0); 4096 syntheses per window would be too slow.
 Both are delivered at the window's end unless `fix_latency` says otherwise; the latency
 the delineation would cost in flight is reported (`latency_cycles`).
 """

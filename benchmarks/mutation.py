@@ -94,7 +94,8 @@ EQUIVALENT: dict[tuple[str, str, int], str] = {
     ),
     ("attacks/perturbation.py", "core/ReplaceBinaryOperator_Mul_Div", 17): (
         "`4π / SPEAKER_REF_DISTANCE` for `4π · SPEAKER_REF_DISTANCE`: the distance is 1 m, so "
-        "both are the same number (tests/attacks/test_perturbation_edges.py pins the product's value)"
+        "both are the same number (tests/attacks/test_perturbation_edges.py pins the product's "
+        "value)"
     ),
 }
 """(module path, operator, occurrence) -> why the mutant behaves exactly like the original
