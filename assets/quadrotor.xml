@@ -1,5 +1,6 @@
 <!--
-  Quadrotor of DESIGN.md: 18-inch two-blade rotors whose shaft angles are MuJoCo hinge state.
+  The project's quadrotor (docs/flight.md): 18-inch two-blade rotors whose shaft angles are
+  MuJoCo hinge state.
 
   Where each number comes from
   ============================
