@@ -12,8 +12,13 @@ Public API (docs/api.md), imported on first use (torch loads with the first name
 - `AttackResult`, `DefenseResult`: what `attack` and `defend` return (figures, amplitudes,
   per-sample errors, the summary written to summary.json);
 - `PGDConfig`: the attack's settings (β, γ, basis, target, iterations, ...);
+- `pgd_config(beta, gamma, bbox, target_xy=None, **pgd)`: a PGDConfig with the target in
+  metres (scaled by the room's bounding box);
 - `AttackInputs`, `run_attack`: the same attack on windows/model/transfer of your own;
-- `TrainConfig`, `train`: joint localizer + modulation training (`dronesim train`);
+- `train_localizer(room, out, size="small", order=2, spacing=0.05, norient=32, ...,
+  **TrainConfig fields)` -> TrainResult: joint localizer + modulation training in a room
+  (`dronesim train`); `prepare_training(...)` -> TrainingSetup: what it trains on;
+- `TrainConfig`, `train`: the training settings and the loop on a signal source of your own;
 - `error_heatmap`, `sample_errors`: the per-position scaled-RMS map and its metric.
 
 Errors are scaled RMS: positions scaled to [0, 1] by the room's bounding box, sqrt of the
@@ -30,6 +35,10 @@ _EXPORTS = {
     "run_attack": ("attacks.problem", "run_attack"),
     "PGDConfig": ("attacks.pgd", "PGDConfig"),
     "TrainConfig": ("attacks.train", "TrainConfig"),
+    "train_localizer": ("attacks.train_setup", "train_localizer"),
+    "prepare_training": ("attacks.train_setup", "prepare_training"),
+    "TrainingSetup": ("attacks.train_setup", "TrainingSetup"),
+    "pgd_config": ("attacks.problem", "pgd_config"),
     "train": ("attacks.train", "train"),
     "error_heatmap": ("attacks.heatmap", "error_heatmap"),
     "sample_errors": ("attacks.heatmap", "sample_errors"),

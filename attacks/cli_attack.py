@@ -26,6 +26,7 @@ from attacks.problem import (  # noqa: F401  (re-exported: the grid, defend, dis
     check_target,
     load_localizer,
     parse_xy,
+    pgd_config,
     run_attack,
     scale_xy,
     select_poses,
@@ -115,32 +116,12 @@ def add_arguments(p) -> None:
     p.add_argument("--out", required=True, help="output directory")
 
 
-def _load_model(path: str, room, device: str):
-    """(frozen model, CheckpointMeta, amplitudes (4, 10) [rad], TrainConfig) of a checkpoint
-    (`attacks.problem.load_localizer`; `room` a name or a Room, whose geometry is then
-    checked against the checkpoint's)."""
-    loc = load_localizer(path, room=room, device=device)
-    return loc.model, loc.meta, loc.amplitudes, loc.train_config
-
-
-def attack_poses(room, args, meta, tc):
-    """The poses (n, 3) to attack (`attacks.problem.select_poses` on --split, --max-samples,
-    --spacing, --norient); fills the None defaults of `args` (order, spacing, norient) from
-    the checkpoint, so the attack sees what the localizer was trained on."""
-    args.order = meta.order if args.order is None else args.order
-    args.spacing = meta.spacing if args.spacing is None else args.spacing
-    args.norient = meta.norient if args.norient is None else args.norient
-    split = getattr(args, "split", "test")
-    return select_poses(room, meta, tc, split, args.max_samples, args.spacing, args.norient)
-
-
-def load_inputs(args) -> AttackInputs:
-    """AttackInputs from the command line (`attacks.problem.build_inputs`); fills the None
-    defaults of `args` from the checkpoint (written to inputs.json by `run`)."""
-    inputs, settings = build_inputs(
-        args.model,
-        args.room,
-        split=getattr(args, "split", "test"),
+def data_settings(args) -> dict:
+    """The keyword arguments of `attacks.problem.build_inputs` given by the options of
+    `add_data_arguments` (+ --speaker-height)."""
+    return dict(
+        room=args.room,
+        split=args.split,
         max_samples=args.max_samples,
         order=args.order,
         spacing=args.spacing,
@@ -148,19 +129,23 @@ def load_inputs(args) -> AttackInputs:
         speaker_height=args.speaker_height,
         device=args.device,
     )
+
+
+def load_inputs(args) -> AttackInputs:
+    """AttackInputs from the command line (`attacks.problem.build_inputs`); fills the None
+    defaults of `args` (order, spacing, norient) from the checkpoint (written to inputs.json
+    by `run`)."""
+    inputs, settings = build_inputs(args.model, **data_settings(args))
     for k in ("order", "spacing", "norient"):
         setattr(args, k, settings[k])
     return inputs
 
 
-def config_from_args(args, beta: float, gamma: float, inputs: AttackInputs, **over) -> PGDConfig:
-    """PGDConfig from CLI arguments (target converted from metres to scaled units)."""
-    target = None if args.target is None else scale_xy(args.target, inputs.bbox)
-    kw = dict(
-        beta=beta,
-        gamma=gamma,
+def pgd_settings(args) -> dict:
+    """The PGDConfig fields given by the options of `add_attack_arguments` (the target
+    apart: `attacks.problem.pgd_config` takes it in metres)."""
+    return dict(
         basis=args.basis,
-        target=target,
         iterations=args.iterations,
         patience=args.patience,
         step=args.step,
@@ -170,10 +155,14 @@ def config_from_args(args, beta: float, gamma: float, inputs: AttackInputs, **ov
         batch_size=args.batch_size,
         seed=args.seed,
         optimize_location=args.optimize_location,
-        precision=getattr(args, "precision", "fp32"),
+        precision=args.precision,
     )
-    kw.update(over)
-    return PGDConfig(**kw)
+
+
+def config_from_args(args, beta: float, gamma: float, bbox, **over) -> PGDConfig:
+    """PGDConfig from CLI arguments at budget (β, γ): `attacks.problem.pgd_config` (--target
+    [m] scaled by the room's bounding box `bbox`); `over` replaces fields."""
+    return pgd_config(beta, gamma, bbox, args.target, **(pgd_settings(args) | over))
 
 
 def run(args) -> int:
@@ -193,7 +182,7 @@ def run(args) -> int:
 
     inputs = load_inputs(args)
     check_target(args.target, inputs, args.speaker_height)
-    cfg = config_from_args(args, args.beta, args.gamma, inputs)
+    cfg = config_from_args(args, args.beta, args.gamma, inputs.bbox)
     bar = pgd_progress(cfg.iterations, desc="attack: PGD")
     try:
         summary = run_attack(

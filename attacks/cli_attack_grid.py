@@ -325,7 +325,9 @@ def run(args) -> int:
 
     def run_cell(cell):
         loc, b, g, s = cell
-        cfg = config_from_args(args, b, g, inputs, noise=s, optimize_location=loc == "optimized")
+        cfg = config_from_args(
+            args, b, g, inputs.bbox, noise=s, optimize_location=loc == "optimized"
+        )
         return run_attack(
             inputs,
             cfg,

@@ -30,8 +30,6 @@ import json
 import time
 from pathlib import Path
 
-from dronesim.cli import SUBCOMMANDS
-
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from dronesim.cli import add_room_argument
@@ -44,23 +42,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--train", action="store_true", help="train a small model even if shipped")
     p.add_argument("--quick", action="store_true", help="smallest settings (used by the tests)")
     p.add_argument("--seed", type=int, default=0, help="seed of every stage")
-
-
-def _call(name: str, argv: list[str]) -> dict:
-    """Run subcommand `name` in-process (the same parser and code as the CLI); returns the
-    wall time and the argv for the report."""
-    import importlib
-
-    module = importlib.import_module(SUBCOMMANDS[name][0])
-    parser = argparse.ArgumentParser(prog=f"dronesim {name}")
-    module.add_arguments(parser)
-    args = parser.parse_args(argv)
-    print(f"demo: dronesim {name} {' '.join(argv)}", flush=True)
-    t0 = time.perf_counter()
-    rc = int(module.run(args) or 0)
-    if rc != 0:
-        raise RuntimeError(f"dronesim {name} exited with status {rc}")
-    return {"argv": ["dronesim", name, *argv], "seconds": round(time.perf_counter() - t0, 2)}
 
 
 class _Stage:
@@ -196,14 +177,20 @@ def run(args: argparse.Namespace) -> int:
     if model is None and not args.train:
         model = _shipped_model(room.name)
     if model is None:
+        from attacks.train_setup import train_localizer
+
         t = cfg["train"]
-        steps["train"] = _call(
-            "train",
-            ["--room", args.room, "--size", "small", "--order", str(t["order"]),
-             "--spacing", str(t["spacing"]), "--norient", str(t["norient"]),
-             "--epochs", str(cfg["train_epochs"]), "--batch", "16", "--seed", str(args.seed),
-             "--out", str(out / "train")],
-        )  # fmt: skip
+        train_argv = ["dronesim", "train", "--room", args.room, "--size", "small",
+                      "--order", str(t["order"]), "--spacing", str(t["spacing"]),
+                      "--norient", str(t["norient"]), "--epochs", str(cfg["train_epochs"]),
+                      "--batch", "16", "--seed", str(args.seed),
+                      "--out", str(out / "train")]  # fmt: skip
+        with _Stage(steps, "train", train_argv):
+            train_localizer(
+                args.room, out / "train", size="small", order=t["order"],
+                spacing=t["spacing"], norient=t["norient"], epochs=cfg["train_epochs"],
+                batch=16, seed=args.seed, progress=True,
+            )  # fmt: skip
         model = out / "train" / "model.pt"
     cfg["model"] = str(model)
 

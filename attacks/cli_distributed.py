@@ -25,7 +25,6 @@ import shutil
 import sys
 import time
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 import torch
@@ -134,18 +133,23 @@ def pgd_job(ctx: D.DistContext, args) -> dict:
     from attacks import cli_attack as ca
     from attacks.perturbation import basis_freqs, speaker_transfer
     from attacks.pgd import evaluate, rms_error
+    from attacks.problem import grid_settings, load_localizer, select_poses
     from dronesim.constants import FLIGHT_HEIGHT
 
     t0 = time.perf_counter()
     room = _room_parts(args.room)
     # The same checkpoint loading and pose selection as `dronesim attack` (its test split,
     # image order and learned modulation), so the two agree sample for sample.
-    model, meta, amps, tc = ca._load_model(args.model, room, ctx.device)
+    loc = load_localizer(args.model, room=room, device=ctx.device)
+    model, meta, amps = loc.model, loc.meta, loc.amplitudes
     window = int(meta.window)
-    poses = ca.attack_poses(room, args, meta, tc)
+    order, spacing, norient = grid_settings(meta, args.order, args.spacing, args.norient)
+    poses = select_poses(
+        room, meta, loc.train_config, args.split, args.max_samples, spacing, norient
+    )
     N = len(poses)
     lo, hi = D.shard_range(N, ctx.rank, ctx.world_size, args.batch_size)
-    synth = _mic_synth(room, args.order, window, ctx.device)
+    synth = _mic_synth(room, order, window, ctx.device)
     pt = torch.as_tensor(poses[lo:hi], dtype=torch.float32, device=ctx.device)
     with torch.no_grad():
         parts = [synth(pt[i : i + 64], amps.to(ctx.device)).cpu() for i in range(0, hi - lo, 64)]
@@ -161,7 +165,7 @@ def pgd_job(ctx: D.DistContext, args) -> dict:
     # The room's torch functions run on the CPU (differentiably: .cpu() passes gradients
     # back to a speaker position on the GPU); only their small results move to the device.
     def transfer(idx, pos):
-        H = speaker_transfer(room, pos.to("cpu", torch.float64), mics[idx.cpu()], args.order)
+        H = speaker_transfer(room, pos.to("cpu", torch.float64), mics[idx.cpu()], order)
         return H.to(torch.complex64).to(ctx.device)
 
     def sdf(pos):
@@ -173,7 +177,7 @@ def pgd_job(ctx: D.DistContext, args) -> dict:
         centre = np.array([cx, cy])
     speaker = np.array([centre[0], centre[1], args.speaker_height])
     scale = D.distributed_budget_scale(ctx, clean, N)
-    cfg = ca.config_from_args(args, args.beta, args.gamma, SimpleNamespace(bbox=bbox))
+    cfg = ca.config_from_args(args, args.beta, args.gamma, bbox)
 
     def shard_H(pos):
         """H_p of this rank's samples at a fixed speaker position (no grad)."""
@@ -413,17 +417,18 @@ def dataset_job(ctx: D.DistContext, args) -> dict:
 
 def train_job(ctx: D.DistContext, args) -> dict:
     """One rank of `train` (the setup of `dronesim train`, then distributed_train)."""
-    from attacks.cli_train import training_setup
+    from attacks.cli_train import train_settings
     from attacks.train import fly_learned_schedule
+    from attacks.train_setup import prepare_training
 
-    cfg, room, synth, loc_cfg, poses, meta = training_setup(args, ctx.device)
+    job = prepare_training(args.room, args.out, device=ctx.device, **train_settings(args))
     res = D.distributed_train(
         ctx,
-        synth,
-        poses,
-        meta,
-        loc_cfg,
-        cfg,
+        job.synth,
+        job.poses,
+        job.meta,
+        job.localizer,
+        job.config,
         args.out,
         fly_check=fly_learned_schedule,
         resume=args.resume,

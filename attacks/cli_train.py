@@ -2,36 +2,28 @@
 
 dronesim train --room room --size small --out runs/room-small [--device cuda] [--resume]
                [--epochs N] [--freeze-modulation]
+
+The library behind it is `attacks.train_setup` (`train_localizer`, `prepare_training`, on
+plain keyword arguments); this module maps the command line onto it.
 """
 
 import argparse
 from pathlib import Path
 
-from attacks.checkpoint import CheckpointMeta, pose_digest, room_digest
-from attacks.evaluate import room_bbox
-from attacks.localizer import LocalizerConfig
-from attacks.train import (
-    DEFAULT_ACCEL_LIMIT,
-    DEFAULT_RATE_LIMIT,
-    TrainConfig,
-    build_poses,
-    build_signal_source,
-    default_mic_array,
-    load_room,
-    small_train_config,
-    train,
+from attacks.train_config import DEFAULT_ACCEL_LIMIT, DEFAULT_RATE_LIMIT
+from attacks.train_setup import (
+    DEFAULT_NORIENT,
+    DEFAULT_ORDER,
+    DEFAULT_SPACING,
+    SIZES,
+    train_localizer,
 )
 from dronesim.cli import add_room_argument
-from dronesim.constants import FS, WINDOW
-
-DEFAULT_ORDER = 2
-"""Default image-source order of the training synthesis (a speed/fidelity choice: the
-first two reflection orders carry most of the position information of a small room)."""
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_room_argument(p, required=True)
-    p.add_argument("--size", choices=("small", "paper"), default="small", help="model size")
+    p.add_argument("--size", choices=SIZES, default="small", help="model size")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
@@ -102,8 +94,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--accel-limit", type=float, default=DEFAULT_ACCEL_LIMIT, help="peak φ'' [rad/s²]"
     )
     p.add_argument("--order", type=int, default=DEFAULT_ORDER, help="image-source order")
-    p.add_argument("--spacing", type=float, default=0.05, help="pose grid spacing [m]")
-    p.add_argument("--norient", type=int, default=32, help="orientations per position")
+    p.add_argument("--spacing", type=float, default=DEFAULT_SPACING, help="pose grid spacing [m]")
+    p.add_argument("--norient", type=int, default=DEFAULT_NORIENT, help="orientations per position")
     p.add_argument(
         "--time-budget",
         type=float,
@@ -111,69 +103,49 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
 
 
-def training_setup(args: argparse.Namespace, device: str):
-    """What `dronesim train` (and the distributed `train` job) build from their arguments:
-    (TrainConfig, room, signal source, LocalizerConfig, poses (n, 3), CheckpointMeta)."""
-    overrides = {
-        "batch": args.batch,
-        "seed": args.seed,
-        "split_seed": args.split_seed,
-        "lr_modulation": args.lr_modulation,
-        "train_modulation": not args.freeze_modulation,
-        "collective_modulation": getattr(args, "collective_modulation", False),
-        "modulation_warmup": getattr(args, "modulation_warmup", 0),
-        "phase_jitter": getattr(args, "phase_jitter", 0.0),
-        "time_jitter": getattr(args, "time_jitter", 0.0),
-        "flown_modulation": getattr(args, "flown_modulation", False),
-        "balanced_modulation": getattr(args, "balanced_modulation", False),
-        "init_from": getattr(args, "init_from", "") or "",
-        "limit_modulation": getattr(args, "limit_modulation", False),
-        "lr_decay": getattr(args, "lr_decay", "none"),
-        "rate_limit": getattr(args, "rate_limit", DEFAULT_RATE_LIMIT),
-        "accel_limit": getattr(args, "accel_limit", DEFAULT_ACCEL_LIMIT),
-    }
-    if args.epochs is not None:
-        overrides["epochs"] = args.epochs
-    if args.lr_localizer is not None:
-        overrides["lr_localizer"] = args.lr_localizer
-    cfg = small_train_config(**overrides) if args.size == "small" else TrainConfig(**overrides)
-    out = Path(args.out)
-    if (out / "checkpoint.pt").exists() and not args.resume:
-        raise ValueError(f"{out} already holds a checkpoint; pass --resume or another --out")
-    room = load_room(args.room)
-    synth = build_signal_source(room, args.order, WINDOW, device)
-    # The model's input length is the signal source's window (MicSynth keeps it as .window).
-    loc_cfg = LocalizerConfig.from_name(args.size, window=int(getattr(synth, "window", WINDOW)))
-    poses = build_poses(room, args.spacing, args.norient)
-    meta = CheckpointMeta(
-        room=room.name,
-        bbox=room_bbox(room),
-        mic_array=tuple(tuple(r) for r in default_mic_array().tolist()),
-        window=loc_cfg.window,
-        fs=float(FS),
+def train_settings(args: argparse.Namespace) -> dict:
+    """The keyword arguments of `attacks.train_setup.prepare_training` (and
+    `train_localizer`) given by the command line: the job's settings and the TrainConfig
+    overrides (options left at None keep the size preset's value)."""
+    kw = dict(
+        size=args.size,
         order=args.order,
         spacing=args.spacing,
         norient=args.norient,
-        pose_digest=pose_digest(poses),
-        room_digest=room_digest(room),
+        resume=args.resume,
+        batch=args.batch,
+        seed=args.seed,
+        split_seed=args.split_seed,
+        lr_modulation=args.lr_modulation,
+        train_modulation=not args.freeze_modulation,
+        collective_modulation=getattr(args, "collective_modulation", False),
+        modulation_warmup=getattr(args, "modulation_warmup", 0),
+        phase_jitter=getattr(args, "phase_jitter", 0.0),
+        time_jitter=getattr(args, "time_jitter", 0.0),
+        flown_modulation=getattr(args, "flown_modulation", False),
+        balanced_modulation=getattr(args, "balanced_modulation", False),
+        init_from=getattr(args, "init_from", "") or "",
+        limit_modulation=getattr(args, "limit_modulation", False),
+        lr_decay=getattr(args, "lr_decay", "none"),
+        rate_limit=getattr(args, "rate_limit", DEFAULT_RATE_LIMIT),
+        accel_limit=getattr(args, "accel_limit", DEFAULT_ACCEL_LIMIT),
     )
-    return cfg, room, synth, loc_cfg, poses, meta
+    if args.epochs is not None:
+        kw["epochs"] = args.epochs
+    if args.lr_localizer is not None:
+        kw["lr_localizer"] = args.lr_localizer
+    return kw
 
 
 def run(args: argparse.Namespace) -> int:
-    cfg, room, synth, loc_cfg, poses, meta = training_setup(args, args.device)
     out = Path(args.out)
-    result = train(
-        synth,
-        poses,
-        meta,
-        loc_cfg,
-        cfg,
+    result = train_localizer(
+        args.room,
         out,
-        resume=args.resume,
         device=args.device,
         time_budget_s=args.time_budget,
         progress=True,
+        **train_settings(args),
     )
     r = result.report
     val = "n/a" if r["val_rms_mean"] is None else f"{r['val_rms_mean']:.4f}"

@@ -195,6 +195,25 @@ def load_localizer(path, room=None, device: str = "cpu") -> TrainedLocalizer:
     return TrainedLocalizer(model, meta, amps, tc, str(path))
 
 
+def grid_settings(
+    meta, order: int | None = None, spacing: float | None = None, norient: int | None = None
+) -> tuple[int, float, int]:
+    """(image order, grid spacing [m], orientations per position) of an attack on a
+    checkpoint: each given value, else the checkpoint's (what the localizer was trained on)."""
+    return (
+        int(meta.order if order is None else order),
+        meta.spacing if spacing is None else spacing,
+        meta.norient if norient is None else norient,
+    )
+
+
+def pgd_config(beta: float, gamma: float, bbox, target_xy=None, **kw) -> PGDConfig:
+    """PGDConfig(beta, gamma, **kw) with the target given in metres (x, y), converted to the
+    localizer's scaled units by the room's bounding box ((xmin, ymin), (xmax, ymax)) [m]."""
+    target = None if target_xy is None else scale_xy(target_xy, bbox)
+    return PGDConfig(beta=beta, gamma=gamma, target=target, **kw)
+
+
 def select_poses(
     room,
     meta,
@@ -263,9 +282,7 @@ def build_inputs(
     else:
         room = load_room(loc.meta.room if room is None else room)
     meta, tc = loc.meta, loc.train_config
-    order = meta.order if order is None else int(order)
-    spacing = meta.spacing if spacing is None else spacing
-    norient = meta.norient if norient is None else norient
+    order, spacing, norient = grid_settings(meta, order, spacing, norient)
     poses = select_poses(room, meta, tc, split, max_samples, spacing, norient)
     if len(poses) == 0:
         raise ValueError(f"split {split!r} of {checkpoint} holds no poses")
@@ -831,8 +848,7 @@ class AttackProblem:
 
     def config(self, beta: float, gamma: float, target_xy=None, **kw) -> PGDConfig:
         """PGDConfig with the target given in metres (x, y) (converted to scaled units)."""
-        target = None if target_xy is None else scale_xy(target_xy, self.inputs.bbox)
-        return PGDConfig(beta=beta, gamma=gamma, target=target, **kw)
+        return pgd_config(beta, gamma, self.inputs.bbox, target_xy, **kw)
 
     def attack(
         self,

@@ -593,16 +593,17 @@ def test_checkpoint_loads_with_weights_only_and_refuses_foreign_files(tmp_path):
 
 @pytest.fixture
 def fixture_cli(monkeypatch):
-    """Point `dronesim train/evaluate` at the box-room test double instead of MicSynth."""
+    """Point `dronesim train/evaluate` (their libraries: attacks.train_setup, and
+    cli_evaluate) at the box-room test double instead of MicSynth."""
     from acoustics.rooms import Room
-    from attacks import cli_evaluate, cli_train
+    from attacks import cli_evaluate, train_setup
 
     def load_room(name):
         x0, y0, x1, y1 = FIXTURE_BBOX
         floor = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])
         return Room(name, floor, 3.0, 0.2, 0.2, 0.2)
 
-    for mod in (cli_train, cli_evaluate):
+    for mod in (train_setup, cli_evaluate):
         monkeypatch.setattr(mod, "load_room", load_room)
         monkeypatch.setattr(mod, "build_signal_source", lambda *a, **k: BoxRoomFixtureSynth())
         monkeypatch.setattr(mod, "build_poses", lambda room, spacing, norient: _poses())
