@@ -524,9 +524,7 @@ def transfer_functions(
     src = _check_points(room, src, "source")
     mic = _check_points(room, mic, "microphone")
     if getattr(room, "field", None) is not None:  # acoustics.naf.FieldRoom: the field's H
-        from acoustics.naf import field_transfer_numpy
-
-        return field_transfer_numpy(room, src, mic, freqs, c)
+        return room.transfer_numpy(src, mic, freqs, c)
     im = build_images(room, src, mic, order, device=device)
     return transfer_functions_images(im, freqs, c=c, device=device, method=method)
 
@@ -612,11 +610,9 @@ def transfer_functions_torch(
     import torch
 
     if getattr(room, "field", None) is not None:  # acoustics.naf.FieldRoom: the field's H
-        from acoustics.naf import field_transfer_torch
-
         _check_points(room, src.detach().cpu().double().numpy(), "source")
         _check_points(room, mic.detach().cpu().double().numpy(), "microphone")
-        return field_transfer_torch(room, src, mic, freqs, c)
+        return room.transfer_torch(src, mic, freqs, c)
     if device is None:
         device = f"cuda:{src.device.index or 0}" if src.device.type == "cuda" else "cpu"
 

@@ -390,7 +390,8 @@ class FieldRoom(Room):
     """A room whose transfer functions come from a neural field (`load_room("naf:F.pt")`).
 
     Geometry and absorption are the field's room; `acoustics.ism.transfer_functions` and
-    `transfer_functions_torch` hand a FieldRoom to its field (the image-source `order` the
+    `transfer_functions_torch` hand a FieldRoom to its field through `transfer_numpy` and
+    `transfer_torch` (so acoustics.ism needs no import of this module; the `order` the
     caller passes is ignored: the field has its own), and `propagate.is_shoebox` is False
     for it, so every consumer of the rooms contract goes through the field.
     """
@@ -402,6 +403,16 @@ class FieldRoom(Room):
 
     def __hash__(self) -> int:
         return hash((self.name, self.field_path))
+
+    def transfer_numpy(self, src, mic, freqs, c: float) -> np.ndarray:
+        """What `acoustics.ism.transfer_functions` returns for this room: the field's H,
+        complex128 (S, M, F) (`field_transfer_numpy`)."""
+        return field_transfer_numpy(self, src, mic, freqs, c)
+
+    def transfer_torch(self, src, mic, freqs, c: float) -> torch.Tensor:
+        """What `acoustics.ism.transfer_functions_torch` returns for this room,
+        differentiable in src and mic (`field_transfer_torch`)."""
+        return field_transfer_torch(self, src, mic, freqs, c)
 
 
 def field_room(path, device: str = "cpu") -> FieldRoom:
