@@ -57,7 +57,11 @@ def test_import_dronesim_is_light_and_its_api_imports_no_torch():
     [
         ("dronesim", ["fly", "load_schedule", "check_schedule", "run_episode", "load_quadrotor"]),
         ("acoustics", ["load_room", "ROOM_NAMES", "listen", "pose_grid", "write_wav"]),
-        ("attacks", ["AttackProblem", "AttackResult", "load_localizer", "PGDConfig", "train"]),
+        (
+            "attacks",
+            ["AttackProblem", "AttackResult", "load_localizer", "PGDConfig", "pgd_config"]
+            + ["train", "train_localizer", "prepare_training"],
+        ),
     ],
 )
 def test_each_package_exports_its_documented_api(package, names):
@@ -204,6 +208,46 @@ def test_help_shows_defaults_room_and_schedule_names():
         text = " ".join(buf.getvalue().split())  # help lines wrap anywhere
         for w in wants:
             assert w in text, (argv, w)
+
+
+def test_every_option_of_every_command_has_help_and_shows_its_default():
+    """Every option of every `dronesim` command (nested ones too) and of the distributed
+    jobs has a help text, and its --help line gives the default (dronesim.cli.HelpFormatter:
+    appended unless the text states it, or there is none: None, False, [])."""
+    import argparse
+    import importlib
+
+    from attacks.cli_distributed import build_parser
+    from dronesim.cli import SUBCOMMANDS, HelpFormatter
+
+    def walk(prog, p):
+        yield prog, p
+        for a in p._actions:
+            if isinstance(a, argparse._SubParsersAction):
+                for name, child in a.choices.items():
+                    yield from walk(f"{prog} {name}", child)
+
+    tops = [("python -m attacks.distributed", build_parser())]
+    for name, (module, _) in SUBCOMMANDS.items():
+        p = argparse.ArgumentParser(prog=f"dronesim {name}", formatter_class=HelpFormatter)
+        importlib.import_module(module).add_arguments(p)
+        tops.append((f"dronesim {name}", p))
+    bad = []
+    for top in tops:
+        for prog, p in walk(*top):
+            for a in p._actions:
+                if isinstance(a, argparse._HelpAction | argparse._SubParsersAction):
+                    continue
+                opt = "/".join(a.option_strings) or a.dest
+                if not a.help:
+                    bad.append(f"{prog} {opt}: no help text")
+                    continue
+                text = HelpFormatter(prog)._get_help_string(a)
+                d = a.default
+                empty = d is None or d is False or (isinstance(d, tuple | list) and not d)
+                if not (empty or "default" in text.lower()):
+                    bad.append(f"{prog} {opt}: default {d!r} not shown")
+    assert not bad, bad
 
 
 def test_distributed_help_keeps_its_layout():
