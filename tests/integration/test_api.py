@@ -116,7 +116,7 @@ def test_listen_with_the_learned_schedule_is_what_the_localizer_was_trained_on(s
 
 @pytest.fixture(scope="module")
 def problem():
-    """AttackProblem on the free-field fixture of tests/test_attack_cli.py (tiny model)."""
+    """AttackProblem on the free-field fixture of tests/attacks/test_attack_cli.py (tiny model)."""
     from attacks import AttackInputs, AttackProblem
     from attacks.perturbation import free_field_transfer
     from tests.attacks.test_attack_cli import N_WIN

@@ -4,7 +4,7 @@ uninterrupted run (tiny configs; the real CLI in fresh processes, as a user woul
 
 Before the MicSynth transfers were computed on aligned bin blocks, a resumed `train`
 differed from an uninterrupted one in 35 of 38 model tensors (the resumed process starts
-with an empty transfer cache; see tests/test_synth_torch.py).
+with an empty transfer cache; see tests/acoustics/test_synth_torch.py).
 """
 
 import csv
@@ -248,8 +248,9 @@ def naf_reference(tmp_path_factory):
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", [1])
 def test_naf_fit_killed_at_a_random_point_resumes_bit_identical(naf_reference, tmp_path, seed):
-    """`naf fit` already resumed from F.ckpt.pt (tests/test_naf.py interrupts it in-process);
-    here a SIGKILL at a random point after its first checkpoint, in a fresh process."""
+    """`naf fit` already resumed from F.ckpt.pt (tests/acoustics/test_naf.py interrupts it
+    in-process); here a SIGKILL at a random point after its first checkpoint, in a fresh
+    process."""
     ref, wall = naf_reference
     out = tmp_path / "field.pt"
     delay = random.Random(seed).uniform(0.0, 0.3) * wall
