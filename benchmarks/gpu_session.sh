@@ -68,8 +68,8 @@ if part 1; then
 fi
 if part 2; then
   run tests 100 "$PY" -m pytest -q -p no:cacheprovider tests/acoustics/test_synth_cuda.py \
-    tests/attacks/test_defend_cuda.py tests/attacks/test_localizer_train.py tests/attacks/test_attack_precision.py \
-    -k "cuda or CUDA"
+    tests/attacks/test_defend_cuda.py tests/attacks/test_localizer_train.py \
+    tests/attacks/test_attack_precision.py -k "cuda or CUDA"
   # the same grid at fp32 and bf16 on a trained (shipped) localizer, 100 iterations, --defend
   run precision_check 220 "$PY" -P benchmarks/precision_check.py \
     --model assets/models/room_small.pt --room room --device "$DEVICE" --precision bf16 \
