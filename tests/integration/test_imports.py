@@ -3,6 +3,7 @@ circles, and the layers assets < dronesim (flight) < acoustics < attacks importe
 downwards, except by the command-line modules named below."""
 
 import ast
+import functools
 from pathlib import Path
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -24,6 +25,12 @@ COMMAND_UPWARD = {
 }
 """Upward imports of command modules (inside their run functions): `dronesim fly` is the
 flight command that can fly on the acoustic localizer. Library code imports downwards."""
+
+
+@functools.cache
+def _graph() -> dict[tuple[str, str], bool]:
+    """The packages' import edges (read once per session)."""
+    return _edges(_modules())
 
 
 def _modules() -> dict[str, object]:
@@ -108,14 +115,14 @@ def _cycles(edges) -> list[list[str]]:
 
 
 def test_the_scanner_sees_the_imports():
-    edges = _edges(_modules())
+    edges = _graph()
     assert edges[("attacks.problem", "attacks.pgd")] is True  # module level
     assert edges[("dronesim.cli_fly", "attacks.closed_loop")] is False  # in a function
     assert _cycles({("a", "b"): True, ("b", "c"): True, ("c", "a"): True}) == [["a", "b", "c"]]
 
 
 def test_no_import_circles():
-    edges = _edges(_modules())
+    edges = _graph()
     assert _cycles([e for e, top in edges.items() if top]) == []  # none at import time
     lazy = [e for e in edges if e not in LAZY_SEAMS]
     assert _cycles(lazy) == [], "a function-level import closes a circle"
@@ -123,5 +130,5 @@ def test_no_import_circles():
 
 def test_imports_go_down_the_layers():
     layer = {p: i for i, p in enumerate(PACKAGES)}
-    up = {(a, b) for a, b in _edges(_modules()) if layer[b.split(".")[0]] > layer[a.split(".")[0]]}
+    up = {(a, b) for a, b in _graph() if layer[b.split(".")[0]] > layer[a.split(".")[0]]}
     assert up == set(COMMAND_UPWARD)
