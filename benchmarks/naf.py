@@ -5,7 +5,7 @@
     python -m benchmarks.naf noise-floor --room room
     python -m benchmarks.naf throughput --field assets/naf/room.pt [--device cuda]
     python -m benchmarks.naf diagnose --room room
-    python -m benchmarks.naf crosseval --models A.pt,B.pt --rooms naf:F.pt,room
+    python -m benchmarks.naf crosseval --models A.pt,B.pt --rooms naf:F.pt,room [--any-grid]
 
 `heldout` reads the held-out pairs the fit wrote (F.data.npz, positions no training pair
 uses; regenerated from the recipe in F.json if absent) and prints, in 50–2000 Hz, the
@@ -416,15 +416,27 @@ def crosseval(args) -> None:
         loaded.append((m, model, meta, amps, tc))
     meta0, tc0 = loaded[0][2], loaded[0][4]
     poses = build_poses(rooms[specs[0]], meta0.spacing, meta0.norient)
-    for m, _, meta, _, tc in loaded:
-        if meta.pose_digest != pose_digest(poses) or (tc.split_seed, tc.split) != (
-            tc0.split_seed,
-            tc0.split,
-        ):
-            raise ValueError(f"{m}: another pose grid or split than {loaded[0][0]}")
     idx = split_indices(poses, tc0.split_seed, tc0.split)[args.split]
     if args.limit:
         idx = idx[: args.limit]
+    grid_notes = []
+    for m, _, meta, _, tc in loaded:
+        if meta.pose_digest == pose_digest(poses) and (tc.split_seed, tc.split) == (
+            tc0.split_seed,
+            tc0.split,
+        ):
+            continue
+        if not args.any_grid:
+            raise ValueError(
+                f"{m}: another pose grid or split than {loaded[0][0]} (--any-grid evaluates "
+                "it on the first model's poses anyway)"
+            )
+        own = build_poses(rooms[specs[0]], meta.spacing, meta.norient)
+        hits = grid_overlap(poses[idx], own, split_indices(own, tc.split_seed, tc.split))
+        grid_notes.append(
+            f"{m}: trained on another grid (spacing {meta.spacing} m, {meta.norient} yaws); "
+            "of the evaluated poses, on its grid: " + ", ".join(f"{k} {v}" for k, v in hits.items())
+        )
     print(
         f"## Cross-evaluation: scaled RMS on {idx.size} {args.split} poses "
         f"(spacing {meta0.spacing} m, {meta0.norient} yaws) ({_machine()})"
@@ -446,6 +458,27 @@ def crosseval(args) -> None:
     for m in models:
         print(f"| {m} | " + " | ".join(f"{v:.4f}" for v in res[m]) + " |")
     print("(" + "; ".join(notes) + ")")
+    for note in grid_notes:
+        print(f"- {note}")
+
+
+def grid_overlap(poses: np.ndarray, grid: np.ndarray, splits: dict) -> dict[str, int]:
+    """How many of `poses` (n, 3) [x, y, yaw] coincide (to 1 µm and 1 µrad, yaw modulo 2π)
+    with a pose of each split of another pose grid `grid` ({split: indices})."""
+
+    def keys(p: np.ndarray) -> list[tuple]:
+        p = np.asarray(p, dtype=np.float64)
+        yaw = np.mod(p[:, 2], 2 * np.pi)
+        yaw = np.where(np.isclose(yaw, 2 * np.pi, atol=1e-6), 0.0, yaw)
+        q = np.round(np.stack([p[:, 0] * 1e6, p[:, 1] * 1e6, yaw * 1e6], axis=1)).astype(int)
+        return [tuple(r) for r in q]
+
+    mine = keys(poses)
+    out = {}
+    for k, v in splits.items():
+        theirs = set(keys(grid[v]))
+        out[k] = sum(key in theirs for key in mine)
+    return out
 
 
 def subset_errors(field, ns: int = 4, nm: int = 8) -> np.ndarray:
@@ -525,6 +558,12 @@ def main(argv=None) -> int:
     p.add_argument("--ism-order", type=int, default=None, help="default: the first model's")
     p.add_argument("--split", default="test")
     p.add_argument("--limit", type=int, default=0)
+    p.add_argument(
+        "--any-grid",
+        action="store_true",
+        help="allow models trained on another pose grid (evaluated on the first model's "
+        "poses; the output says how many of them lie on each one's own grid and splits)",
+    )
     p = sub.add_parser("subset")
     p.add_argument("--field", required=True)
     p.add_argument("--sources", type=int, default=4)
