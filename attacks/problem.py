@@ -335,7 +335,12 @@ def build_inputs(
         speaker=np.array([centre[0], centre[1], speaker_height]),
         bbox=bbox,
         room=room.name,
-        source=f"MicSynth order {order}",
+        # a FieldRoom ignores `order`: its windows come from the field (its own geometry order)
+        source=(
+            f"MicSynth, neural field {room.field_path}"
+            if getattr(room, "field_path", "")
+            else f"MicSynth order {order}"
+        ),
         floor=floor,
     )
     settings = {
