@@ -72,17 +72,25 @@ class Timeline:
     """trans: (start, end) of the transition into each shift [samples] (L,); (0, 0) first."""
     rec: tuple
     """rec: first recorded sample of each shift, a multiple of P (L,)."""
+    profile: str = "quintic"
+    """profile: the shift's path along each transition (`dronesim.schedule.SHIFT_PROFILES`:
+    "quintic" or "late", most of the motion at the end)."""
+
+    def _step(self, n: np.ndarray, a: float, b: float) -> np.ndarray:
+        from dronesim.schedule import _late_step, _smoothstep
+
+        f = _late_step if self.profile == "late" else _smoothstep
+        return f(n.reshape(-1), float(a), max(float(b - a), 1e-9))[0].reshape(n.shape)
 
     def shift_at(self, n: np.ndarray) -> np.ndarray:
         """The drone's common shift ĵ at real-time samples n (any shape) [samples]; along a
-        transition it retreats quintically, so it is continuous (not reduced mod 512)."""
+        transition it retreats along `profile`, so it is continuous (not reduced mod 512)."""
         n = np.asarray(n, dtype=np.float64)
         out = np.full(n.shape, float(self.shifts[0]))
         cur = float(self.shifts[0])
         for j, (a, b) in zip(self.shifts[1:], self.trans[1:]):
             R = retreat(int(round(cur)) % SAMPLES_PER_REV, j)
-            u = np.clip((n - a) / max(b - a, 1e-9), 0.0, 1.0)
-            r = u**3 * (10 - 15 * u + 6 * u**2)
+            r = self._step(n, a, b) if b > a else (n >= a).astype(np.float64)
             out = np.where(n >= a, cur - R * r, out)
             cur = cur - R
         return out
@@ -113,8 +121,9 @@ class FastShiftDurations:
     `linear_from` samples the linear law, which the measured durations follow (see
     TRANSITION_S_PER_SAMPLE), so that long retreats need no minute-long check."""
 
-    def __init__(self, base, linear_from: int = 32):
+    def __init__(self, base, linear_from: int = 32, profile: str = "quintic"):
         self.base, self.linear_from, self.cache = base, int(linear_from), {}
+        self.profile = profile
 
     def __call__(self, R: int) -> float:
         R = int(R)
@@ -125,11 +134,14 @@ class FastShiftDurations:
         if R not in self.cache:
             from dronesim.feasibility import fast_shift
 
-            self.cache[R] = float(fast_shift(self.base, -R, t0=0.05).duration)
+            sch = fast_shift(self.base, -R, t0=0.05, profile=self.profile)
+            self.cache[R] = float(sch.duration)
         return self.cache[R]
 
 
-def flown_timeline(shifts, settle: float = 0.1, durations=None, align_end: bool = False):
+def flown_timeline(
+    shifts, settle: float = 0.1, durations=None, align_end: bool = False, profile="quintic"
+):
     """Timeline of `shifts` flown one after the other; the first is held from t = 0 and
     recorded from sample P.
 
@@ -153,7 +165,7 @@ def flown_timeline(shifts, settle: float = 0.1, durations=None, align_end: bool 
         else:
             trans.append((free, free + dur))
             rec.append(int(np.ceil((free + dur + settle * FS) / P)) * P)
-    return Timeline(shifts, tuple(trans), tuple(rec))
+    return Timeline(shifts, tuple(trans), tuple(rec), profile)
 
 
 def keyed_shifts(key: int, nshift: int = 16, steps=(1, 2, 3)) -> tuple:

@@ -10,7 +10,9 @@ universal PGD attack (β = 1, γ = 2, fixed speaker), 1 % microphone noise. Defe
 - fast-hop: the same shifts as instantaneous hops, each recording starting at its hop
   (not flyable; the idealization of an evaluation that ignores the flight);
 - keyed: `keyed_shifts(key, 16, steps (1, 2, 3))`, each transition `fast_shift` of the
-  model's modulation, ending where its recording starts (the race).
+  model's modulation, ending where its recording starts (the race);
+- keyed-late: the same with the "late" shift profile (`dronesim.schedule.LATE_PROFILE_MN`:
+  most of each retreat at its end, so a tracker τ late is behind by ~speed·τ there).
 Detector: `misfit_ratio`, threshold at FPR 1 % on clean flights (--detector-seeds noise
 seeds × the poses). Writes OUT/ROOM.json, OUT/ROOM.md (the table) and OUT/ROOM.png
 (recovered error and detection rate against τ per mode and defense).
@@ -44,7 +46,7 @@ def main() -> None:
     ap.add_argument("--detector-seeds", type=int, default=3)
     ap.add_argument("--taus", default=",".join(f"{t:g}" for t in TAUS), help="τ list [ms]")
     ap.add_argument("--out", default="docs/results/adaptive")
-    ap.add_argument("--defenses", default="fast,fast-hop,keyed", help="which to run")
+    ap.add_argument("--defenses", default="fast,fast-hop,keyed,keyed-late", help="which to run")
     ap.add_argument("--merge", action="store_true", help="add to an existing OUT/ROOM.json")
     args = ap.parse_args()
     import attacks
@@ -75,6 +77,12 @@ def main() -> None:
         "fast-hop": adaptive.flown_timeline(fast_js, durations=lambda R: 0.0, align_end=True),
         "keyed": adaptive.flown_timeline(
             keyed_js, durations=adaptive.FastShiftDurations(base), align_end=True
+        ),
+        "keyed-late": adaptive.flown_timeline(
+            keyed_js,
+            durations=adaptive.FastShiftDurations(base, profile="late"),
+            align_end=True,
+            profile="late",
         ),
     }
     with torch.no_grad():
@@ -172,7 +180,7 @@ def plot(out: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(1, 2, figsize=(11, 4))
-    for (name, d), col in zip(out["defenses"].items(), ("C0", "C1", "C2")):
+    for (name, d), col in zip(out["defenses"].items(), ("C0", "C1", "C2", "C3", "C4")):
         for mode, ls in zip(adaptive.TRACKER_MODES, ("-", "--", ":")):
             cs = [c for c in d["cells"][1:] if c["mode"] == mode]
             x = [max(c["tau_ms"], 1.0) for c in cs]

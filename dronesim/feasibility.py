@@ -237,6 +237,7 @@ def fast_shift(
     params: QuadParams | None = None,
     fs: float = FS,
     rel_tol: float = 0.02,
+    profile: str = "quintic",
 ):
     """The fastest momentum-neutral shift by j samples that the analytic limits allow.
 
@@ -249,6 +250,7 @@ def fast_shift(
     passes there). Returns the fastest ShiftSchedule found (neutral=True), or raises
     ValueError when not even 4× the default-length transition (ShiftSchedule's
     NEUTRAL_DITHER_FRACTION) passes.
+    profile: the shift's path along the transition (`dronesim.schedule.SHIFT_PROFILES`).
     The attitude and position budget is then a simulated matter (`check_simulated`;
     `attacks.flight_record` measures the flown shifts).
     """
@@ -261,7 +263,9 @@ def fast_shift(
         for duck in FAST_SHIFT_DUCK:
 
             def make(T, hz=hz, duck=duck):
-                return sch0.shifted(j, t0=t0, duration=T, neutral=True, dither_hz=hz, duck=duck)
+                return sch0.shifted(
+                    j, t0=t0, duration=T, neutral=True, dither_hz=hz, duck=duck, profile=profile
+                )
 
             hi = 4 * d_default
             if not _shift_ok(make(hi), p, base_fig, fs):
@@ -286,6 +290,6 @@ def fast_shift(
             return best
         best = sch0.shifted(
             j, t0=t0, duration=best.duration * (1 + rel_tol), neutral=True,
-            dither_hz=best.dither_hz, duck=best.duck,
+            dither_hz=best.dither_hz, duck=best.duck, profile=profile,
         )  # fmt: skip
     raise ValueError(f"no momentum-neutral shift by {j} samples passes the analytic limits")

@@ -75,6 +75,34 @@ def _smoothstep(t: np.ndarray, t0: float, duration: float):
     return r, dr, ddr
 
 
+SHIFT_PROFILES = ("quintic", "late")
+"""How a ShiftSchedule's transition moves the shift: "quintic" (minimum jerk, the default)
+or "late" (`_late_step`: slow start, most of the motion at the end, a short stop)."""
+
+LATE_PROFILE_MN = (6, 60)
+"""(m, n) of the "late" profile: r'(u) ∝ u^m (1 − u^n)². Its speed peaks near u = 0.96
+at ~5.4 / duration (the quintic's: 1.875 at u = 0.5) and falls to zero over the last
+~1/n of the transition (C² at both ends, like the quintic): a follower τ late is then
+behind by ~speed·τ at the end instead of ~10 (τ/T)³."""
+
+
+def _late_step(t: np.ndarray, t0: float, duration: float, mn=LATE_PROFILE_MN):
+    """The "late" profile r, r', r'' over [t0, t0 + duration]: r'(u) = C u^m (1 − u^n)²,
+    C normalizing r(1) = 1 (closed form: r is a polynomial)."""
+    if duration <= 0:
+        return _smoothstep(t, t0, duration)
+    m, n = mn
+    e = (m + 1, m + n + 1, m + 2 * n + 1)
+    C = 1.0 / (1 / e[0] - 2 / e[1] + 1 / e[2])
+    u = np.clip((t - t0) / duration, 0.0, 1.0)
+    inside = (t > t0) & (t < t0 + duration)
+    r = C * (u ** e[0] / e[0] - 2 * u ** e[1] / e[1] + u ** e[2] / e[2])
+    dr = np.where(inside, C * u**m * (1 - u**n) ** 2 / duration, 0.0)
+    d2 = m * u ** (m - 1) * (1 - u**n) ** 2 - 2 * n * u ** (m + n - 1) * (1 - u**n)
+    ddr = np.where(inside, C * d2 / duration**2, 0.0)
+    return r, dr, ddr
+
+
 def _finite(name: str, x) -> np.ndarray:
     a = np.asarray(x, dtype=np.float64)
     if not np.isfinite(a).all():
@@ -291,6 +319,11 @@ class ShiftSchedule(Schedule):
     a pitch-mode speed dither supplies the thrust the slowed rotors lose."""
     dither_hz: float = 20.0
     """dither_hz: frequency of the momentum-neutral dither [Hz]."""
+    profile: str = "quintic"
+    """profile: how the shift moves along the transition (SHIFT_PROFILES): "quintic" or
+    "late" (most of the motion at the end, so a speaker that follows the drone's shift late
+    is behind by ~speed·latency when the transition ends; the dither is unchanged, so the
+    net impulse is still zero, only its timing within the transition differs)."""
     duck: float = 0.0
     """duck: fraction in [0, 1] by which the base's modulation is scaled down during the
     transition, by q(t) = 1 - duck e(u) with the dither's envelope e = 4u(1-u) (so fully at
@@ -306,6 +339,8 @@ class ShiftSchedule(Schedule):
             raise ValueError("shift dither_hz must be positive")
         if not (np.isfinite(self.duck) and 0.0 <= self.duck <= 1.0):
             raise ValueError(f"shift duck must be in [0, 1], got {self.duck}")
+        if self.profile not in SHIFT_PROFILES:
+            raise ValueError(f"shift profile must be one of {SHIFT_PROFILES}, got {self.profile!r}")
         for name in ("j", "t0", "fs"):
             _finite(f"shift {name}", getattr(self, name))
         if self.fs <= 0:
@@ -386,16 +421,22 @@ class ShiftSchedule(Schedule):
             return b.rate(t) + dr * g0 + r * g1
         return b.accel(t) + ddr * g0 + 2 * dr * g1 + r * self._g(t, b.accel)
 
+    def _step(self, t: np.ndarray):
+        """The transition's r, r', r'' (`profile`)."""
+        if self.profile == "late":
+            return _late_step(t, self.t0, self.duration)
+        return _smoothstep(t, self.t0, self.duration)
+
     def phase(self, t) -> np.ndarray:
         t = _times(t)
-        r, dr, ddr = _smoothstep(t, self.t0, self.duration)
+        r, dr, ddr = self._step(t)
         q, _, _ = self._duck(t)
         m = self._pattern(t, r, dr, ddr, 0)
         return q * m + r * self.delta + self._dither(t, 0)
 
     def rate(self, t) -> np.ndarray:
         t = _times(t)
-        r, dr, ddr = _smoothstep(t, self.t0, self.duration)
+        r, dr, ddr = self._step(t)
         q, q1, _ = self._duck(t)
         m0 = self._pattern(t, r, dr, ddr, 0) if self.duck > 0 else 0.0
         m1 = self._pattern(t, r, dr, ddr, 1)
@@ -403,7 +444,7 @@ class ShiftSchedule(Schedule):
 
     def accel(self, t) -> np.ndarray:
         t = _times(t)
-        r, dr, ddr = _smoothstep(t, self.t0, self.duration)
+        r, dr, ddr = self._step(t)
         q, q1, q2 = self._duck(t)
         m2 = self._pattern(t, r, dr, ddr, 2)
         if self.duck > 0:
@@ -424,6 +465,7 @@ class ShiftSchedule(Schedule):
             "neutral": self.neutral,
             "dither_hz": self.dither_hz,
             "duck": self.duck,
+            "profile": self.profile,
         }
 
     @property
@@ -626,6 +668,7 @@ def schedule_from_dict(d: dict) -> Schedule:
                 neutral=bool(d.get("neutral", False)),
                 dither_hz=float(d.get("dither_hz", 20.0)),
                 duck=float(d.get("duck", 0.0)),
+                profile=str(d.get("profile", "quintic")),
             )
         if kind == "ramp":
             return RampSchedule(
