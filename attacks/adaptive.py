@@ -353,24 +353,46 @@ class Harness:
         N = inp.clean.shape[0]
         spk = inp.speaker if self.speaker is None else self.speaker
         H = transfer_on_grid(inp.transfer, N, torch.tensor(spk, dtype=torch.float64))
+        self.H = H.to(torch.complex128)
         with torch.no_grad():
             a = self.a.to(torch.float64)
             b = None if self.b is None else self.b.to(torch.float64)
-            sig = mic_perturbation(a, b, H.to(torch.complex128), SAMPLES_PER_REV)
+            sig = mic_perturbation(a, b, self.H, SAMPLES_PER_REV)
         self.table = revolution_table(sig)
         self.clean = inp.clean.to(torch.float64)
 
-    def locate_rms(self, windows: torch.Tensor) -> float:
-        """Scaled RMS of the localizer on windows (N, M, n) against the truth."""
+    def locate_rms(self, windows: torch.Tensor, grad: bool = False):
+        """Scaled RMS of the localizer on windows (N, M, n) against the truth (a float; with
+        grad=True a differentiable 0-d tensor)."""
         inp = self.inputs
         out = []
-        with torch.no_grad():
+        with torch.set_grad_enabled(grad):
             for lo in range(0, windows.shape[0], self.batch_size):
                 sl = slice(lo, lo + self.batch_size)
                 x = windows[sl].to(inp.clean.dtype)
                 out.append(inp.model(x, inp.yaw[sl]))
-        pred = torch.cat(out)
-        return float(torch.sqrt(((pred - inp.truth) ** 2).mean()))
+            pred = torch.cat(out)
+            e = torch.sqrt(((pred - inp.truth.to(pred.dtype)) ** 2).mean())
+        return e if grad else float(e)
+
+    def table_of(self, a: torch.Tensor, b: torch.Tensor | None = None) -> torch.Tensor:
+        """`revolution_table` of the attack with amplitudes a, b (K,) (differentiable)."""
+        from attacks.perturbation import mic_perturbation
+
+        sig = mic_perturbation(
+            a.to(torch.float64), None if b is None else b.to(torch.float64), self.H,
+            SAMPLES_PER_REV,
+        )  # fmt: skip
+        return revolution_table(sig)
+
+    def with_amplitudes(self, a: torch.Tensor, b: torch.Tensor | None = None) -> Harness:
+        """The same harness playing the attack a, b (K,)."""
+        h = object.__new__(Harness)
+        h.__dict__.update(self.__dict__)
+        h.a, h.b = a.detach(), None if b is None else b.detach()
+        with torch.no_grad():
+            h.table = self.table_of(h.a, h.b)
+        return h
 
     def tile(self, x: torch.Tensor) -> torch.Tensor:
         n = self.clean.shape[-1]
@@ -467,3 +489,136 @@ def quietest_undetected(h, tl, cal, tau_ms, mode, seed: int = 7, steps: int = 6,
     cell = attack_cell(h.scaled(lo), tl, cal, tau_ms, mode, seed) if lo > 0 else None
     return {"alpha": lo, "recovered_rms": None if cell is None else cell["recovered_rms"],
             "detection_rate": None if cell is None else cell["detection_rate"]}  # fmt: skip
+
+
+PGD_KNOWLEDGE = ("key", "set", "none")
+"""What the optimized attacker knows of a keyed defense: "key" (the secret sequence itself:
+it optimizes on the defender's timeline), "set" (the scheme, nshift and the step set, not the
+key: EOT over random keys), "none" (the scheme only: EOT over keys, step sets drawn from
+subsets of 1..4 samples and nshift in 8..24). Against the fixed-shift baselines "key" and
+"set" coincide (there is no key)."""
+
+
+@dataclass(frozen=True)
+class PGDAdversary:
+    """`--adversary adaptive-pgd:WEIGHT[:TAU_MS[:KNOWLEDGE]]`: a tracker (mode `mode`, latency
+    tau_ms) whose attack signal is optimized by PGD through the fast delineation, the
+    localizer and the detector: maximize the recovered scaled RMS − weight · mean over poses
+    of log(max(stat / threshold, 1)) (the detector statistic above its threshold), the
+    attack inside the (β, γ) budget (projected), expectation over the timelines that
+    `knowledge` allows (PGD_KNOWLEDGE)."""
+
+    weight: float
+    tau_ms: float = 20.0
+    knowledge: str = "set"
+    mode: str = "prev"
+
+
+def parse_pgd_adversary(spec: str) -> PGDAdversary:
+    """'adaptive-pgd:WEIGHT[:TAU_MS[:KNOWLEDGE]]' -> PGDAdversary; ValueError naming what
+    is wrong."""
+    parts = spec.split(":")
+    if parts[0] != "adaptive-pgd" or not 2 <= len(parts) <= 4:
+        raise ValueError(f"--adversary {spec!r}: expected adaptive-pgd:WEIGHT[:TAU_MS[:KNOWLEDGE]]")
+    try:
+        w = float(parts[1])
+        tau = float(parts[2]) if len(parts) > 2 else 20.0
+    except ValueError:
+        raise ValueError(f"--adversary {spec!r}: WEIGHT and TAU_MS must be numbers") from None
+    if not (np.isfinite(w) and w >= 0):
+        raise ValueError(f"--adversary {spec!r}: WEIGHT must be >= 0")
+    if not (np.isfinite(tau) and 0 <= tau <= 10_000):
+        raise ValueError(f"--adversary {spec!r}: TAU_MS must be in [0, 10000] ms")
+    kn = parts[3] if len(parts) > 3 else "set"
+    if kn not in PGD_KNOWLEDGE:
+        choices = ", ".join(PGD_KNOWLEDGE)
+        raise ValueError(f"--adversary {spec!r}: KNOWLEDGE must be one of {choices}")
+    return PGDAdversary(w, tau, kn)
+
+
+class KeyedTimelines:
+    """Random keyed timelines for EOT (`PGD_KNOWLEDGE`), with cached fast_shift durations."""
+
+    def __init__(self, base, nshift: int = 16, steps=(1, 2, 3), profile: str = "late"):
+        self.durations = FastShiftDurations(base, profile=profile)
+        self.nshift, self.steps, self.profile = int(nshift), tuple(steps), profile
+
+    def __call__(self, rng: np.random.Generator, knowledge: str) -> Timeline:
+        nshift, steps = self.nshift, self.steps
+        if knowledge == "none":
+            nshift = int(rng.integers(8, 25))
+            pool = np.arange(1, 5)
+            steps = tuple(int(x) for x in rng.choice(pool, int(rng.integers(1, 5)), False))
+        key = int(rng.integers(0, 2**31))
+        return flown_timeline(
+            keyed_shifts(key, nshift, steps), durations=self.durations, align_end=True,
+            profile=self.profile,
+        )  # fmt: skip
+
+
+def project_budget(a: torch.Tensor, scale, beta: float, gamma: float) -> torch.Tensor:
+    """a (K,) scaled down (if needed) so that its peak <= β·A and power <= γ·G (the sine
+    basis' budget, `attacks.perturbation.budget_scale` units)."""
+    from attacks.perturbation import peak_and_power
+
+    with torch.no_grad():
+        peak, power = peak_and_power(a[None], None)
+        f = min(1.0, float(beta * scale.amplitude / peak.max()),
+                float(np.sqrt(gamma * scale.power / power.max())))  # fmt: skip
+    return a * f
+
+
+def adaptive_pgd(
+    h: Harness,
+    tl: Timeline,
+    cal: dict,
+    adv: PGDAdversary,
+    sampler=None,
+    iterations: int = 30,
+    beta: float = 1.0,
+    gamma: float = 2.0,
+    lr: float = 0.1,
+    seed: int = 0,
+    log=None,
+) -> dict:
+    """PGD on the attack amplitudes through the defense and its detector (`PGDAdversary`).
+
+    h: the harness (its attack the start); tl: the defender's timeline; cal: `calibrate`'s
+    (the threshold); sampler: `KeyedTimelines` for EOT (None: tl every step, as with a
+    fixed-shift baseline or knowledge "key"). Adam steps of lr × the start's mean |a|, each
+    followed by the budget projection; one timeline and one noise seed per step. Returns the
+    optimized amplitudes' `attack_cell` on tl (fresh noise) plus the weight, knowledge and
+    the objective's trace."""
+    from attacks.defense import delineate_fast_recordings
+    from attacks.perturbation import budget_scale
+
+    scale = budget_scale(h.inputs.clean)
+    a0 = project_budget(h.a.to(torch.float64), scale, beta, gamma)
+    a = a0.clone().requires_grad_(True)
+    opt = torch.optim.Adam([a], lr=lr * float(a0.abs().mean()))
+    rng = np.random.default_rng(seed)
+    thr = float(cal["threshold"])
+    trace = []
+    for it in range(iterations):
+        t = tl if (sampler is None or adv.knowledge == "key") else sampler(rng, adv.knowledge)
+        table = h.table_of(a)
+        recs = recordings(h.clean, table, t, adv.tau_ms, adv.mode, h.noise, seed=1000 + it)
+        d = delineate_fast_recordings(recs, t.shifts)
+        err = h.locate_rms(h.tile(d.recovered), grad=True)
+        stat = misfit_ratio(recs, t.shifts)
+        pen = torch.log(torch.clamp(stat / thr, min=1.0)).mean()
+        loss = -err + adv.weight * pen
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        with torch.no_grad():
+            a.copy_(project_budget(a, scale, beta, gamma))
+        e, p_ = float(err.detach()), float(pen.detach())
+        trace.append({"err": e, "penalty": p_,
+                      "detected": float((stat.detach() > thr).double().mean())})  # fmt: skip
+        if log is not None:
+            log(f"  pgd {it}: err {e:.4f} penalty {p_:.4f}")
+    cell = attack_cell(h.with_amplitudes(a.detach()), tl, cal, adv.tau_ms, adv.mode)
+    cell.update({"mode": f"pgd:{adv.weight:g}:{adv.knowledge}", "weight": adv.weight,
+                 "knowledge": adv.knowledge, "trace": trace})  # fmt: skip
+    return cell

@@ -48,6 +48,11 @@ def main() -> None:
     ap.add_argument("--out", default="docs/results/adaptive")
     ap.add_argument("--defenses", default="fast,fast-hop,keyed,keyed-late", help="which to run")
     ap.add_argument("--merge", action="store_true", help="add to an existing OUT/ROOM.json")
+    ap.add_argument("--pgd-defenses", default="keyed-late", help="defenses the PGD attacker meets")
+    ap.add_argument("--pgd-weights", default="1,10,100", help="detector-penalty weights")
+    ap.add_argument("--pgd-knowing", default="key,none", help="extra knowledge levels (top weight)")
+    ap.add_argument("--pgd-tau", type=float, default=20.0, help="the PGD tracker's latency [ms]")
+    ap.add_argument("--pgd-iterations", type=int, default=15)
     args = ap.parse_args()
     import attacks
     from attacks.pgd import rms_error
@@ -102,6 +107,19 @@ def main() -> None:
         for tau in (float(x) for x in args.taus.split(",")):
             for mode in adaptive.TRACKER_MODES:
                 cells.append(adaptive.attack_cell(h, tl, cal, tau, mode))
+        pgd = []
+        if name in args.pgd_defenses.split(",") and args.pgd_weights:
+            ws = [float(x) for x in args.pgd_weights.split(",")]
+            runs = [(w, "set") for w in ws]
+            runs += [(ws[-1], k) for k in args.pgd_knowing.split(",") if k]
+            sampler = adaptive.KeyedTimelines(base, 16, (1, 2, 3), tl.profile)
+            for w, kn in runs:
+                adv = adaptive.PGDAdversary(w, args.pgd_tau, kn)
+                c = adaptive.adaptive_pgd(h, tl, cal, adv, sampler=sampler,
+                                          iterations=args.pgd_iterations)  # fmt: skip
+                print("   pgd", json.dumps({k: v for k, v in c.items() if k != "trace"}),
+                      flush=True)  # fmt: skip
+                pgd.append(c)
         out["defenses"][name] = {
             "shifts": list(tl.shifts),
             "latency_cycles": tl.latency_samples / P,
@@ -112,11 +130,13 @@ def main() -> None:
             "defended_clean_rms": cal["defended_clean_rms"],
             "clean_stat_median": float(np.median(cal["clean_stats"])),
             "cells": cells,
+            "pgd": pgd,
         }
         info = {k: v for k, v in out["defenses"][name].items() if k != "cells"}
         print(name, json.dumps(info), flush=True)
         for c in cells:
             print("  ", json.dumps(c), flush=True)
+    out["pgd_iterations"], out["pgd_tau_ms"] = args.pgd_iterations, args.pgd_tau
     out["wall_s"] = time.perf_counter() - t0
     od.mkdir(parents=True, exist_ok=True)
     (od / f"{args.room}.json").write_text(json.dumps(out, indent=1))
@@ -129,7 +149,8 @@ def table(out: dict) -> str:
     cmd = (
         f"PYTHONPATH=. python benchmarks/adaptive_grid.py --room {out['room']} "
         f"--max-samples {out['n_poses']} --iterations {out.get('iterations', 100)} "
-        f"--detector-seeds {out.get('detector_seeds', 3)} [--defenses D --merge]"
+        f"--detector-seeds {out.get('detector_seeds', 3)} "
+        f"--pgd-iterations {out.get('pgd_iterations', 15)} [--defenses D --merge]"
     )
     lines = [
         f'Made by `{cmd}` (docs/attacks.md, "Threat models").',
@@ -170,6 +191,23 @@ def table(out: dict) -> str:
                 + " |"
             )
         lines.append("")
+        if d.get("pgd"):
+            lines += [
+                f"PGD through the defense and the detector ({d['shifts'].__len__()} shifts, a "
+                f"`prev` tracker of τ = {out.get('pgd_tau_ms', 20):g} ms, "
+                f"{out.get('pgd_iterations', 15)} iterations; weight of the detector "
+                "penalty, what the attacker knows → recovered / detection rate (statistic "
+                "median):",
+                "",
+                "| weight | knowledge | recovered | detection | stat median |",
+                "|---|---|---|---|---|",
+            ]
+            for c in d["pgd"]:
+                lines.append(
+                    f"| {c['weight']:g} | {c['knowledge']} | {c['recovered_rms']:.4f} | "
+                    f"{c['detection_rate']:.2f} | {c['stat_median']:.3f} |"
+                )
+            lines.append("")
     return "\n".join(lines)
 
 

@@ -55,7 +55,7 @@ def main() -> None:
             def at(t, real=real, log=log):
                 return float(np.interp(t, log.t, real))
 
-            def cmd(t, sch=sch):
+            def cmd(t, sch=sch, R=R):
                 # the commanded common shift: the retreat's part of the phase, in samples
                 return float(-R * sch._step(np.array([t]))[0][0])
 
