@@ -620,5 +620,6 @@ def adaptive_pgd(
             log(f"  pgd {it}: err {e:.4f} penalty {p_:.4f}")
     cell = attack_cell(h.with_amplitudes(a.detach()), tl, cal, adv.tau_ms, adv.mode)
     cell.update({"mode": f"pgd:{adv.weight:g}:{adv.knowledge}", "weight": adv.weight,
-                 "knowledge": adv.knowledge, "trace": trace})  # fmt: skip
+                 "knowledge": adv.knowledge, "trace": trace,
+                 "amplitudes": a.detach().clone()})  # fmt: skip
     return cell

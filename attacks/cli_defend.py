@@ -2,15 +2,20 @@
 
     dronesim defend --attack DIR --method paper|fast|keyed --out DIR
         [--nshift 4] [--attacker steady|synchronized] [--verify 1]
-        [--adversary steady|synchronized|tracker:TAU_MS[:prev|keep|mute]] [--key K]
+        [--adversary steady|synchronized|tracker:TAU_MS[:prev|keep|mute]
+                     |adaptive-pgd:WEIGHT[:TAU_MS[:key|set|none]]] [--key K]
+        [--transition late|quintic]
 
 With `--adversary` or `--method keyed` the attack is played by an attacker who listens
 (`attacks.adaptive`): the shifts on the flight core's timeline (transition times included),
 1 % microphone noise (`--mic-noise`), the misfit detector calibrated on clean flights at
 `--fpr`; summary.json then also has detection_rate, threshold, the ROC and the latency in
 seconds. `keyed`: a secret (`--key`) sequence of `--nshift` (default 16 for it) small
-retreats, each the fastest feasible (`dronesim.feasibility.fast_shift`), ending where its
-recording starts.
+retreats, each the fastest feasible (`dronesim.feasibility.fast_shift`, along the
+`--transition` profile: "late" by default, most of the retreat at its end), ending where its
+recording starts. `adaptive-pgd`: a `prev` tracker of latency TAU_MS (default 20) whose signal
+is optimized (`--iterations` steps) through the delineation, the localizer and the detector
+(penalty WEIGHT), by expectation over the keys it does not know (`attacks.adaptive.PGD_KNOWLEDGE`).
 
 Rebuilds the attack's test split (DIR/inputs.json), plays its perturbation from its speaker
 position, delineates and localizes. Writes OUT/summary.json (recovered_rms, clean_rms,
@@ -58,8 +63,15 @@ def add_arguments(p) -> None:
     p.add_argument(
         "--adversary",
         default=None,
-        help="steady | synchronized | tracker:TAU_MS[:prev|keep|mute] (attacks.adaptive): "
-        "an attacker who listens, on the flown timeline with microphone noise",
+        help="steady | synchronized | tracker:TAU_MS[:prev|keep|mute] | "
+        "adaptive-pgd:WEIGHT[:TAU_MS[:key|set|none]] (attacks.adaptive): an attacker who "
+        "listens, on the flown timeline with microphone noise",
+    )
+    p.add_argument(
+        "--transition",
+        choices=("late", "quintic"),
+        default="late",
+        help="keyed: the shift's path along each transition (dronesim.schedule.SHIFT_PROFILES)",
     )
     p.add_argument("--key", type=int, default=1, help="secret seed of the keyed sequence")
     p.add_argument("--mic-noise", type=float, default=0.01, help="noise std / clean std")
@@ -126,9 +138,15 @@ def run(args) -> int:
         from attacks import adaptive
 
         try:
-            tau, mode = adaptive.parse_adversary(args.adversary or "steady")
+            spec = args.adversary or "steady"
+            if spec.startswith("adaptive-pgd"):
+                tau, mode = adaptive.parse_pgd_adversary(spec), "pgd"
+            else:
+                tau, mode = adaptive.parse_adversary(spec)
         except ValueError as exc:
             raise UserError(str(exc)) from None
+        if mode == "pgd" and args.iterations < 1:
+            raise UserError(f"--iterations must be >= 1, got {args.iterations}")
         if args.method == "paper":
             raise UserError("--adversary needs --method fast or keyed (Alg. 1 takes 23 min)")
         if not (0 < args.fpr < 1):
@@ -188,16 +206,26 @@ def run_adaptive(args, inputs, a, b, speaker, meta, tau, mode, nshift) -> dict:
         None if b is None else b.reshape(-1, b.shape[-1])[0],
         noise=args.mic_noise, batch_size=args.batch_size, speaker=speaker,
     )  # fmt: skip
+    sampler = None
     if args.method == "keyed":
+        prof = getattr(args, "transition", "late")
         base = load_localizer(meta["model"], room=meta["room"]).modulation_schedule()
+        sampler = adaptive.KeyedTimelines(base, nshift, profile=prof)
         tl = adaptive.flown_timeline(
-            adaptive.keyed_shifts(args.key, nshift),
-            durations=adaptive.FastShiftDurations(base),
-            align_end=True,
-        )
+            adaptive.keyed_shifts(args.key, nshift), durations=sampler.durations,
+            align_end=True, profile=prof,
+        )  # fmt: skip
     else:
         tl = adaptive.flown_timeline(choose_shifts(nshift, P, args.seed))
     cal = adaptive.calibrate(h, tl, nseed=args.detector_seeds, fpr=args.fpr)
+    pgd = None
+    if mode == "pgd":
+        # the optimized tracker: its signal replaces the stored attack's
+        pgd = adaptive.adaptive_pgd(
+            h, tl, cal, tau, sampler=sampler, iterations=args.iterations, seed=args.seed
+        )
+        h = h.with_amplitudes(pgd["amplitudes"])
+        tau, mode = tau.tau_ms, tau.mode
     r = h.run(tl, tau, mode, seed=args.seed + 7)
     fpr, tpr = adaptive.roc(cal["clean_stats"], r["stat"])
     s = {
@@ -218,7 +246,10 @@ def run_adaptive(args, inputs, a, b, speaker, meta, tau, mode, nshift) -> dict:
         "longest_transition_s": max((e - s_) / FS for s_, e in tl.trans),
         "ls_condition": adaptive.ls_condition(tl.shifts),
         "mic_noise": args.mic_noise,
+        "transition": tl.profile,
     }
+    if pgd is not None:
+        s["pgd"] = {k: v for k, v in pgd.items() if k != "amplitudes"}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out / "summary.json", s)

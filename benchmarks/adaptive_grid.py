@@ -53,6 +53,12 @@ def main() -> None:
     ap.add_argument("--pgd-knowing", default="key,none", help="extra knowledge levels (top weight)")
     ap.add_argument("--pgd-tau", type=float, default=20.0, help="the PGD tracker's latency [ms]")
     ap.add_argument("--pgd-iterations", type=int, default=15)
+    ap.add_argument(
+        "--quietest-only",
+        action="store_true",
+        help="with --merge: only add the loudest undetected scale of the stored attack and "
+        "PGD results on the --pgd-defenses (no tracker or PGD runs)",
+    )
     args = ap.parse_args()
     import attacks
     from attacks.pgd import rms_error
@@ -100,7 +106,7 @@ def main() -> None:
            "noise": h.noise, "defenses": {}}  # fmt: skip
     if prev is not None:
         out["defenses"] = prev["defenses"]
-    for name in args.defenses.split(","):
+    for name in [] if args.quietest_only else args.defenses.split(","):
         tl = defenses[name]
         cal = adaptive.calibrate(h, tl, nseed=args.detector_seeds)
         cells = [adaptive.attack_cell(h, tl, cal, None, "prev")]
@@ -117,10 +123,13 @@ def main() -> None:
                 adv = adaptive.PGDAdversary(w, args.pgd_tau, kn)
                 c = adaptive.adaptive_pgd(h, tl, cal, adv, sampler=sampler,
                                           iterations=args.pgd_iterations)  # fmt: skip
-                print("   pgd", json.dumps({k: v for k, v in c.items() if k != "trace"}),
-                      flush=True)  # fmt: skip
+                c["amplitudes"] = c["amplitudes"].tolist()
+                show = {k: v for k, v in c.items() if k not in ("trace", "amplitudes")}
+                print("   pgd", json.dumps(show), flush=True)
                 pgd.append(c)
+        q = quietest(h, tl, cal, pgd, args.pgd_tau) if name in args.pgd_defenses else []
         out["defenses"][name] = {
+            "quietest": q,
             "shifts": list(tl.shifts),
             "latency_cycles": tl.latency_samples / P,
             "latency_s": tl.latency_samples / FS,
@@ -136,6 +145,11 @@ def main() -> None:
         print(name, json.dumps(info), flush=True)
         for c in cells:
             print("  ", json.dumps(c), flush=True)
+    if args.quietest_only:
+        for name in args.pgd_defenses.split(","):
+            tl, d = defenses[name], out["defenses"][name]
+            cal = adaptive.calibrate(h, tl, nseed=args.detector_seeds)
+            d["quietest"] = quietest(h, tl, cal, d.get("pgd", []), args.pgd_tau)
     out["pgd_iterations"], out["pgd_tau_ms"] = args.pgd_iterations, args.pgd_tau
     out["wall_s"] = time.perf_counter() - t0
     od.mkdir(parents=True, exist_ok=True)
@@ -143,6 +157,19 @@ def main() -> None:
     (od / f"{args.room}.md").write_text(table(out))
     plot(out, od / f"{args.room}.png")
     print(table(out))
+
+
+def quietest(h, tl, cal, pgd, tau) -> list:
+    """The detector as a one-dimensional penalty: the loudest scale of the plain attack and
+    of each PGD result whose detection rate (a `prev` tracker τ late) stays <= 1 %, and the
+    recovered error it then reaches (`adaptive.quietest_undetected`)."""
+    rows = [{"what": "attack", **adaptive.quietest_undetected(h, tl, cal, tau, "prev")}]
+    for c in pgd:
+        hp = h.with_amplitudes(torch.tensor(c["amplitudes"], dtype=torch.float64))
+        rows.append({"what": c["mode"], **adaptive.quietest_undetected(hp, tl, cal, tau, "prev")})
+    for r in rows:
+        print("   quietest", json.dumps(r), flush=True)
+    return rows
 
 
 def table(out: dict) -> str:
@@ -207,6 +234,19 @@ def table(out: dict) -> str:
                     f"| {c['weight']:g} | {c['knowledge']} | {c['recovered_rms']:.4f} | "
                     f"{c['detection_rate']:.2f} | {c['stat_median']:.3f} |"
                 )
+            lines.append("")
+        if d.get("quietest"):
+            lines += [
+                "The loudest undetected scale α (detection ≤ 1 %) of each signal, the same "
+                "tracker, and the recovered error it reaches:",
+                "",
+                "| signal | α | recovered | detection |",
+                "|---|---|---|---|",
+            ]
+            for r in d["quietest"]:
+                rec = "—" if r["recovered_rms"] is None else f"{r['recovered_rms']:.4f}"
+                det = "—" if r["detection_rate"] is None else f"{r['detection_rate']:.2f}"
+                lines.append(f"| {r['what']} | {r['alpha']:.3f} | {rec} | {det} |")
             lines.append("")
     return "\n".join(lines)
 

@@ -164,7 +164,9 @@ def test_defend_cli_adaptive_path_and_bad_adversaries(harness, tmp_path, capsys)
     (att / "summary.json").write_text(json.dumps({"speaker": [2.5, 2.5, 0.3]}))
     from dronesim.cli import main
 
-    for bad, what in (("tracker:x", "TAU_MS"), ("tracker:5:loud", "MODE"), ("bogus", "expected")):
+    bads = (("tracker:x", "TAU_MS"), ("tracker:5:loud", "MODE"), ("bogus", "expected"),
+            ("adaptive-pgd:1:5:all", "KNOWLEDGE"))  # fmt: skip
+    for bad, what in bads:
         argv = ["defend", "--attack", str(att), "--method", "fast", "--adversary", bad,
                 "--out", str(tmp_path / "o")]  # fmt: skip
         assert main(argv) == 2
@@ -173,3 +175,129 @@ def test_defend_cli_adaptive_path_and_bad_adversaries(harness, tmp_path, capsys)
     assert main(["defend", "--attack", str(att), "--method", "paper", "--adversary", "steady",
                  "--out", str(tmp_path / "o")]) == 2  # fmt: skip
     assert "--method fast or keyed" in capsys.readouterr().err
+
+
+def test_late_profile_is_feasible_and_leaves_a_late_follower_behind():
+    # The "late" shift profile: r(0) = 0, r(1) = 1, r' and r'' its derivatives (finite
+    # differences), C² at both ends; fast_shift along it passes the same analytic limits at
+    # the quintic's duration (the dither's kink, not the path, limits short retreats); a
+    # follower 20 ms late is behind by > 0.2 R when the transition ends (quintic: < 0.01 R).
+    from dronesim.feasibility import check_analytic, fast_shift
+    from dronesim.schedule import SineSchedule, _late_step, _smoothstep, default_sine_amplitudes
+
+    t = np.linspace(0.0, 1.0, 200_001)
+    r, dr, ddr = _late_step(t, 0.0, 1.0)
+    assert r[0] == 0 and abs(r[-1] - 1) < 1e-12 and np.all(np.diff(r) >= -1e-15)
+    assert np.abs(np.gradient(r, t) - dr)[1:-1].max() < 1e-4 * dr.max()
+    assert np.abs(np.gradient(dr, t) - ddr)[2:-2].max() < 1e-3 * np.abs(ddr).max()
+    assert dr[-2] < 1e-6 * dr.max() and abs(ddr[1]) < 1e-6 * np.abs(ddr).max()
+    base = SineSchedule(default_sine_amplitudes())
+    q = fast_shift(base, -2, t0=0.05)
+    late = fast_shift(base, -2, t0=0.05, profile="late")
+    assert late.profile == "late" and late.duration == q.duration
+    v = check_analytic(late, duration=late.t0 + late.duration + 0.05)
+    assert all(x.limit == "thrust_ripple" for x in v.violations)
+    T = q.duration
+    x = np.array([1 - 0.02 / T])
+    assert 1 - _late_step(x, 0.0, 1.0)[0][0] > 0.2 > 100 * (1 - _smoothstep(x, 0.0, 1.0)[0][0])
+    # the timeline follows the same path; a round trip through the schedule's JSON keeps it
+    from dronesim.schedule import schedule_from_dict
+
+    assert schedule_from_dict(late.to_dict()).profile == "late"
+    tl = adaptive.flown_timeline((0, -2), durations=lambda R: T, align_end=True, profile="late")
+    a, b = tl.trans[1]
+    n = np.linspace(a, b, 7)
+    assert np.allclose(tl.shift_at(n), -2 * _late_step(n, a, b - a)[0])
+    with pytest.raises(ValueError, match="profile"):
+        base.shifted(-2, neutral=True, profile="bogus")
+
+
+def test_late_profile_detects_a_20ms_prev_tracker():
+    # Synthetic drone and speaker (as in the FPR test), 8 keyed-like retreats of 2 samples,
+    # 0.3 s each, ending where their recordings start: a `prev` tracker 20 ms late passes
+    # the quintic timeline (it is 0.006 samples behind at the end) and is flagged on every
+    # pose of the late one.
+    rng = np.random.default_rng(1)
+    F = P // 2 + 1
+    spec = rng.standard_normal((100, 2, F)) + 1j * rng.standard_normal((100, 2, F))
+    clean = torch.fft.irfft(torch.tensor(spec / np.arange(1, P // 2 + 2) ** 0.5), n=P)
+    k = adaptive.speaker_bins()
+    S = np.zeros((100, 2, F), complex)
+    S[..., k] = rng.standard_normal((100, 2, k.size))
+    sig = torch.fft.irfft(torch.tensor(S), n=P)
+    table = adaptive.revolution_table(sig * (0.3 * clean.std() / sig.std()))
+    seq = tuple(-2 * i for i in range(8))
+    rate = {}
+    for prof in ("quintic", "late"):
+        tl = adaptive.flown_timeline(seq, durations=lambda R: 0.3, align_end=True, profile=prof)
+        c = [adaptive.recordings(clean, None, tl, noise=0.01, seed=s) for s in range(2)]
+        thr = adaptive.threshold_at(
+            np.concatenate([adaptive.misfit_ratio(x, tl.shifts).numpy() for x in c]), 0.01
+        )
+        att = adaptive.recordings(clean, table, tl, tau_ms=20.0, mode="prev", noise=0.01, seed=9)
+        rate[prof] = (adaptive.misfit_ratio(att, tl.shifts).numpy() > thr).mean()
+    assert rate["quintic"] <= 0.05 and rate["late"] >= 0.99
+
+
+def test_pgd_adversary_spec_parsing():
+    adv = adaptive.parse_pgd_adversary("adaptive-pgd:10")
+    assert (adv.weight, adv.tau_ms, adv.knowledge, adv.mode) == (10.0, 20.0, "set", "prev")
+    adv = adaptive.parse_pgd_adversary("adaptive-pgd:0.5:100:none")
+    assert (adv.weight, adv.tau_ms, adv.knowledge) == (0.5, 100.0, "none")
+    for bad, what in (("adaptive-pgd", "expected"), ("adaptive-pgd:x", "numbers"),
+                      ("adaptive-pgd:-1", "WEIGHT"), ("adaptive-pgd:1:5:all", "KNOWLEDGE"),
+                      ("adaptive-pgd:1:-3", "TAU_MS")):  # fmt: skip
+        with pytest.raises(ValueError, match=what):
+            adaptive.parse_pgd_adversary(bad)
+
+
+def test_pgd_through_the_detector_on_the_real_localizer(harness):
+    # PGD through the delineation, the shipped localizer and the detector (4 poses, the
+    # baseline's 4 shifts as hops, 3 steps): the amplitudes move, stay inside the budget,
+    # the objective is finite; the gradient of the penalty points to a smaller statistic.
+    from attacks.perturbation import budget_scale, peak_and_power
+
+    h = adaptive.Harness(harness.inputs, harness.a, noise=0.01)
+    tl = adaptive.flown_timeline((0, 17, 86, 2899), durations=lambda R: 0.0, align_end=True)
+    cal = adaptive.calibrate(h, tl, nseed=1)
+    adv = adaptive.PGDAdversary(weight=1.0, tau_ms=20.0, knowledge="key")
+    c = adaptive.adaptive_pgd(h, tl, cal, adv, iterations=3, beta=1.0, gamma=2.0)
+    a = c["amplitudes"]
+    assert not torch.allclose(a, h.a.to(a.dtype))
+    scale = budget_scale(h.inputs.clean)
+    peak, power = peak_and_power(a[None], None)
+    assert float(peak.max()) <= scale.amplitude * (1 + 1e-9)
+    assert float(power.max()) <= 2 * scale.power * (1 + 1e-9)
+    assert len(c["trace"]) == 3 and all(np.isfinite(t["err"]) for t in c["trace"])
+    assert 0 <= c["detection_rate"] <= 1 and c["knowledge"] == "key"
+    # one step on the penalty alone lowers the statistic of a 20-ms tracker on these hops
+    x = h.a.to(torch.float64).clone().requires_grad_(True)
+    st = lambda v: adaptive.misfit_ratio(  # noqa: E731
+        adaptive.recordings(h.clean, h.table_of(v), tl, 20.0, "prev", 0.01, seed=3), tl.shifts
+    ).mean()
+    s0 = st(x)
+    s0.backward()
+    with torch.no_grad():
+        s1 = st(x - 0.05 * x.abs().mean() * x.grad.sign())
+    assert float(s1) < float(s0)
+
+
+def test_defend_cli_adaptive_pgd_path(harness, tmp_path):
+    # `dronesim defend --adversary adaptive-pgd:W:TAU:KNOWLEDGE` through run_adaptive on the
+    # real localizer (2 PGD steps): the optimized tracker is the one evaluated and recorded.
+    import argparse
+    import json
+
+    from attacks.cli_defend import run_adaptive
+
+    args = argparse.Namespace(
+        method="fast", adversary="adaptive-pgd:1:20:set", key=1, mic_noise=0.01, fpr=0.01,
+        detector_seeds=1, batch_size=32, seed=0, out=str(tmp_path / "d"), iterations=2,
+    )  # fmt: skip
+    adv = adaptive.parse_pgd_adversary(args.adversary)
+    spk = np.asarray(harness.inputs.speaker)
+    s = run_adaptive(args, harness.inputs, harness.a, None, spk, {}, adv, "pgd", 4)
+    disk = json.loads((tmp_path / "d" / "summary.json").read_text())
+    assert disk["pgd"]["weight"] == 1.0 and len(disk["pgd"]["trace"]) == 2
+    assert disk["recovered_rms"] == s["recovered_rms"] == s["pgd"]["recovered_rms"]
+    assert disk["pgd"]["detection_rate"] == s["detection_rate"]
