@@ -59,7 +59,16 @@ def main() -> None:
         help="with --merge: only add the loudest undetected scale of the stored attack and "
         "PGD results on the --pgd-defenses (no tracker or PGD runs)",
     )
+    ap.add_argument(
+        "--summary",
+        default=None,
+        help="ROOMS (comma-separated): print the cross-room summary table from OUT/ROOM.json",
+    )
     args = ap.parse_args()
+    if args.summary:
+        print(summary([json.loads((Path(args.out) / f"{r}.json").read_text())
+                       for r in args.summary.split(",")]))  # fmt: skip
+        return
     import attacks
     from attacks.pgd import rms_error
 
@@ -127,7 +136,8 @@ def main() -> None:
                 show = {k: v for k, v in c.items() if k not in ("trace", "amplitudes")}
                 print("   pgd", json.dumps(show), flush=True)
                 pgd.append(c)
-        q = quietest(h, tl, cal, pgd, args.pgd_tau) if name in args.pgd_defenses else []
+        on = name in args.pgd_defenses.split(",")
+        q = quietest(h, tl, cal, pgd, args.pgd_tau) if on else []
         out["defenses"][name] = {
             "quietest": q,
             "shifts": list(tl.shifts),
@@ -170,6 +180,36 @@ def quietest(h, tl, cal, pgd, tau) -> list:
     for r in rows:
         print("   quietest", json.dumps(r), flush=True)
     return rows
+
+
+def summary(outs: list) -> str:
+    """Cross-room markdown: per room the clean and attacked errors, and per defense the
+    defended clean error, latency, the worst detection rate over the trackers with τ >= 20
+    ms, the 20-ms `prev` tracker, the PGD attacker's best (highest recovered error among the
+    undetected, else the lowest detection rate) and the loudest undetected scale's error."""
+    lines = [
+        "| room | clean / attacked | defense | defended clean | latency [s] | worst TPR, "
+        "trackers τ ≥ 20 ms | prev 20 ms: recovered / TPR | PGD (τ 20 ms): lowest TPR "
+        "(its recovered) | loudest undetected: α → recovered |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for out in outs:
+        for name, d in out["defenses"].items():
+            late = [c for c in d["cells"][1:] if c["tau_ms"] >= 20]
+            p20 = next(c for c in d["cells"] if c["tau_ms"] == 20 and c["mode"] == "prev")
+            pg = min(d.get("pgd") or [{}], key=lambda c: c.get("detection_rate", 2))
+            pgs = (f"{pg['detection_rate']:.2f} ({pg['recovered_rms']:.4f}, {pg['mode']})"
+                   if pg else "—")  # fmt: skip
+            qs = [q for q in d.get("quietest") or [] if q["recovered_rms"] is not None]
+            qb = max(qs, key=lambda q: q["recovered_rms"]) if qs else None
+            qt = f"{qb['alpha']:.3f} → {qb['recovered_rms']:.4f} ({qb['what']})" if qb else "—"
+            lines.append(
+                f"| {out['room']} | {out['clean_rms']:.4f} / {out['attacked_rms_offline']:.4f} "
+                f"| {name} | {d['defended_clean_rms']:.4f} | {d['latency_s']:.2f} | "
+                f"{min(c['detection_rate'] for c in late):.2f} | {p20['recovered_rms']:.4f} / "
+                f"{p20['detection_rate']:.2f} | {pgs} | {qt} |"
+            )
+    return "\n".join(lines)
 
 
 def table(out: dict) -> str:
