@@ -564,7 +564,7 @@ def project_budget(a: torch.Tensor, scale, beta: float, gamma: float) -> torch.T
     with torch.no_grad():
         peak, power = peak_and_power(a[None], None)
         f = min(1.0, float(beta * scale.amplitude / peak.max()),
-                float(np.sqrt(gamma * scale.power / power.max())))  # fmt: skip
+                float(gamma * scale.power / power.max()) ** 0.5)  # fmt: skip
     return a * f
 
 

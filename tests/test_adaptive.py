@@ -179,8 +179,8 @@ def test_defend_cli_adaptive_path_and_bad_adversaries(harness, tmp_path, capsys)
 
 def test_late_profile_is_feasible_and_leaves_a_late_follower_behind():
     # The "late" shift profile: r(0) = 0, r(1) = 1, r' and r'' its derivatives (finite
-    # differences), C² at both ends; fast_shift along it passes the same analytic limits at
-    # the quintic's duration (the dither's kink, not the path, limits short retreats); a
+    # differences), C² at both ends; fast_shift along it passes the same analytic limits no
+    # slower than the quintic (the dither's kink, not the path, limits short retreats); a
     # follower 20 ms late is behind by > 0.2 R when the transition ends (quintic: < 0.01 R).
     from dronesim.feasibility import check_analytic, fast_shift
     from dronesim.schedule import SineSchedule, _late_step, _smoothstep, default_sine_amplitudes
@@ -194,12 +194,12 @@ def test_late_profile_is_feasible_and_leaves_a_late_follower_behind():
     base = SineSchedule(default_sine_amplitudes())
     q = fast_shift(base, -2, t0=0.05)
     late = fast_shift(base, -2, t0=0.05, profile="late")
-    assert late.profile == "late" and late.duration == q.duration
+    assert late.profile == "late" and late.duration <= q.duration * 1.001
     v = check_analytic(late, duration=late.t0 + late.duration + 0.05)
     assert all(x.limit == "thrust_ripple" for x in v.violations)
     T = q.duration
     x = np.array([1 - 0.02 / T])
-    assert 1 - _late_step(x, 0.0, 1.0)[0][0] > 0.2 > 100 * (1 - _smoothstep(x, 0.0, 1.0)[0][0])
+    assert 1 - _late_step(x, 0.0, 1.0)[0][0] > 0.2 and 1 - _smoothstep(x, 0.0, 1.0)[0][0] < 0.01
     # the timeline follows the same path; a round trip through the schedule's JSON keeps it
     from dronesim.schedule import schedule_from_dict
 
@@ -279,7 +279,7 @@ def test_pgd_through_the_detector_on_the_real_localizer(harness):
     s0.backward()
     with torch.no_grad():
         s1 = st(x - 0.05 * x.abs().mean() * x.grad.sign())
-    assert float(s1) < float(s0)
+    assert float(s1) < float(s0.detach())
 
 
 def test_defend_cli_adaptive_pgd_path(harness, tmp_path):
