@@ -64,7 +64,14 @@ def main() -> None:
         default=None,
         help="ROOMS (comma-separated): print the cross-room summary table from OUT/ROOM.json",
     )
+    ap.add_argument("--replot", default=None, help="ROOMS: redraw OUT/ROOM.png from OUT/ROOM.json")
     args = ap.parse_args()
+    if args.replot:
+        for r in args.replot.split(","):
+            plot(
+                json.loads((Path(args.out) / f"{r}.json").read_text()), Path(args.out) / f"{r}.png"
+            )
+        return
     if args.summary:
         print(summary([json.loads((Path(args.out) / f"{r}.json").read_text())
                        for r in args.summary.split(",")]))  # fmt: skip
@@ -305,6 +312,10 @@ def plot(out: dict, path: Path) -> None:
             ax[0].plot(x, [c["recovered_rms"] for c in cs], ls, color=col, marker="o",
                        label=f"{name} {mode}")  # fmt: skip
             ax[1].plot(x, [c["detection_rate"] for c in cs], ls, color=col, marker="o")
+        for c in d.get("pgd") or []:
+            lab = f"{name} PGD (weights, knowledge)" if c is d["pgd"][0] else None
+            ax[0].plot(c["tau_ms"], c["recovered_rms"], "*", color=col, ms=9, label=lab)
+            ax[1].plot(c["tau_ms"], c["detection_rate"], "*", color=col, ms=9)
     ax[0].axhline(out["clean_rms"], color="k", lw=0.8, label="clean")
     ax[0].axhline(out["clean_rms"] + 0.01, color="k", lw=0.8, ls="--", label="clean + 0.01")
     for a_ in ax:
