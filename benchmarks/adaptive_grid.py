@@ -10,7 +10,9 @@ universal PGD attack (β = 1, γ = 2, fixed speaker), 1 % microphone noise. Defe
 - fast-hop: the same shifts as instantaneous hops, each recording starting at its hop
   (not flyable; the idealization of an evaluation that ignores the flight);
 - keyed: `keyed_shifts(key, 16, steps (1, 2, 3))`, each transition `fast_shift` of the
-  model's modulation, ending where its recording starts (the race).
+  model's modulation, ending where its recording starts (the race);
+- keyed-late: the same with the "late" shift profile (`dronesim.schedule.LATE_PROFILE_MN`:
+  most of each retreat at its end, so a tracker τ late is behind by ~speed·τ there).
 Detector: `misfit_ratio`, threshold at FPR 1 % on clean flights (--detector-seeds noise
 seeds × the poses). Writes OUT/ROOM.json, OUT/ROOM.md (the table) and OUT/ROOM.png
 (recovered error and detection rate against τ per mode and defense).
@@ -44,9 +46,36 @@ def main() -> None:
     ap.add_argument("--detector-seeds", type=int, default=3)
     ap.add_argument("--taus", default=",".join(f"{t:g}" for t in TAUS), help="τ list [ms]")
     ap.add_argument("--out", default="docs/results/adaptive")
-    ap.add_argument("--defenses", default="fast,fast-hop,keyed", help="which to run")
+    ap.add_argument("--defenses", default="fast,fast-hop,keyed,keyed-late", help="which to run")
     ap.add_argument("--merge", action="store_true", help="add to an existing OUT/ROOM.json")
+    ap.add_argument("--pgd-defenses", default="keyed-late", help="defenses the PGD attacker meets")
+    ap.add_argument("--pgd-weights", default="1,10,100", help="detector-penalty weights")
+    ap.add_argument("--pgd-knowing", default="key,none", help="extra knowledge levels (top weight)")
+    ap.add_argument("--pgd-tau", type=float, default=20.0, help="the PGD tracker's latency [ms]")
+    ap.add_argument("--pgd-iterations", type=int, default=15)
+    ap.add_argument(
+        "--quietest-only",
+        action="store_true",
+        help="with --merge: only add the loudest undetected scale of the stored attack and "
+        "PGD results on the --pgd-defenses (no tracker or PGD runs)",
+    )
+    ap.add_argument(
+        "--summary",
+        default=None,
+        help="ROOMS (comma-separated): print the cross-room summary table from OUT/ROOM.json",
+    )
+    ap.add_argument("--replot", default=None, help="ROOMS: redraw OUT/ROOM.png from OUT/ROOM.json")
     args = ap.parse_args()
+    if args.replot:
+        for r in args.replot.split(","):
+            plot(
+                json.loads((Path(args.out) / f"{r}.json").read_text()), Path(args.out) / f"{r}.png"
+            )
+        return
+    if args.summary:
+        print(summary([json.loads((Path(args.out) / f"{r}.json").read_text())
+                       for r in args.summary.split(",")]))  # fmt: skip
+        return
     import attacks
     from attacks.pgd import rms_error
 
@@ -76,6 +105,12 @@ def main() -> None:
         "keyed": adaptive.flown_timeline(
             keyed_js, durations=adaptive.FastShiftDurations(base), align_end=True
         ),
+        "keyed-late": adaptive.flown_timeline(
+            keyed_js,
+            durations=adaptive.FastShiftDurations(base, profile="late"),
+            align_end=True,
+            profile="late",
+        ),
     }
     with torch.no_grad():
         clean_rms = rms_error(
@@ -87,14 +122,31 @@ def main() -> None:
            "noise": h.noise, "defenses": {}}  # fmt: skip
     if prev is not None:
         out["defenses"] = prev["defenses"]
-    for name in args.defenses.split(","):
+    for name in [] if args.quietest_only else args.defenses.split(","):
         tl = defenses[name]
         cal = adaptive.calibrate(h, tl, nseed=args.detector_seeds)
         cells = [adaptive.attack_cell(h, tl, cal, None, "prev")]
         for tau in (float(x) for x in args.taus.split(",")):
             for mode in adaptive.TRACKER_MODES:
                 cells.append(adaptive.attack_cell(h, tl, cal, tau, mode))
+        pgd = []
+        if name in args.pgd_defenses.split(",") and args.pgd_weights:
+            ws = [float(x) for x in args.pgd_weights.split(",")]
+            runs = [(w, "set") for w in ws]
+            runs += [(ws[-1], k) for k in args.pgd_knowing.split(",") if k]
+            sampler = adaptive.KeyedTimelines(base, 16, (1, 2, 3), tl.profile)
+            for w, kn in runs:
+                adv = adaptive.PGDAdversary(w, args.pgd_tau, kn)
+                c = adaptive.adaptive_pgd(h, tl, cal, adv, sampler=sampler,
+                                          iterations=args.pgd_iterations)  # fmt: skip
+                c["amplitudes"] = c["amplitudes"].tolist()
+                show = {k: v for k, v in c.items() if k not in ("trace", "amplitudes")}
+                print("   pgd", json.dumps(show), flush=True)
+                pgd.append(c)
+        on = name in args.pgd_defenses.split(",")
+        q = quietest(h, tl, cal, pgd, args.pgd_tau) if on else []
         out["defenses"][name] = {
+            "quietest": q,
             "shifts": list(tl.shifts),
             "latency_cycles": tl.latency_samples / P,
             "latency_s": tl.latency_samples / FS,
@@ -104,11 +156,18 @@ def main() -> None:
             "defended_clean_rms": cal["defended_clean_rms"],
             "clean_stat_median": float(np.median(cal["clean_stats"])),
             "cells": cells,
+            "pgd": pgd,
         }
         info = {k: v for k, v in out["defenses"][name].items() if k != "cells"}
         print(name, json.dumps(info), flush=True)
         for c in cells:
             print("  ", json.dumps(c), flush=True)
+    if args.quietest_only:
+        for name in args.pgd_defenses.split(","):
+            tl, d = defenses[name], out["defenses"][name]
+            cal = adaptive.calibrate(h, tl, nseed=args.detector_seeds)
+            d["quietest"] = quietest(h, tl, cal, d.get("pgd", []), args.pgd_tau)
+    out["pgd_iterations"], out["pgd_tau_ms"] = args.pgd_iterations, args.pgd_tau
     out["wall_s"] = time.perf_counter() - t0
     od.mkdir(parents=True, exist_ok=True)
     (od / f"{args.room}.json").write_text(json.dumps(out, indent=1))
@@ -117,11 +176,55 @@ def main() -> None:
     print(table(out))
 
 
+def quietest(h, tl, cal, pgd, tau) -> list:
+    """The detector as a one-dimensional penalty: the loudest scale of the plain attack and
+    of each PGD result whose detection rate (a `prev` tracker τ late) stays <= 1 %, and the
+    recovered error it then reaches (`adaptive.quietest_undetected`)."""
+    rows = [{"what": "attack", **adaptive.quietest_undetected(h, tl, cal, tau, "prev")}]
+    for c in pgd:
+        hp = h.with_amplitudes(torch.tensor(c["amplitudes"], dtype=torch.float64))
+        rows.append({"what": c["mode"], **adaptive.quietest_undetected(hp, tl, cal, tau, "prev")})
+    for r in rows:
+        print("   quietest", json.dumps(r), flush=True)
+    return rows
+
+
+def summary(outs: list) -> str:
+    """Cross-room markdown: per room the clean and attacked errors, and per defense the
+    defended clean error, latency, the worst detection rate over the trackers with τ >= 20
+    ms, the 20-ms `prev` tracker, the PGD attacker's best (highest recovered error among the
+    undetected, else the lowest detection rate) and the loudest undetected scale's error."""
+    lines = [
+        "| room | clean / attacked | defense | defended clean | latency [s] | worst TPR, "
+        "trackers τ ≥ 20 ms | prev 20 ms: recovered / TPR | PGD (τ 20 ms): lowest TPR "
+        "(its recovered) | loudest undetected: α → recovered |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for out in outs:
+        for name, d in out["defenses"].items():
+            late = [c for c in d["cells"][1:] if c["tau_ms"] >= 20]
+            p20 = next(c for c in d["cells"] if c["tau_ms"] == 20 and c["mode"] == "prev")
+            pg = min(d.get("pgd") or [{}], key=lambda c: c.get("detection_rate", 2))
+            pgs = (f"{pg['detection_rate']:.2f} ({pg['recovered_rms']:.4f}, {pg['mode']})"
+                   if pg else "—")  # fmt: skip
+            qs = [q for q in d.get("quietest") or [] if q["recovered_rms"] is not None]
+            qb = max(qs, key=lambda q: q["recovered_rms"]) if qs else None
+            qt = f"{qb['alpha']:.3f} → {qb['recovered_rms']:.4f} ({qb['what']})" if qb else "—"
+            lines.append(
+                f"| {out['room']} | {out['clean_rms']:.4f} / {out['attacked_rms_offline']:.4f} "
+                f"| {name} | {d['defended_clean_rms']:.4f} | {d['latency_s']:.2f} | "
+                f"{min(c['detection_rate'] for c in late):.2f} | {p20['recovered_rms']:.4f} / "
+                f"{p20['detection_rate']:.2f} | {pgs} | {qt} |"
+            )
+    return "\n".join(lines)
+
+
 def table(out: dict) -> str:
     cmd = (
         f"PYTHONPATH=. python benchmarks/adaptive_grid.py --room {out['room']} "
         f"--max-samples {out['n_poses']} --iterations {out.get('iterations', 100)} "
-        f"--detector-seeds {out.get('detector_seeds', 3)} [--defenses D --merge]"
+        f"--detector-seeds {out.get('detector_seeds', 3)} "
+        f"--pgd-iterations {out.get('pgd_iterations', 15)} [--defenses D --merge]"
     )
     lines = [
         f'Made by `{cmd}` (docs/attacks.md, "Threat models").',
@@ -162,6 +265,36 @@ def table(out: dict) -> str:
                 + " |"
             )
         lines.append("")
+        if d.get("pgd"):
+            lines += [
+                f"PGD through the defense and the detector ({d['shifts'].__len__()} shifts, a "
+                f"`prev` tracker of τ = {out.get('pgd_tau_ms', 20):g} ms, "
+                f"{out.get('pgd_iterations', 15)} iterations; weight of the detector "
+                "penalty, what the attacker knows → recovered / detection rate (statistic "
+                "median):",
+                "",
+                "| weight | knowledge | recovered | detection | stat median |",
+                "|---|---|---|---|---|",
+            ]
+            for c in d["pgd"]:
+                lines.append(
+                    f"| {c['weight']:g} | {c['knowledge']} | {c['recovered_rms']:.4f} | "
+                    f"{c['detection_rate']:.2f} | {c['stat_median']:.3f} |"
+                )
+            lines.append("")
+        if d.get("quietest"):
+            lines += [
+                "The loudest undetected scale α (detection ≤ 1 %) of each signal, the same "
+                "tracker, and the recovered error it reaches:",
+                "",
+                "| signal | α | recovered | detection |",
+                "|---|---|---|---|",
+            ]
+            for r in d["quietest"]:
+                rec = "—" if r["recovered_rms"] is None else f"{r['recovered_rms']:.4f}"
+                det = "—" if r["detection_rate"] is None else f"{r['detection_rate']:.2f}"
+                lines.append(f"| {r['what']} | {r['alpha']:.3f} | {rec} | {det} |")
+            lines.append("")
     return "\n".join(lines)
 
 
@@ -172,13 +305,17 @@ def plot(out: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(1, 2, figsize=(11, 4))
-    for (name, d), col in zip(out["defenses"].items(), ("C0", "C1", "C2")):
+    for (name, d), col in zip(out["defenses"].items(), ("C0", "C1", "C2", "C3", "C4")):
         for mode, ls in zip(adaptive.TRACKER_MODES, ("-", "--", ":")):
             cs = [c for c in d["cells"][1:] if c["mode"] == mode]
             x = [max(c["tau_ms"], 1.0) for c in cs]
             ax[0].plot(x, [c["recovered_rms"] for c in cs], ls, color=col, marker="o",
                        label=f"{name} {mode}")  # fmt: skip
             ax[1].plot(x, [c["detection_rate"] for c in cs], ls, color=col, marker="o")
+        for c in d.get("pgd") or []:
+            lab = f"{name} PGD (weights, knowledge)" if c is d["pgd"][0] else None
+            ax[0].plot(c["tau_ms"], c["recovered_rms"], "*", color=col, ms=9, label=lab)
+            ax[1].plot(c["tau_ms"], c["detection_rate"], "*", color=col, ms=9)
     ax[0].axhline(out["clean_rms"], color="k", lw=0.8, label="clean")
     ax[0].axhline(out["clean_rms"] + 0.01, color="k", lw=0.8, ls="--", label="clean + 0.01")
     for a_ in ax:
