@@ -33,17 +33,15 @@ reports the largest deviation from the closed form.
 
 from __future__ import annotations
 
-import argparse
 import json
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from attacks.cli_attack import load_inputs
 from attacks.defense import choose_shifts, paper_defense_map
 from attacks.pgd import perturbations, transfer_on_grid
-from attacks.problem import defend_inputs, on_model_device  # noqa: F401  (re-exported)
+from attacks.problem import build_inputs, defend_inputs, on_model_device  # noqa: F401  (re-exported)
 from dronesim.constants import P
 from dronesim.errors import UserError, read_json
 
@@ -158,8 +156,12 @@ def run(args) -> int:
     nshift = args.nshift if args.nshift is not None else (16 if args.method == "keyed" else 4)
     if nshift < (3 if adaptive_run else 2):
         raise UserError(f"--nshift must be >= {3 if adaptive_run else 2}, got {nshift}")
-    ns = argparse.Namespace(**meta, device=args.device)
-    inputs = load_inputs(ns)
+    inputs, _ = build_inputs(
+        meta["model"],
+        **{k: meta[k] for k in ("room", "split", "max_samples", "order", "spacing", "norient")},
+        speaker_height=meta["speaker_height"],
+        device=args.device,
+    )
     dt = inputs.clean.dtype
     a = a.to(dt)
     b = None if b is None else b.to(dt)
