@@ -168,7 +168,15 @@ def flown_timeline(
     return Timeline(shifts, tuple(trans), tuple(rec), profile)
 
 
-def keyed_shifts(key: int, nshift: int = 16, steps=(1, 2, 3)) -> tuple:
+KEYED_STEPS = (8, 12, 16)
+"""Retreats [samples] of the keyed sequence (`dronesim defend --method keyed`, `--steps`):
+with the late profile a 20-ms follower is behind by a fraction of the retreat where each
+transition ends, so the gated misfit grows with the step squared while a transition of
+8-16 samples stays short (0.4-0.5 s against 0.22-0.32 s for 1-3); docs/attacks.md,
+"Eighth session". The sixth and seventh sessions' sequences used (1, 2, 3)."""
+
+
+def keyed_shifts(key: int, nshift: int = 16, steps=KEYED_STEPS) -> tuple:
     """A secret shift sequence: 0, then cumulative retreats by steps drawn (seeded by the
     secret `key`) from `steps` [samples], so each transition is short (fast_shift of a few
     samples) while the set spans nshift·mean(step) samples, which conditions the least
@@ -286,12 +294,10 @@ where the drone's sound is weak, so a tracker's misfit (band-limited, plus the l
 its switching, which falls off with distance from its harmonics) barely reaches it."""
 
 
-def misfit_ratio(recs: torch.Tensor, shifts, period: int = P, band=NOISE_BAND) -> torch.Tensor:
-    """The detector statistic per pose (N,): the LS misfit per bin averaged over the speaker's
-    band (bins 1 .. 2 kHz) divided by its average over the noise band `band`. When the
-    recordings are "drone shifted + steady + white noise" both are the noise's (L − 2
-    degrees of freedom per bin), so the ratio is ~1 at any noise level: the threshold is
-    calibrated from the noise estimate in the same recordings. recs (L, N, M, P); L >= 3."""
+def _ls_residual(recs: torch.Tensor, shifts, period: int = P):
+    """The fast delineation's per-bin LS residual Y_l − a_l D̂ − Ŝ (L, N, M, F) of
+    recordings (L, N, M, P) at `shifts`, and the bins where the 2 × 2 problem is solvable
+    (F,) bool. L >= 3 (with 2 shifts the fit is exact: no residual)."""
     shifts = tuple(int(j) for j in shifts)
     L = len(shifts)
     if L < 3:
@@ -304,14 +310,66 @@ def misfit_ratio(recs: torch.Tensor, shifts, period: int = P, band=NOISE_BAND) -
     det = (L * L - (sa * sa.conj()).real).clamp_min(1e-12)
     S = (L * sy - sa * say) / det
     D = (L * say - sa.conj() * sy) / det
-    r = ((Y - a * D - S).abs() ** 2).sum(dim=(0, 2))  # (N, F)
-    ok = (det[0, 0] > 1e-6 * L * L).numpy()
+    return Y - a * D - S, (det[0, 0] > 1e-6 * L * L).numpy()
+
+
+def misfit_ratio(recs: torch.Tensor, shifts, period: int = P, band=NOISE_BAND) -> torch.Tensor:
+    """The detector statistic per pose (N,): the LS misfit per bin averaged over the speaker's
+    band (bins 1 .. 2 kHz) divided by its average over the noise band `band`. When the
+    recordings are "drone shifted + steady + white noise" both are the noise's (L − 2
+    degrees of freedom per bin), so the ratio is ~1 at any noise level: the threshold is
+    calibrated from the noise estimate in the same recordings. recs (L, N, M, P); L >= 3."""
+    R, ok = _ls_residual(recs, shifts, period)
+    r = (R.abs() ** 2).sum(dim=(0, 2))  # (N, F)
     kmax = int(speaker_bins(period).max())
     sig = np.flatnonzero(ok[: kmax + 1])
     sig = sig[sig >= 1]
     lo, hi = (int(round(f * period / FS)) for f in band)
     noise = np.flatnonzero(ok[lo : hi + 1]) + lo
     return r[:, sig].mean(-1) / r[:, noise].mean(-1).clamp_min(1e-300)
+
+
+GATE_S = 0.03
+"""Length [s] of the gate of `gated_ratio`: where a tracker 20 ms late is still behind the
+drone at the start of each recording of a race timeline (the late profile's stop, ~10 ms,
+plus τ)."""
+
+
+def gated_ratio(recs: torch.Tensor, shifts, period: int = P, gate_s: float = GATE_S):
+    """The gated detector statistic per pose (N,): the LS residual limited to the speaker's
+    band (bins 1 .. 2 kHz), back in time, its energy per sample over the first `gate_s` of
+    each recording divided by that over the rest. The residual of "drone shifted + steady +
+    white noise" is stationary noise (the per-bin projection does not depend on time), so
+    the ratio is ~1 at any noise level; a tracker that lags the drone where a race timeline
+    starts its recordings (transition end = recording start) puts its whole misfit into the
+    gate, so the same misfit is ~P/gate times larger against the noise there than averaged
+    over the period (`misfit_ratio`). recs (L, N, M, P); L >= 3."""
+    G = int(round(gate_s * FS))
+    if not 0 < G < period:
+        raise ValueError(f"gate must be in (0, {period / FS:.3f}) s, got {gate_s}")
+    R, ok = _ls_residual(recs, shifts, period)
+    keep = np.zeros(R.shape[-1], dtype=bool)
+    keep[1 : int(speaker_bins(period).max()) + 1] = True
+    R = R * torch.as_tensor(keep & ok, dtype=R.real.dtype)
+    e = (torch.fft.irfft(R, n=period, dim=-1) ** 2).sum(dim=(0, 2))  # (N, P)
+    return e[:, :G].mean(-1) / e[:, G:].mean(-1).clamp_min(1e-300)
+
+
+DETECTORS = ("spectral", "gated", "both")
+"""Detector statistics: "spectral" (`misfit_ratio`, the sixth session's), "gated"
+(`gated_ratio`), "both" (their maximum: the gate for lags at the recordings' start, the
+spectral ratio for misfits spread over the whole recording, e.g. τ > P)."""
+
+
+def detector_stat(recs: torch.Tensor, shifts, detector: str = "spectral") -> torch.Tensor:
+    """The statistic `detector` (DETECTORS) per pose (N,); ~1 without an attacker."""
+    if detector == "spectral":
+        return misfit_ratio(recs, shifts)
+    if detector == "gated":
+        return gated_ratio(recs, shifts)
+    if detector == "both":
+        return torch.maximum(misfit_ratio(recs, shifts), gated_ratio(recs, shifts))
+    raise ValueError(f"detector must be one of {DETECTORS}, got {detector!r}")
 
 
 def roc(clean_stat, attacked_stat) -> tuple[np.ndarray, np.ndarray]:
@@ -344,11 +402,15 @@ class Harness:
     batch_size: int = 32
     speaker: np.ndarray | None = None
     """speaker: position [m] (3,) (None: inputs.speaker)."""
+    detector: str = "spectral"
+    """detector: the statistic of `run` and of the PGD attacker's penalty (DETECTORS)."""
 
     def __post_init__(self):
         from attacks.perturbation import mic_perturbation
         from attacks.pgd import transfer_on_grid
 
+        if self.detector not in DETECTORS:
+            raise ValueError(f"detector must be one of {DETECTORS}, got {self.detector!r}")
         inp = self.inputs
         N = inp.clean.shape[0]
         spk = inp.speaker if self.speaker is None else self.speaker
@@ -413,8 +475,17 @@ class Harness:
         return {
             "recovered_rms": self.locate_rms(self.tile(d.recovered)),
             "undefended_rms": self.locate_rms(self.tile(recs[i0])),
-            "stat": misfit_ratio(recs, tl.shifts).numpy(),
+            "stat": detector_stat(recs, tl.shifts, self.detector).numpy(),
         }
+
+    def with_detector(self, detector: str) -> Harness:
+        """The same harness judged by the statistic `detector` (DETECTORS)."""
+        if detector not in DETECTORS:
+            raise ValueError(f"detector must be one of {DETECTORS}, got {detector!r}")
+        h = object.__new__(Harness)
+        h.__dict__.update(self.__dict__)
+        h.detector = detector
+        return h
 
     def scaled(self, alpha: float) -> Harness:
         """The same harness with the attack scaled by alpha (a quieter speaker)."""
@@ -495,7 +566,8 @@ PGD_KNOWLEDGE = ("key", "set", "none")
 """What the optimized attacker knows of a keyed defense: "key" (the secret sequence itself:
 it optimizes on the defender's timeline), "set" (the scheme, nshift and the step set, not the
 key: EOT over random keys), "none" (the scheme only: EOT over keys, step sets drawn from
-subsets of 1..4 samples and nshift in 8..24). Against the fixed-shift baselines "key" and
+subsets of 1..4 samples, or of 1..2·max(steps) when the defender's steps exceed 3, and
+nshift in 8..24). Against the fixed-shift baselines "key" and
 "set" coincide (there is no key)."""
 
 
@@ -539,7 +611,7 @@ def parse_pgd_adversary(spec: str) -> PGDAdversary:
 class KeyedTimelines:
     """Random keyed timelines for EOT (`PGD_KNOWLEDGE`), with cached fast_shift durations."""
 
-    def __init__(self, base, nshift: int = 16, steps=(1, 2, 3), profile: str = "late"):
+    def __init__(self, base, nshift: int = 16, steps=KEYED_STEPS, profile: str = "late"):
         self.durations = FastShiftDurations(base, profile=profile)
         self.nshift, self.steps, self.profile = int(nshift), tuple(steps), profile
 
@@ -547,7 +619,8 @@ class KeyedTimelines:
         nshift, steps = self.nshift, self.steps
         if knowledge == "none":
             nshift = int(rng.integers(8, 25))
-            pool = np.arange(1, 5)
+            hi = 4 if max(self.steps) <= 3 else 2 * max(self.steps)  # 1..4 for (1, 2, 3)
+            pool = np.arange(1, hi + 1)
             steps = tuple(int(x) for x in rng.choice(pool, int(rng.integers(1, 5)), False))
         key = int(rng.integers(0, 2**31))
         return flown_timeline(
@@ -605,7 +678,7 @@ def adaptive_pgd(
         recs = recordings(h.clean, table, t, adv.tau_ms, adv.mode, h.noise, seed=1000 + it)
         d = delineate_fast_recordings(recs, t.shifts)
         err = h.locate_rms(h.tile(d.recovered), grad=True)
-        stat = misfit_ratio(recs, t.shifts)
+        stat = detector_stat(recs, t.shifts, h.detector)
         pen = torch.log(torch.clamp(stat / thr, min=1.0)).mean()
         loss = -err + adv.weight * pen
         opt.zero_grad()

@@ -72,6 +72,19 @@ def add_arguments(p) -> None:
         help="keyed: the shift's path along each transition (dronesim.schedule.SHIFT_PROFILES)",
     )
     p.add_argument("--key", type=int, default=1, help="secret seed of the keyed sequence")
+    p.add_argument(
+        "--steps",
+        default=None,
+        help="keyed: retreats [samples] the sequence draws from, comma-separated "
+        "(default: 8,12,16; the seventh session's: 1,2,3)",
+    )
+    p.add_argument(
+        "--detector",
+        choices=("spectral", "gated", "both"),
+        default="both",
+        help="detector statistic (attacks.adaptive.DETECTORS): spectral misfit ratio, the "
+        "misfit in a gate at each recording's start, or their maximum",
+    )
     p.add_argument("--mic-noise", type=float, default=0.01, help="noise std / clean std")
     p.add_argument("--fpr", type=float, default=0.01, help="detector false-positive rate")
     p.add_argument("--detector-seeds", type=int, default=3, help="clean flights per pose")
@@ -153,6 +166,7 @@ def run(args) -> int:
             raise UserError(f"--mic-noise must be in [0, 1), got {args.mic_noise}")
         if args.detector_seeds < 1:
             raise UserError("--detector-seeds must be >= 1")
+    steps = parse_steps(args.steps)
     nshift = args.nshift if args.nshift is not None else (16 if args.method == "keyed" else 4)
     if nshift < (3 if adaptive_run else 2):
         raise UserError(f"--nshift must be >= {3 if adaptive_run else 2}, got {nshift}")
@@ -166,7 +180,7 @@ def run(args) -> int:
     a = a.to(dt)
     b = None if b is None else b.to(dt)
     if adaptive_run:
-        s = run_adaptive(args, inputs, a, b, speaker, meta, tau, mode, nshift)
+        s = run_adaptive(args, inputs, a, b, speaker, meta, tau, mode, nshift, steps)
         print(
             " ".join(
                 f"{k}={s[k]:.4f}"
@@ -196,7 +210,24 @@ def run(args) -> int:
     return 0
 
 
-def run_adaptive(args, inputs, a, b, speaker, meta, tau, mode, nshift) -> dict:
+def parse_steps(spec: str | None) -> tuple:
+    """--steps 'A,B,...' -> a tuple of retreats in 1..64 samples (None: KEYED_STEPS)."""
+    from attacks.adaptive import KEYED_STEPS
+
+    if spec is None:
+        return KEYED_STEPS
+    try:
+        steps = tuple(int(x) for x in str(spec).split(","))
+    except ValueError:
+        raise UserError(
+            f"--steps {spec!r}: expected comma-separated integers, e.g. 8,12,16"
+        ) from None
+    if not steps or not all(1 <= x <= 64 for x in steps):
+        raise UserError(f"--steps {spec!r}: every retreat must be in 1..64 samples")
+    return steps
+
+
+def run_adaptive(args, inputs, a, b, speaker, meta, tau, mode, nshift, steps=None) -> dict:
     """`dronesim defend` against an attacker who listens (attacks.adaptive); writes
     OUT/summary.json (with the ROC) and OUT/config.json; returns the summary."""
     from attacks import adaptive
@@ -207,14 +238,16 @@ def run_adaptive(args, inputs, a, b, speaker, meta, tau, mode, nshift) -> dict:
         inputs, a.reshape(-1, a.shape[-1])[0],
         None if b is None else b.reshape(-1, b.shape[-1])[0],
         noise=args.mic_noise, batch_size=args.batch_size, speaker=speaker,
+        detector=getattr(args, "detector", "spectral"),
     )  # fmt: skip
     sampler = None
     if args.method == "keyed":
         prof = getattr(args, "transition", "late")
         base = load_localizer(meta["model"], room=meta["room"]).modulation_schedule()
-        sampler = adaptive.KeyedTimelines(base, nshift, profile=prof)
+        steps = adaptive.KEYED_STEPS if steps is None else steps
+        sampler = adaptive.KeyedTimelines(base, nshift, steps, profile=prof)
         tl = adaptive.flown_timeline(
-            adaptive.keyed_shifts(args.key, nshift), durations=sampler.durations,
+            adaptive.keyed_shifts(args.key, nshift, steps), durations=sampler.durations,
             align_end=True, profile=prof,
         )  # fmt: skip
     else:
@@ -249,6 +282,8 @@ def run_adaptive(args, inputs, a, b, speaker, meta, tau, mode, nshift) -> dict:
         "ls_condition": adaptive.ls_condition(tl.shifts),
         "mic_noise": args.mic_noise,
         "transition": tl.profile,
+        "detector": h.detector,
+        "steps": list(steps) if args.method == "keyed" else None,
     }
     if pgd is not None:
         s["pgd"] = {k: v for k, v in pgd.items() if k != "amplitudes"}

@@ -12,8 +12,11 @@ universal PGD attack (β = 1, γ = 2, fixed speaker), 1 % microphone noise. Defe
 - keyed: `keyed_shifts(key, 16, steps (1, 2, 3))`, each transition `fast_shift` of the
   model's modulation, ending where its recording starts (the race);
 - keyed-late: the same with the "late" shift profile (`dronesim.schedule.LATE_PROFILE_MN`:
-  most of each retreat at its end, so a tracker τ late is behind by ~speed·τ there).
-Detector: `misfit_ratio`, threshold at FPR 1 % on clean flights (--detector-seeds noise
+  most of each retreat at its end, so a tracker τ late is behind by ~speed·τ there);
+- keyed-gated: retreats of `adaptive.KEYED_STEPS` (8, 12, 16) along the late profile, judged by
+  the "both" detector (`adaptive.detector_stat`: the gated misfit at each recording's start
+  or the spectral ratio, whichever is larger) — `dronesim defend --method keyed`'s default.
+Detector (the others): `misfit_ratio`, threshold at FPR 1 % on clean flights (--detector-seeds noise
 seeds × the poses). Writes OUT/ROOM.json, OUT/ROOM.md (the table) and OUT/ROOM.png
 (recovered error and detection rate against τ per mode and defense).
 """
@@ -36,6 +39,10 @@ from dronesim.constants import FS, P  # noqa: E402
 
 TAUS = (0.0, 5.0, 20.0, 100.0, 400.0)
 KEY = 20261216
+DETECTOR = {"keyed-gated": "both"}
+"""Detector statistic per defense (`adaptive.DETECTORS`; the others: "spectral")."""
+STEPS = {"keyed-gated": adaptive.KEYED_STEPS}
+"""Retreats of the keyed sequences per defense (the others: (1, 2, 3))."""
 
 
 def main() -> None:
@@ -46,13 +53,23 @@ def main() -> None:
     ap.add_argument("--detector-seeds", type=int, default=3)
     ap.add_argument("--taus", default=",".join(f"{t:g}" for t in TAUS), help="τ list [ms]")
     ap.add_argument("--out", default="docs/results/adaptive")
-    ap.add_argument("--defenses", default="fast,fast-hop,keyed,keyed-late", help="which to run")
+    ap.add_argument(
+        "--defenses", default="fast,fast-hop,keyed,keyed-late,keyed-gated", help="which to run"
+    )
     ap.add_argument("--merge", action="store_true", help="add to an existing OUT/ROOM.json")
-    ap.add_argument("--pgd-defenses", default="keyed-late", help="defenses the PGD attacker meets")
+    ap.add_argument(
+        "--pgd-defenses", default="keyed-late,keyed-gated", help="defenses the PGD attacker meets"
+    )
     ap.add_argument("--pgd-weights", default="1,10,100", help="detector-penalty weights")
     ap.add_argument("--pgd-knowing", default="key,none", help="extra knowledge levels (top weight)")
     ap.add_argument("--pgd-tau", type=float, default=20.0, help="the PGD tracker's latency [ms]")
     ap.add_argument("--pgd-iterations", type=int, default=15)
+    ap.add_argument(
+        "--quietest-steps",
+        type=int,
+        default=8,
+        help="bisection halvings of the loudest undetected scale (resolution 2^-steps)",
+    )
     ap.add_argument(
         "--quietest-only",
         action="store_true",
@@ -112,6 +129,13 @@ def main() -> None:
             profile="late",
         ),
     }
+    if "keyed-gated" in args.defenses.split(",") or "keyed-gated" in args.pgd_defenses.split(","):
+        defenses["keyed-gated"] = adaptive.flown_timeline(
+            adaptive.keyed_shifts(KEY, 16, adaptive.KEYED_STEPS),
+            durations=adaptive.FastShiftDurations(base, profile="late"),
+            align_end=True,
+            profile="late",
+        )
     with torch.no_grad():
         clean_rms = rms_error(
             torch.cat([prob.inputs.model(h.clean[i : i + 32].float(), prob.inputs.yaw[i : i + 32])
@@ -122,8 +146,9 @@ def main() -> None:
            "noise": h.noise, "defenses": {}}  # fmt: skip
     if prev is not None:
         out["defenses"] = prev["defenses"]
+    hs = {name: h.with_detector(DETECTOR.get(name, "spectral")) for name in defenses}
     for name in [] if args.quietest_only else args.defenses.split(","):
-        tl = defenses[name]
+        tl, h = defenses[name], hs[name]
         cal = adaptive.calibrate(h, tl, nseed=args.detector_seeds)
         cells = [adaptive.attack_cell(h, tl, cal, None, "prev")]
         for tau in (float(x) for x in args.taus.split(",")):
@@ -134,7 +159,7 @@ def main() -> None:
             ws = [float(x) for x in args.pgd_weights.split(",")]
             runs = [(w, "set") for w in ws]
             runs += [(ws[-1], k) for k in args.pgd_knowing.split(",") if k]
-            sampler = adaptive.KeyedTimelines(base, 16, (1, 2, 3), tl.profile)
+            sampler = adaptive.KeyedTimelines(base, 16, STEPS.get(name, (1, 2, 3)), tl.profile)
             for w, kn in runs:
                 adv = adaptive.PGDAdversary(w, args.pgd_tau, kn)
                 c = adaptive.adaptive_pgd(h, tl, cal, adv, sampler=sampler,
@@ -144,7 +169,7 @@ def main() -> None:
                 print("   pgd", json.dumps(show), flush=True)
                 pgd.append(c)
         on = name in args.pgd_defenses.split(",")
-        q = quietest(h, tl, cal, pgd, args.pgd_tau) if on else []
+        q = quietest(h, tl, cal, pgd, args.pgd_tau, args.quietest_steps) if on else []
         out["defenses"][name] = {
             "quietest": q,
             "shifts": list(tl.shifts),
@@ -153,6 +178,7 @@ def main() -> None:
             "longest_transition_s": max((b - a_) / FS for a_, b in tl.trans),
             "ls_condition": adaptive.ls_condition(tl.shifts),
             "threshold": cal["threshold"],
+            "detector": h.detector,
             "defended_clean_rms": cal["defended_clean_rms"],
             "clean_stat_median": float(np.median(cal["clean_stats"])),
             "cells": cells,
@@ -164,9 +190,11 @@ def main() -> None:
             print("  ", json.dumps(c), flush=True)
     if args.quietest_only:
         for name in args.pgd_defenses.split(","):
-            tl, d = defenses[name], out["defenses"][name]
+            tl, d, h = defenses[name], out["defenses"][name], hs[name]
             cal = adaptive.calibrate(h, tl, nseed=args.detector_seeds)
-            d["quietest"] = quietest(h, tl, cal, d.get("pgd", []), args.pgd_tau)
+            d["quietest"] = quietest(
+                h, tl, cal, d.get("pgd", []), args.pgd_tau, args.quietest_steps
+            )
     out["pgd_iterations"], out["pgd_tau_ms"] = args.pgd_iterations, args.pgd_tau
     out["wall_s"] = time.perf_counter() - t0
     od.mkdir(parents=True, exist_ok=True)
@@ -176,14 +204,16 @@ def main() -> None:
     print(table(out))
 
 
-def quietest(h, tl, cal, pgd, tau) -> list:
+def quietest(h, tl, cal, pgd, tau, steps: int = 8) -> list:
     """The detector as a one-dimensional penalty: the loudest scale of the plain attack and
     of each PGD result whose detection rate (a `prev` tracker τ late) stays <= 1 %, and the
-    recovered error it then reaches (`adaptive.quietest_undetected`)."""
-    rows = [{"what": "attack", **adaptive.quietest_undetected(h, tl, cal, tau, "prev")}]
+    recovered error it then reaches (`adaptive.quietest_undetected`, `steps` halvings; the
+    seventh session's files used 6)."""
+    q = lambda hh: adaptive.quietest_undetected(hh, tl, cal, tau, "prev", steps=steps)  # noqa: E731
+    rows = [{"what": "attack", "steps": steps, **q(h)}]
     for c in pgd:
         hp = h.with_amplitudes(torch.tensor(c["amplitudes"], dtype=torch.float64))
-        rows.append({"what": c["mode"], **adaptive.quietest_undetected(hp, tl, cal, tau, "prev")})
+        rows.append({"what": c["mode"], "steps": steps, **q(hp)})
     for r in rows:
         print("   quietest", json.dumps(r), flush=True)
     return rows
@@ -240,7 +270,8 @@ def table(out: dict) -> str:
         lines += [
             f"**{name}**: shifts {d['shifts']}; latency {d['latency_cycles']:.1f} cycles "
             f"({d['latency_s']:.2f} s), longest transition {d['longest_transition_s']:.2f} s; "
-            f"defended clean {d['defended_clean_rms']:.4f}; threshold {d['threshold']:.3f} "
+            f"defended clean {d['defended_clean_rms']:.4f}; detector "
+            f"{d.get('detector', 'spectral')}, threshold {d['threshold']:.3f} "
             f"(clean median {d['clean_stat_median']:.3f}); LS worst gain over the speaker's "
             f"bins {c['worst_gain']:.2f} (bin {c['worst_bin']}), at its lowest bin "
             f"{c['gain_lowest_bin']:.2f}",

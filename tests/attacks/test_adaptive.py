@@ -81,6 +81,17 @@ def test_keyed_sequence_transitions_are_feasible():
     for (a, b), n0, jp, j in zip(tl.trans[1:], tl.rec[1:], seq[:-1], seq[1:]):
         assert b == n0 and n0 % P == 0
         assert b - a == round(durations(adaptive.retreat(jp, j)) * FS)
+    # the default keyed steps (8, 12, 16) along the late profile: the smallest and the
+    # largest retreat pass the same limits (the durations 0.48 and 0.73 s, measured)
+    assert adaptive.KEYED_STEPS == (8, 12, 16)
+    seq = adaptive.keyed_shifts(key=7, nshift=6)
+    assert {adaptive.retreat(a, b) for a, b in zip(seq[:-1], seq[1:])} <= set(adaptive.KEYED_STEPS)
+    for R in (8, 16):
+        sch = fast_shift(base, -R, t0=0.05, profile="late")
+        v = check_analytic(sch, duration=sch.t0 + sch.duration + 0.05)
+        assert all(x.limit == "thrust_ripple" for x in v.violations)
+        assert v.figures["max_thrust_ripple"] <= THRUST_RIPPLE_MAX * 1.001
+        assert sch.duration < 1.0
 
 
 def test_detector_false_positive_rate_on_clean_recordings():
@@ -237,6 +248,45 @@ def test_late_profile_detects_a_20ms_prev_tracker():
         att = adaptive.recordings(clean, table, tl, tau_ms=20.0, mode="prev", noise=0.01, seed=9)
         rate[prof] = (adaptive.misfit_ratio(att, tl.shifts).numpy() > thr).mean()
     assert rate["quintic"] <= 0.05 and rate["late"] >= 0.99
+
+
+def test_gated_detector_flags_a_quieter_20ms_tracker_at_the_same_false_positive_rate():
+    # Synthetic drone and speaker, 8 retreats of 8 samples (the keyed default's smallest),
+    # 0.45 s each along the late profile, ending where their recordings start. Thresholds at
+    # FPR 1 % from 2 clean seeds; on fresh clean recordings each detector's FPR stays <= 4 %
+    # (as in the FPR test above). A `prev` tracker 20 ms late at 3 % of the drone's std:
+    # the spectral ratio flags 40 % of the poses (measured), the gated one every pose (its
+    # whole misfit lies in the gate); "both" is their maximum.
+    rng = np.random.default_rng(1)
+    F = P // 2 + 1
+    spec = rng.standard_normal((100, 2, F)) + 1j * rng.standard_normal((100, 2, F))
+    clean = torch.fft.irfft(torch.tensor(spec / np.arange(1, P // 2 + 2) ** 0.5), n=P)
+    k = adaptive.speaker_bins()
+    S = np.zeros((100, 2, F), complex)
+    S[..., k] = rng.standard_normal((100, 2, k.size))
+    sig = torch.fft.irfft(torch.tensor(S), n=P)
+    table = adaptive.revolution_table(sig * (0.03 * clean.std() / sig.std()))
+    seq = tuple(-8 * i for i in range(8))
+    tl = adaptive.flown_timeline(seq, durations=lambda R: 0.45, align_end=True, profile="late")
+    c = [adaptive.recordings(clean, None, tl, noise=0.01, seed=s) for s in range(2)]
+    fresh = [adaptive.recordings(clean, None, tl, noise=0.01, seed=100 + s) for s in range(2)]
+    att = adaptive.recordings(clean, table, tl, tau_ms=20.0, mode="prev", noise=0.01, seed=9)
+    rate = {}
+    for det in adaptive.DETECTORS:
+        st = lambda x, d=det: adaptive.detector_stat(x, tl.shifts, d).numpy()  # noqa: E731
+        thr = adaptive.threshold_at(np.concatenate([st(x) for x in c]), 0.01)
+        assert (np.concatenate([st(x) for x in fresh]) > thr).mean() <= 0.04
+        rate[det] = (st(att) > thr).mean()
+    assert rate["spectral"] <= 0.6 and rate["gated"] >= 0.99 and rate["both"] >= 0.99
+    both = adaptive.detector_stat(att, tl.shifts, "both")
+    assert torch.equal(
+        both,
+        torch.maximum(adaptive.misfit_ratio(att, tl.shifts), adaptive.gated_ratio(att, tl.shifts)),
+    )
+    with pytest.raises(ValueError, match="detector"):
+        adaptive.detector_stat(att, tl.shifts, "bogus")
+    with pytest.raises(ValueError, match="gate"):
+        adaptive.gated_ratio(att, tl.shifts, gate_s=1.0)
 
 
 def test_pgd_adversary_spec_parsing():
