@@ -223,20 +223,26 @@ def test_late_profile_is_feasible_and_leaves_a_late_follower_behind():
         base.shifted(-2, neutral=True, profile="bogus")
 
 
+def _synthetic_drone_and_speaker(level: float, n: int = 100, seed: int = 1):
+    """A synthetic drone period (n poses × 2 mics, 1/sqrt(f) spectrum) and a speaker on the
+    basis bins at `level` × the drone's std, as a revolution table."""
+    rng = np.random.default_rng(seed)
+    F = P // 2 + 1
+    spec = rng.standard_normal((n, 2, F)) + 1j * rng.standard_normal((n, 2, F))
+    clean = torch.fft.irfft(torch.tensor(spec / np.arange(1, P // 2 + 2) ** 0.5), n=P)
+    k = adaptive.speaker_bins()
+    S = np.zeros((n, 2, F), complex)
+    S[..., k] = rng.standard_normal((n, 2, k.size))
+    sig = torch.fft.irfft(torch.tensor(S), n=P)
+    return clean, adaptive.revolution_table(sig * (level * clean.std() / sig.std()))
+
+
 def test_late_profile_detects_a_20ms_prev_tracker():
     # Synthetic drone and speaker (as in the FPR test), 8 keyed-like retreats of 2 samples,
     # 0.3 s each, ending where their recordings start: a `prev` tracker 20 ms late passes
     # the quintic timeline (it is 0.006 samples behind at the end) and is flagged on every
     # pose of the late one.
-    rng = np.random.default_rng(1)
-    F = P // 2 + 1
-    spec = rng.standard_normal((100, 2, F)) + 1j * rng.standard_normal((100, 2, F))
-    clean = torch.fft.irfft(torch.tensor(spec / np.arange(1, P // 2 + 2) ** 0.5), n=P)
-    k = adaptive.speaker_bins()
-    S = np.zeros((100, 2, F), complex)
-    S[..., k] = rng.standard_normal((100, 2, k.size))
-    sig = torch.fft.irfft(torch.tensor(S), n=P)
-    table = adaptive.revolution_table(sig * (0.3 * clean.std() / sig.std()))
+    clean, table = _synthetic_drone_and_speaker(0.3)
     seq = tuple(-2 * i for i in range(8))
     rate = {}
     for prof in ("quintic", "late"):
@@ -257,15 +263,7 @@ def test_gated_detector_flags_a_quieter_20ms_tracker_at_the_same_false_positive_
     # (as in the FPR test above). A `prev` tracker 20 ms late at 3 % of the drone's std:
     # the spectral ratio flags 40 % of the poses (measured), the gated one every pose (its
     # whole misfit lies in the gate); "both" is their maximum.
-    rng = np.random.default_rng(1)
-    F = P // 2 + 1
-    spec = rng.standard_normal((100, 2, F)) + 1j * rng.standard_normal((100, 2, F))
-    clean = torch.fft.irfft(torch.tensor(spec / np.arange(1, P // 2 + 2) ** 0.5), n=P)
-    k = adaptive.speaker_bins()
-    S = np.zeros((100, 2, F), complex)
-    S[..., k] = rng.standard_normal((100, 2, k.size))
-    sig = torch.fft.irfft(torch.tensor(S), n=P)
-    table = adaptive.revolution_table(sig * (0.03 * clean.std() / sig.std()))
+    clean, table = _synthetic_drone_and_speaker(0.03)
     seq = tuple(-8 * i for i in range(8))
     tl = adaptive.flown_timeline(seq, durations=lambda R: 0.45, align_end=True, profile="late")
     c = [adaptive.recordings(clean, None, tl, noise=0.01, seed=s) for s in range(2)]
