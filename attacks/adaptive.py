@@ -335,7 +335,7 @@ drone at the start of each recording of a race timeline (the late profile's stop
 plus τ)."""
 
 
-def gated_ratio(recs: torch.Tensor, shifts, period: int = P, gate_s: float = GATE_S):
+def gated_ratio(recs: torch.Tensor, shifts, period: int = P, gate_s: float | None = None):
     """The gated detector statistic per pose (N,): the LS residual limited to the speaker's
     band (bins 1 .. 2 kHz), back in time, its energy per sample over the first `gate_s` of
     each recording divided by that over the rest. The residual of "drone shifted + steady +
@@ -343,7 +343,8 @@ def gated_ratio(recs: torch.Tensor, shifts, period: int = P, gate_s: float = GAT
     the ratio is ~1 at any noise level; a tracker that lags the drone where a race timeline
     starts its recordings (transition end = recording start) puts its whole misfit into the
     gate, so the same misfit is ~P/gate times larger against the noise there than averaged
-    over the period (`misfit_ratio`). recs (L, N, M, P); L >= 3."""
+    over the period (`misfit_ratio`). recs (L, N, M, P); L >= 3; gate_s None: GATE_S."""
+    gate_s = GATE_S if gate_s is None else gate_s
     G = int(round(gate_s * FS))
     if not 0 < G < period:
         raise ValueError(f"gate must be in (0, {period / FS:.3f}) s, got {gate_s}")

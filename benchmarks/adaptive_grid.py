@@ -204,16 +204,22 @@ def main() -> None:
     print(table(out))
 
 
-def quietest(h, tl, cal, pgd, tau, steps: int = 8) -> list:
+def quietest(h, tl, cal, pgd, tau, steps: int = 8, rates=(0.01, 0.98)) -> list:
     """The detector as a one-dimensional penalty: the loudest scale of the plain attack and
-    of each PGD result whose detection rate (a `prev` tracker τ late) stays <= 1 %, and the
-    recovered error it then reaches (`adaptive.quietest_undetected`, `steps` halvings; the
-    seventh session's files used 6)."""
-    q = lambda hh: adaptive.quietest_undetected(hh, tl, cal, tau, "prev", steps=steps)  # noqa: E731
-    rows = [{"what": "attack", "steps": steps, **q(h)}]
-    for c in pgd:
-        hp = h.with_amplitudes(torch.tensor(c["amplitudes"], dtype=torch.float64))
-        rows.append({"what": c["mode"], "steps": steps, **q(hp)})
+    of each PGD result whose detection rate (a `prev` tracker τ late) stays <= each of
+    `rates`, and the recovered error it then reaches (`adaptive.quietest_undetected`, `steps`
+    halvings; the seventh session's files used 6 and the rate 0.01 only). Rate 0.01: the
+    loudest undetected; rate 0.98: the loudest not detected with TPR >= 0.99 (on 16 poses,
+    at most 15 flagged): the attacker issue 16's goal is about."""
+    rows = []
+    for rate in rates:
+        q = lambda hh, r=rate: adaptive.quietest_undetected(  # noqa: E731
+            hh, tl, cal, tau, "prev", steps=steps, rate=r
+        )
+        rows.append({"what": "attack", "steps": steps, "rate": rate, **q(h)})
+        for c in pgd:
+            hp = h.with_amplitudes(torch.tensor(c["amplitudes"], dtype=torch.float64))
+            rows.append({"what": c["mode"], "steps": steps, "rate": rate, **q(hp)})
     for r in rows:
         print("   quietest", json.dumps(r), flush=True)
     return rows
@@ -227,8 +233,9 @@ def summary(outs: list) -> str:
     lines = [
         "| room | clean / attacked | defense | defended clean | latency [s] | worst TPR, "
         "trackers τ ≥ 20 ms | prev 20 ms: recovered / TPR | PGD (τ 20 ms): lowest TPR "
-        "(its recovered) | loudest undetected: α → recovered |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "(its recovered) | loudest undetected (≤ 1 %): α → recovered | loudest not detected "
+        "at TPR ≥ 0.99: α → recovered |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for out in outs:
         for name, d in out["defenses"].items():
@@ -237,14 +244,18 @@ def summary(outs: list) -> str:
             pg = min(d.get("pgd") or [{}], key=lambda c: c.get("detection_rate", 2))
             pgs = (f"{pg['detection_rate']:.2f} ({pg['recovered_rms']:.4f}, {pg['mode']})"
                    if pg else "—")  # fmt: skip
-            qs = [q for q in d.get("quietest") or [] if q["recovered_rms"] is not None]
-            qb = max(qs, key=lambda q: q["recovered_rms"]) if qs else None
-            qt = f"{qb['alpha']:.3f} → {qb['recovered_rms']:.4f} ({qb['what']})" if qb else "—"
+            qt = []
+            for rate in (0.01, 0.98):
+                qs = [q for q in d.get("quietest") or [] if q["recovered_rms"] is not None
+                      and q.get("rate", 0.01) == rate]  # fmt: skip
+                qb = max(qs, key=lambda q: q["recovered_rms"]) if qs else None
+                qt.append(f"{qb['alpha']:.3f} → {qb['recovered_rms']:.4f} ({qb['what']})"
+                          if qb else "—")  # fmt: skip
             lines.append(
                 f"| {out['room']} | {out['clean_rms']:.4f} / {out['attacked_rms_offline']:.4f} "
                 f"| {name} | {d['defended_clean_rms']:.4f} | {d['latency_s']:.2f} | "
                 f"{min(c['detection_rate'] for c in late):.2f} | {p20['recovered_rms']:.4f} / "
-                f"{p20['detection_rate']:.2f} | {pgs} | {qt} |"
+                f"{p20['detection_rate']:.2f} | {pgs} | {qt[0]} | {qt[1]} |"
             )
     return "\n".join(lines)
 
@@ -315,16 +326,19 @@ def table(out: dict) -> str:
             lines.append("")
         if d.get("quietest"):
             lines += [
-                "The loudest undetected scale α (detection ≤ 1 %) of each signal, the same "
-                "tracker, and the recovered error it reaches:",
+                "The loudest scale α of each signal (the same tracker) whose detection rate "
+                "stays ≤ the rate (0.01: undetected; 0.98: not detected at TPR ≥ 0.99), and "
+                "the recovered error it reaches:",
                 "",
-                "| signal | α | recovered | detection |",
-                "|---|---|---|---|",
+                "| signal | rate | α | recovered | detection |",
+                "|---|---|---|---|---|",
             ]
             for r in d["quietest"]:
                 rec = "—" if r["recovered_rms"] is None else f"{r['recovered_rms']:.4f}"
                 det = "—" if r["detection_rate"] is None else f"{r['detection_rate']:.2f}"
-                lines.append(f"| {r['what']} | {r['alpha']:.3f} | {rec} | {det} |")
+                lines.append(
+                    f"| {r['what']} | {r.get('rate', 0.01):g} | {r['alpha']:.3f} | {rec} | {det} |"
+                )
             lines.append("")
     return "\n".join(lines)
 
