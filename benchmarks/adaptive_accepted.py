@@ -11,7 +11,6 @@ same accepted poses.
 """
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -40,26 +39,14 @@ def main() -> None:
     ap.add_argument("--defense", default="keyed-gated")
     ap.add_argument("--results", default="docs/results/adaptive")
     a = ap.parse_args()
-    import attacks
     from attacks import adaptive
     from attacks.defense import delineate_fast_recordings
 
     sys.path.insert(0, str(_HERE))
-    from adaptive_grid import DETECTOR, KEY, STEPS
+    from adaptive_grid import stored_keyed_harness
 
-    d = json.loads((Path(a.results) / f"{a.room}.json").read_text())
+    d, h, tl = stored_keyed_harness(a.room, a.defense, a.results)
     dd = d["defenses"][a.defense]
-    model = f"assets/models/{a.room}_small.pt"
-    prob = attacks.AttackProblem.from_checkpoint(model, max_samples=d["n_poses"])
-    h = adaptive.Harness(prob.inputs, torch.tensor(d["a"], dtype=torch.float64))
-    h = h.with_detector(DETECTOR.get(a.defense, "spectral"))
-    base = attacks.load_localizer(model, room=a.room).modulation_schedule()
-    tl = adaptive.flown_timeline(
-        adaptive.keyed_shifts(KEY, 16, STEPS.get(a.defense, (1, 2, 3))),
-        durations=adaptive.FastShiftDurations(base, profile="late"),
-        align_end=True,
-        profile="late",
-    )
     cal = adaptive.calibrate(h, tl, nseed=3)
     e_clean = per_pose_error(h, h.clean)
     sig = {"attack": d["a"], **{c["mode"]: c["amplitudes"] for c in dd.get("pgd", [])}}

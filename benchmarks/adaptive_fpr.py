@@ -11,7 +11,6 @@ other clean flights (seeds 1000..), each with fresh 1 % microphone noise.
 """
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -19,7 +18,6 @@ _HERE = Path(__file__).resolve().parent
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
 
 import numpy as np  # noqa: E402
-import torch  # noqa: E402
 
 
 def main() -> None:
@@ -30,24 +28,12 @@ def main() -> None:
     ap.add_argument("--fresh-seeds", type=int, default=20)
     ap.add_argument("--results", default="docs/results/adaptive")
     a = ap.parse_args()
-    import attacks
     from attacks import adaptive
 
     sys.path.insert(0, str(_HERE))
-    from adaptive_grid import DETECTOR, KEY, STEPS
+    from adaptive_grid import stored_keyed_harness
 
-    d = json.loads((Path(a.results) / f"{a.room}.json").read_text())
-    model = f"assets/models/{a.room}_small.pt"
-    prob = attacks.AttackProblem.from_checkpoint(model, max_samples=d["n_poses"])
-    h = adaptive.Harness(prob.inputs, torch.tensor(d["a"], dtype=torch.float64))
-    h = h.with_detector(DETECTOR.get(a.defense, "spectral"))
-    base = attacks.load_localizer(model, room=a.room).modulation_schedule()
-    tl = adaptive.flown_timeline(
-        adaptive.keyed_shifts(KEY, 16, STEPS.get(a.defense, (1, 2, 3))),
-        durations=adaptive.FastShiftDurations(base, profile="late"),
-        align_end=True,
-        profile="late",
-    )
+    d, h, tl = stored_keyed_harness(a.room, a.defense, a.results)
     cal = adaptive.calibrate(h, tl, nseed=a.calib_seeds)
     fresh = np.concatenate(
         [h.run(tl, seed=1000 + s, attacker=False)["stat"] for s in range(a.fresh_seeds)]

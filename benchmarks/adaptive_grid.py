@@ -45,6 +45,27 @@ STEPS = {"keyed-gated": adaptive.KEYED_STEPS}
 """Retreats of the keyed sequences per defense (the others: (1, 2, 3))."""
 
 
+def stored_keyed_harness(room: str, defense: str, results: str = "docs/results/adaptive"):
+    """(the grid's stored ROOM.json, its harness judged by `defense`'s detector, `defense`'s
+    keyed timeline along the late profile) for the scripts that re-use a stored grid
+    (adaptive_fpr.py, adaptive_accepted.py)."""
+    import attacks
+
+    d = json.loads((Path(results) / f"{room}.json").read_text())
+    model = f"assets/models/{room}_small.pt"
+    prob = attacks.AttackProblem.from_checkpoint(model, max_samples=d["n_poses"])
+    h = adaptive.Harness(prob.inputs, torch.tensor(d["a"], dtype=torch.float64))
+    h = h.with_detector(DETECTOR.get(defense, "spectral"))
+    base = attacks.load_localizer(model, room=room).modulation_schedule()
+    tl = adaptive.flown_timeline(
+        adaptive.keyed_shifts(KEY, 16, STEPS.get(defense, (1, 2, 3))),
+        durations=adaptive.FastShiftDurations(base, profile="late"),
+        align_end=True,
+        profile="late",
+    )
+    return d, h, tl
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--room", default="room")
