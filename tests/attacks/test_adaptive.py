@@ -269,18 +269,21 @@ def test_gated_detector_flags_a_quieter_20ms_tracker_at_the_same_false_positive_
     c = [adaptive.recordings(clean, None, tl, noise=0.01, seed=s) for s in range(2)]
     fresh = [adaptive.recordings(clean, None, tl, noise=0.01, seed=100 + s) for s in range(2)]
     att = adaptive.recordings(clean, table, tl, tau_ms=20.0, mode="prev", noise=0.01, seed=9)
+    # each statistic once per recording set; "both" checked to be their maximum
+    sets = {"calib": c, "fresh": fresh, "att": [att]}
+    st = {k: [(adaptive.misfit_ratio(x, tl.shifts), adaptive.gated_ratio(x, tl.shifts))
+              for x in v] for k, v in sets.items()}  # fmt: skip
+    assert torch.equal(adaptive.detector_stat(att, tl.shifts, "both"), torch.maximum(*st["att"][0]))
+    assert torch.equal(adaptive.detector_stat(att, tl.shifts, "gated"), st["att"][0][1])
+    pick = {"spectral": lambda p: p[0], "gated": lambda p: p[1],
+            "both": lambda p: torch.maximum(*p)}  # fmt: skip
     rate = {}
-    for det in adaptive.DETECTORS:
-        st = lambda x, d=det: adaptive.detector_stat(x, tl.shifts, d).numpy()  # noqa: E731
-        thr = adaptive.threshold_at(np.concatenate([st(x) for x in c]), 0.01)
-        assert (np.concatenate([st(x) for x in fresh]) > thr).mean() <= 0.04
-        rate[det] = (st(att) > thr).mean()
+    for det, f in pick.items():
+        cat = lambda k, f=f: np.concatenate([f(p).numpy() for p in st[k]])  # noqa: E731
+        thr = adaptive.threshold_at(cat("calib"), 0.01)
+        assert (cat("fresh") > thr).mean() <= 0.04
+        rate[det] = (cat("att") > thr).mean()
     assert rate["spectral"] <= 0.6 and rate["gated"] >= 0.99 and rate["both"] >= 0.99
-    both = adaptive.detector_stat(att, tl.shifts, "both")
-    assert torch.equal(
-        both,
-        torch.maximum(adaptive.misfit_ratio(att, tl.shifts), adaptive.gated_ratio(att, tl.shifts)),
-    )
     with pytest.raises(ValueError, match="detector"):
         adaptive.detector_stat(att, tl.shifts, "bogus")
     with pytest.raises(ValueError, match="gate"):
