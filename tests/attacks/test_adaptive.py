@@ -352,3 +352,16 @@ def test_defend_cli_adaptive_pgd_path(harness, tmp_path):
     assert disk["pgd"]["weight"] == 1.0 and len(disk["pgd"]["trace"]) == 2
     assert disk["recovered_rms"] == s["recovered_rms"] == s["pgd"]["recovered_rms"]
     assert disk["pgd"]["detection_rate"] == s["detection_rate"]
+
+
+def test_defend_steps_option():
+    # `dronesim defend --steps`: the default is KEYED_STEPS, a list parses, bad lists name
+    # the problem (a UserError, one line at the CLI).
+    from attacks.cli_defend import parse_steps
+    from dronesim.errors import UserError
+
+    assert parse_steps(None) == adaptive.KEYED_STEPS
+    assert parse_steps("1,2,3") == (1, 2, 3)
+    for bad, what in (("a,b", "integers"), ("0,4", "1..64"), ("8,100", "1..64")):
+        with pytest.raises(UserError, match=what):
+            parse_steps(bad)
