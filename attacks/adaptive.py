@@ -319,7 +319,11 @@ def misfit_ratio(recs: torch.Tensor, shifts, period: int = P, band=NOISE_BAND) -
     recordings are "drone shifted + steady + white noise" both are the noise's (L − 2
     degrees of freedom per bin), so the ratio is ~1 at any noise level: the threshold is
     calibrated from the noise estimate in the same recordings. recs (L, N, M, P); L >= 3."""
-    R, ok = _ls_residual(recs, shifts, period)
+    return _spectral_ratio(*_ls_residual(recs, shifts, period), period, band)
+
+
+def _spectral_ratio(R: torch.Tensor, ok: np.ndarray, period: int = P, band=NOISE_BAND):
+    """`misfit_ratio` from the residual and solvable bins of `_ls_residual`."""
     r = (R.abs() ** 2).sum(dim=(0, 2))  # (N, F)
     kmax = int(speaker_bins(period).max())
     sig = np.flatnonzero(ok[: kmax + 1])
@@ -344,11 +348,22 @@ def gated_ratio(recs: torch.Tensor, shifts, period: int = P, gate_s: float | Non
     starts its recordings (transition end = recording start) puts its whole misfit into the
     gate, so the same misfit is ~P/gate times larger against the noise there than averaged
     over the period (`misfit_ratio`). recs (L, N, M, P); L >= 3; gate_s None: GATE_S."""
+    G = _gate_samples(gate_s, period)
+    return _gated_ratio(*_ls_residual(recs, shifts, period), period, G)
+
+
+def _gate_samples(gate_s: float | None, period: int = P) -> int:
+    """The gate [samples] of `gated_ratio` (gate_s None: GATE_S); ValueError if it does not
+    leave both parts of the period non-empty."""
     gate_s = GATE_S if gate_s is None else gate_s
     G = int(round(gate_s * FS))
     if not 0 < G < period:
         raise ValueError(f"gate must be in (0, {period / FS:.3f}) s, got {gate_s}")
-    R, ok = _ls_residual(recs, shifts, period)
+    return G
+
+
+def _gated_ratio(R: torch.Tensor, ok: np.ndarray, period: int, G: int) -> torch.Tensor:
+    """`gated_ratio` from the residual and solvable bins of `_ls_residual`, gate G samples."""
     keep = np.zeros(R.shape[-1], dtype=bool)
     keep[1 : int(speaker_bins(period).max()) + 1] = True
     R = R * torch.as_tensor(keep & ok, dtype=R.real.dtype)
@@ -368,8 +383,10 @@ def detector_stat(recs: torch.Tensor, shifts, detector: str = "spectral") -> tor
         return misfit_ratio(recs, shifts)
     if detector == "gated":
         return gated_ratio(recs, shifts)
-    if detector == "both":
-        return torch.maximum(misfit_ratio(recs, shifts), gated_ratio(recs, shifts))
+    if detector == "both":  # one LS residual for both statistics
+        G = _gate_samples(None)
+        R, ok = _ls_residual(recs, shifts)
+        return torch.maximum(_spectral_ratio(R, ok), _gated_ratio(R, ok, P, G))
     raise ValueError(f"detector must be one of {DETECTORS}, got {detector!r}")
 
 
