@@ -601,18 +601,37 @@ def rir_length(im: ImageSet, fs: float, c: float = C_SOUND) -> int:
 
 
 def transfer_functions_torch(
-    room: Room, src, mic, freqs, order: int, c: float = C_SOUND, device: str | None = None
+    room: Room,
+    src,
+    mic,
+    freqs,
+    order: int,
+    c: float = C_SOUND,
+    device: str | None = None,
+    direct_torch: bool | None = None,
 ):
     """Differentiable `transfer_functions`: src (S, 3), mic (M, 3) float tensors ->
     complex tensor (S, M, F) with gradients w.r.t. src and mic (the set of valid images is
     held fixed: it is piecewise constant in the positions). device: the Warp device of the
-    kernels; None = that of `src` (a CUDA tensor runs them on its GPU)."""
+    kernels; None = that of `src` (a CUDA tensor runs them on its GPU). direct_torch: for
+    rectangular rooms, True takes `acoustics.shoebox_torch` (the same sum in torch, on the
+    tensors' device, no image set built on the host), False the Warp kernels; None (default)
+    takes torch for CUDA tensors and Warp on the CPU (where its threaded kernels with the
+    phasor recurrence are ~15x faster than torch's dense sum)."""
     import torch
 
     if getattr(room, "field", None) is not None:  # acoustics.naf.FieldRoom: the field's H
         _check_points(room, src.detach().cpu().double().numpy(), "source")
         _check_points(room, mic.detach().cpu().double().numpy(), "microphone")
         return room.transfer_torch(src, mic, freqs, c)
+    if direct_torch is None:  # auto: the torch sum where there is no host round trip
+        direct_torch = src.device.type == "cuda"
+    if room.is_rectangle and direct_torch:  # every image valid for every mic: a dense sum
+        from acoustics import shoebox_torch
+
+        _check_points(room, src.detach().cpu().double().numpy(), "source")
+        _check_points(room, mic.detach().cpu().double().numpy(), "microphone")
+        return shoebox_torch.transfer_torch(room, src, mic, freqs, order, c)
     if device is None:
         device = f"cuda:{src.device.index or 0}" if src.device.type == "cuda" else "cpu"
 

@@ -165,7 +165,11 @@ class Localizer(nn.Module):
         scale = torch.sqrt(mic.pow(2).mean(dim=(1, 2), keepdim=True) + NORM_EPS)
         b = mic.shape[0]
         x = self.input_norm((mic / scale).reshape(b, -1)).reshape(b, cfg.nmic, cfg.window)
-        x = self.subsample(x)  # (B, nmic, nsub)
+        return self.from_subsampled(self.subsample(x), yaw)
+
+    def from_subsampled(self, x: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:
+        """The forward pass after the subsampling: (B, nmic, nsub) channels and yaw (B,)
+        -> (B, 2). `attacks.frontend` computes the channels in the attack's basis."""
         tokens = self.embed(x) + self.mic_embed
         yaw_tok = self.yaw_embed(torch.stack([torch.sin(yaw), torch.cos(yaw)], dim=-1))
         h = self.encoder(torch.cat([yaw_tok.unsqueeze(1), tokens], dim=1))

@@ -138,11 +138,20 @@ def mic_perturbation(
         raise ValueError(
             f"transfer has {H.shape[-1]} bins, amplitudes {a.shape[-1]}, basis {len(freqs)}"
         )
+    cr, ci = perturbation_coefficients(a, b, H)
+    sin, cos = _basis_matrices(freqs, n, fs, t0, cr.dtype, cr.device)
+    return cr @ sin + ci @ cos
+
+
+def perturbation_coefficients(
+    a: torch.Tensor, b: torch.Tensor | None, H: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(Re C, Im C) with C = (a + i b)·H (B, M, K) each: σ = Re C·sin + Im C·cos (the
+    coefficients of `mic_perturbation` in the sin/cos basis)."""
     Hr, Hi = H.real, H.imag
     cr = a * Hr if b is None else a * Hr - b * Hi
     ci = a * Hi if b is None else a * Hi + b * Hr
-    sin, cos = _basis_matrices(freqs, n, fs, t0, cr.dtype, cr.device)
-    return cr @ sin + ci @ cos
+    return cr, ci
 
 
 def mic_perturbation_at(
@@ -216,12 +225,13 @@ def budget_scale(clean: torch.Tensor) -> BudgetScale:
 
 
 def speaker_transfer(
-    room, speaker: torch.Tensor, mics: torch.Tensor, order: int, freqs=None
+    room, speaker: torch.Tensor, mics: torch.Tensor, order: int, freqs=None, direct_torch=None
 ) -> torch.Tensor:
     """Speaker→mic transfer bins H_p (B, M, K) in this module's convention, differentiable
     in the speaker position (3,), for mic positions (B, M, 3) [m], through the room's ISM.
 
-    Uses acoustics.ism.transfer_functions_torch; the factor
+    Uses acoustics.ism.transfer_functions_torch (direct_torch: its choice of the torch or
+    the Warp sum for rectangular rooms; None = by device); the factor
     4π·SPEAKER_REF_DISTANCE makes a speaker signal equal its pressure at 1 m.
     """
     from acoustics import ism  # lazy: Warp starts only where a transfer is computed
@@ -229,8 +239,9 @@ def speaker_transfer(
     freqs = basis_freqs() if freqs is None else freqs
     B, M, _ = mics.shape
     H = ism.transfer_functions_torch(
-        room, speaker.reshape(1, 3), mics.reshape(B * M, 3), freqs, order
-    )
+        room, speaker.reshape(1, 3), mics.reshape(B * M, 3), freqs, order,
+        direct_torch=direct_torch,
+    )  # fmt: skip
     return (4.0 * math.pi * SPEAKER_REF_DISTANCE) * H.reshape(B, M, len(freqs))
 
 

@@ -29,6 +29,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 import torch
 
+from attacks import frontend
 from attacks.perturbation import (
     BASES,
     BudgetScale,
@@ -94,6 +95,9 @@ class PGDConfig:
     precision: str = "fp32"
     """precision: of the localizer's forward/backward in PGD: fp32, tf32 or bf16
     (`attacks.precision`; the perturbation stays float32, the evaluation is float32)."""
+    front_end: bool = True
+    """front_end: use the exact spectral input stage (`attacks.frontend`) where it applies
+    (no defense, no noise, a `Localizer` in eval mode); False: always the direct forward."""
 
     def __post_init__(self):
         if self.basis not in BASES:
@@ -269,6 +273,7 @@ def universal_pgd(
     """
     N, M, n = clean.shape
     N_split = N if n_total is None else int(n_total)
+    raw_model = model
     model = with_precision(model, cfg.precision, device)
     if yaw.shape != (N,) or truth.shape != (N, 2):
         raise ValueError(f"yaw {tuple(yaw.shape)} / truth {tuple(truth.shape)} do not match N={N}")
@@ -327,6 +332,10 @@ def universal_pgd(
     sigma_noise = cfg.noise * scale.clean_std
     A = scale.amplitude
     fixed_H = None if callable(transfer) else transfer
+    fe = None
+    if cfg.front_end and defense is None and sigma_noise == 0 and data_gradient is None:
+        if frontend.applicable(raw_model, clean) is None:
+            fe = frontend.SpectralFrontEnd(raw_model, clean, freqs, device=device)
 
     best = (-math.inf, None)
     since_best = 0
@@ -344,6 +353,13 @@ def universal_pgd(
             # Rebuilt per batch so each backward frees its own graph.
             a, b, pos = u * A, None if v is None else v * A, torch.cat([xy, z])
             Hb = fixed_H[idx].to(device) if fixed_H is not None else transfer(idx, pos)
+            if fe is not None:  # the localizer hears clean + σ of slot 0 (attack_term)
+                b0 = None if b is None else b[0]
+                pred = fe.predict(idx, a[0], b0, Hb, yaw[idx].to(device), cfg.precision, device)
+                term = ((pred - ref_all[idx].to(device)) ** 2).sum()
+                (sign * term / (2 * N_split)).backward()
+                total += float(term.detach())
+                continue
             sig = perturbations(a, b, Hb, n, freqs=freqs)
             nz = _noise((len(idx), M, n), sigma_noise, noise_gen, dtype, device)
             term = attack_term(

@@ -6,8 +6,12 @@ for the fixed location, in the same process. Prints a markdown table.
     PYTHONPATH=. python benchmarks/attack.py [--n 256] [--batch 16,64] [--device cpu|cuda]
         [--precision fp32,bf16] [--check-iterations K] [--localizer paper|small]
 
-`--precision` lists the localizer arithmetics to time (attacks/precision.py); the table
-puts them side by side per mode and batch, with each one's peak memory. With
+`--precision` lists the localizer arithmetics to time (attacks/precision.py), each
+optionally with `:direct` (e.g. `fp32:direct,fp32,bf16`): PGD through the localizer's own
+forward on clean + σ instead of the exact spectral input stage (attacks/frontend.py, the
+default); the table puts them side by side per mode and batch, with each one's peak memory
+and set-up (the front end's precomputation, once per attack; an iteration is timed as the
+difference of a 3-iteration and a 1-iteration call, / 2). With
 `--check-iterations K` every configuration also runs K PGD iterations from seed 0 (patience
 K) and evaluates the found attack in fp32 with the paper's delineation defense; the
 accuracy table gives each precision's attacked and recovered RMS against fp32's on the
@@ -31,6 +35,7 @@ import resource
 import subprocess
 import sys
 import time
+from dataclasses import replace
 
 import numpy as np
 import torch
@@ -62,11 +67,16 @@ def make_transfer(kind: str = "ism"):
     from acoustics.rooms import load_room  # lazy: the free-field path needs no Warp
 
     room = load_room("room")
+    warp = kind == "ism-warp"  # the Warp kernels wherever the tensors are (host round trips)
 
     def tf(pos, mics):
-        return speaker_transfer(room, pos.double(), mics.double(), 3).to(torch.complex64)
+        H = speaker_transfer(
+            room, pos.double(), mics.double(), 3, direct_torch=False if warp else None
+        )
+        return H.to(torch.complex64)
 
-    return tf, "ISM order 3 of `room` (acoustics.ism.transfer_functions_torch, Warp)"
+    how = "Warp kernels" if warp else "torch sum on CUDA, Warp kernels on the CPU"
+    return tf, f"ISM order 3 of `room` (acoustics.ism.transfer_functions_torch: {how})"
 
 
 def child(args) -> dict:
@@ -97,13 +107,16 @@ def child(args) -> dict:
     scale = budget_scale(clean[:64].cpu())
     spk = np.array([2.5, 2.5, 0.3])
     tf, tname = make_transfer(args.transfer)
+    precision, _, path = args.precision.partition(":")
     cfg = PGDConfig(
         beta=1.0,
         gamma=2.0,
         iterations=1,
+        patience=3,
         batch_size=args.batch,
         optimize_location=args.mode == "optimized",
-        precision=args.precision,
+        precision=precision,
+        front_end=path != "direct",
     )
 
     def sdf(pos):
@@ -129,7 +142,7 @@ def child(args) -> dict:
         if dev.startswith("cuda"):
             torch.cuda.synchronize()
 
-    def one_iter():
+    def one_iter(iterations=1):
         if transfer is not None:
             universal_pgd(
                 model,
@@ -138,7 +151,7 @@ def child(args) -> dict:
                 truth,
                 transfer,
                 scale,
-                cfg,
+                replace(cfg, iterations=iterations),
                 spk,
                 sdf=sdf if cfg.optimize_location else None,
                 device=dev,
@@ -147,7 +160,7 @@ def child(args) -> dict:
         from attacks.perturbation import speaker_signal
         from attacks.precision import with_precision
 
-        run_model = with_precision(model, args.precision, dev)
+        run_model = with_precision(model, precision, dev)
         K = len(basis_freqs())
         a = torch.zeros(K, device=dev, requires_grad=True)
         for lo in range(0, N, args.batch):
@@ -164,12 +177,24 @@ def child(args) -> dict:
     sync()
     if dev.startswith("cuda"):
         torch.cuda.reset_peak_memory_stats()
-    times = []
+    times, setups = [], []
     for _ in range(args.reps):
+        # one call of 1 iteration and one of 3: their difference / 2 is an iteration, the
+        # rest of the 1-iteration call the set-up (the spectral front end's precomputation)
         t0 = time.perf_counter()
-        one_iter()
+        one_iter(1)
         sync()
-        times.append(time.perf_counter() - t0)
+        t1 = time.perf_counter() - t0
+        if transfer is None:  # the baseline has no set-up
+            times.append(t1)
+            setups.append(0.0)
+            continue
+        t0 = time.perf_counter()
+        one_iter(3)
+        sync()
+        per = (time.perf_counter() - t0 - t1) / 2
+        times.append(per)
+        setups.append(max(t1 - per, 0.0))
     if dev.startswith("cuda"):
         peak = torch.cuda.max_memory_allocated() / 2**30
     else:
@@ -185,6 +210,7 @@ def child(args) -> dict:
         "n": N,
         "precision": args.precision,
         "seconds": float(np.median(times)),
+        "setup_s": float(np.median(setups)),
         "peak_gib": peak,
         "model": mname,
         "transfer": tname,
@@ -195,8 +221,6 @@ def child(args) -> dict:
 def accuracy_check(args, model, clean, yaw, truth, transfer, scale, cfg, spk, sdf, tf, mics):
     """K PGD iterations from seed 0 at this precision, the found attack evaluated in fp32
     (attacked, and recovered by the paper's delineation) on the same data and weights."""
-    from dataclasses import replace
-
     from attacks.defense import paper_defense_map
     from attacks.pgd import evaluate
 
@@ -234,12 +258,17 @@ def main():
     ap.add_argument("--baseline-n", type=int, default=0, help="N for the baseline (0 = --n)")
     ap.add_argument(
         "--transfer",
-        choices=("ism", "free-field"),
+        choices=("ism", "ism-warp", "free-field"),
         default="ism",
-        help="speaker transfer (free-field: torch only, no Warp; exact cost for `fixed`)",
+        help="speaker transfer (ism: acoustics.shoebox_torch on CUDA; ism-warp: the Warp "
+        "kernels on any device; free-field: torch only, no Warp; exact cost for `fixed`)",
     )
     ap.add_argument(
-        "--precision", default="fp32", help="localizer arithmetics, comma-separated: fp32,tf32,bf16"
+        "--precision",
+        default="fp32",
+        help="entries PREC[:direct], comma-separated, PREC in fp32,tf32,bf16; ':direct' runs "
+        "the localizer's own forward instead of the spectral front end (the first entry is "
+        "the baseline of the speedups and the accuracy check)",
     )
     ap.add_argument(
         "--check-iterations",
@@ -324,10 +353,16 @@ def print_tables(rows, precisions, args) -> None:
         f"# localizer: {r0['model']}; transfer: {r0['transfer']}; window {args.window}; "
         f"median of {args.reps} after a warm-up; s / 12 575 = s / iteration scaled to 12 575"
     )
+    print(
+        "# entries: precision[:direct] (direct: the localizer's own forward on clean + σ; "
+        "else the exact spectral front end, attacks/frontend.py); set-up: its one-time "
+        f"precomputation per attack; speedups against the first entry, {precisions[0]}"
+    )
+    base = precisions[0]
     head = ["mode", "batch", "N"]
     for p in precisions:
-        head += [f"{p} s/iter", f"{p} s / 12 575", f"{p} peak GiB"]
-    head += [f"{p} speedup" for p in precisions if p != "fp32" and "fp32" in precisions]
+        head += [f"{p} s/iter", f"{p} s / 12 575", f"{p} set-up s", f"{p} peak GiB"]
+    head += [f"{p} speedup" for p in precisions[1:]]
     print("\n| " + " | ".join(head) + " |")
     print("|---" * len(head) + "|")
     keys = list(dict.fromkeys((r["mode"], r["batch"]) for r in rows))
@@ -339,12 +374,13 @@ def print_tables(rows, precisions, args) -> None:
             r = by.get(p, {"seconds": float("nan"), "peak_gib": float("nan"), "n": n})
             cells += [
                 f"{r['seconds']:.3f}",
-                f"{r['seconds'] * 12575 / r['n']:.2f}",
+                f"{r['seconds'] * 12575 / r['n']:.3f}",
+                f"{r.get('setup_s', float('nan')):.3f}",
                 f"{r['peak_gib']:.2f}",
             ]
-        for p in precisions:
-            if p != "fp32" and "fp32" in precisions:
-                cells.append(f"{by['fp32']['seconds'] / by[p]['seconds']:.2f}x" if p in by else "-")
+        for p in precisions[1:]:
+            ok = p in by and base in by
+            cells.append(f"{by[base]['seconds'] / by[p]['seconds']:.2f}x" if ok else "-")
         print("| " + " | ".join(cells) + " |")
     checked = [r for r in rows if "attacked_rms" in r]
     if not checked:
@@ -352,10 +388,11 @@ def print_tables(rows, precisions, args) -> None:
     it = checked[0]["check_iterations"]
     print(
         f"\n# Accuracy: {it} PGD iterations from seed 0 per precision, the found attack "
-        "evaluated in fp32 (recovered: the paper's delineation); goal within 1 % of fp32"
+        "evaluated in fp32 (recovered: the paper's delineation); goal within 1 % of "
+        f"the first entry, {precisions[0]}"
     )
     print(
-        "\n| mode | batch | precision | clean | attacked | recovered | vs fp32: attacked | "
+        "\n| mode | batch | precision | clean | attacked | recovered | vs first: attacked | "
         "recovered | within 1 % |"
     )
     print("|---|---|---|---|---|---|---|---|---|")
@@ -364,7 +401,7 @@ def print_tables(rows, precisions, args) -> None:
             (
                 q
                 for q in checked
-                if (q["mode"], q["batch"], q["precision"]) == (r["mode"], r["batch"], "fp32")
+                if (q["mode"], q["batch"], q["precision"]) == (r["mode"], r["batch"], precisions[0])
             ),
             None,
         )

@@ -5,6 +5,8 @@
 #   PART=1 bash benchmarks/gpu_session.sh  # synthesis (room order 6, apartment), PGD fp32/tf32/bf16
 #   PART=2 bash benchmarks/gpu_session.sh  # CUDA tests, trained-model precision check, CPU PGD, step
 #   PART=3 bash benchmarks/gpu_session.sh  # paper-size training alone on the GPU: epoch times
+#     (EPOCHS=80 TRAIN_BUDGET=300 by default; rerun to --resume; evaluates when finished)
+#   PART=9 bash benchmarks/gpu_session.sh  # the ninth session's call: PGD front end, tf32
 #   bash benchmarks/gpu_session.sh         # all parts in one go (no per-call limit)
 # Results: $OUT/NAME.txt per run (+ JSON), $OUT/summary-partN.md. SKIP="a b" leaves runs out.
 # Dry run of every piece on the CPU with tiny sizes (minutes):
@@ -30,7 +32,7 @@ if [ "$TINY" = 1 ]; then  # every piece, tiny: the CPU dry run
 else
   N=12575 PGD_BATCH=4096 CHECK_IT=5 SYN_BATCH=512 SYN_NBATCH=5 SYN_ORDER=6 APT_BATCH=64
   CPU_N=64 CPU_BATCH=64 PC_ARGS=(--iterations 100)
-  TRAIN_ARGS=(--size paper --spacing 0.1 --norient 16 --order 2 --epochs 4)
+  TRAIN_ARGS=(--size paper --spacing 0.1 --norient 16 --order 2 --epochs ${EPOCHS:-80} --lr-decay cosine)
   STEP_ARGS=(--steps 20 --cpu-steps 1) GRID_ARGS=()
   LOCALIZER=paper STUDY_BUDGET=500
   T=1
@@ -54,6 +56,26 @@ run() {  # run NAME SECONDS CMD...: one benchmark, its output in $OUT/NAME.txt
 }
 part() { [ "$PART" = all ] || [ "$PART" = "$1" ]; }
 
+if part 9; then
+  # the ninth session's one call (docs/benchmarks.md): PGD on the spectral front end and the
+  # torch shoebox transfer against the direct path, the trained-model precision check at
+  # tf32 and bf16, the CUDA tests, the Warp transfer's cost, a short synthesis figure
+  run pgd 300 "$PY" -P benchmarks/attack.py --device "$DEVICE" --n "$N" --batch "$PGD_BATCH" \
+    --modes fixed,optimized --precision fp32:direct,fp32,tf32,bf16 \
+    --check-iterations "$CHECK_IT" --reps 2 --localizer "$LOCALIZER" --out "$OUT/pgd.json"
+  run precision_check 150 "$PY" -P benchmarks/precision_check.py \
+    --model assets/models/room_small.pt --room room --device "$DEVICE" --precision tf32,bf16 \
+    "${PC_ARGS[@]}" --out "$RUNS/precision_check"
+  run tests 100 "$PY" -m pytest -q -p no:cacheprovider tests/acoustics/test_synth_cuda.py \
+    tests/attacks/test_defend_cuda.py tests/attacks/test_localizer_train.py \
+    tests/attacks/test_attack_precision.py tests/acoustics/test_shoebox_torch.py \
+    tests/attacks/test_frontend.py -k "cuda or CUDA"
+  run pgd_warp 80 "$PY" -P benchmarks/attack.py --device "$DEVICE" --n "$N" \
+    --batch "$PGD_BATCH" --modes optimized --transfer ism-warp --precision fp32 --reps 1 \
+    --localizer "$LOCALIZER" --out "$OUT/pgd_warp.json"
+  run synth_room 40 "$PY" -P benchmarks/acoustics.py --device "$DEVICE" --batch "$SYN_BATCH" \
+    --nbatch 2 --order "$SYN_ORDER" --no-pra --out "$OUT/synth_room.json"
+fi
 if part 1; then
   # dataset synthesis: room (shoebox kernel) at order 6, apartment (polygon: CPU image trees)
   run synth_room 75 "$PY" -P benchmarks/acoustics.py --device "$DEVICE" --batch "$SYN_BATCH" \
@@ -84,8 +106,14 @@ if part 3; then
   # the paper-size `room` localizer alone on the GPU: seconds per epoch (log.csv epoch_s)
   d="$RUNS/paper_alone"
   resume=(); [ -f "$d/checkpoint.pt" ] && resume=(--resume)
-  run train_paper 420 "$PY" -m dronesim train --room room "${TRAIN_ARGS[@]}" --device "$DEVICE" \
-    --time-budget $((300 * T)) --out "$d" "${resume[@]}"
+  run train_paper $((${TRAIN_BUDGET:-300} + 120)) "$PY" -m dronesim train --room room "${TRAIN_ARGS[@]}" --device "$DEVICE" \
+    --time-budget $((${TRAIN_BUDGET:-300} * T)) --out "$d" "${resume[@]}"
+  if [ -f "$d/model.pt" ]; then  # finished: its test split
+    run eval_paper 60 "$PY" -m dronesim evaluate --model "$d/model.pt" --room room \
+      --device "$DEVICE" --out "$d/eval" --force
+    cp "$d/eval/summary.json" "$OUT/eval_paper.json" 2>/dev/null
+    cp "$d/report.json" "$OUT/train_paper_report.json" 2>/dev/null
+  fi
   [ -f "$d/log.csv" ] && { cp "$d/log.csv" "$OUT/train_paper_log.csv"
     { echo; echo "train_paper log.csv:"; echo '```'; cat "$d/log.csv"; echo '```'; } >>"$SUMMARY"; }
   # the paper's study on a paper-size model, resumable across calls (exit 75: rerun)
