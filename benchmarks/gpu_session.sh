@@ -64,7 +64,7 @@ if part 9; then
     --modes fixed,optimized --precision fp32:direct,fp32,tf32,bf16 \
     --check-iterations "$CHECK_IT" --reps 2 --localizer "$LOCALIZER" --out "$OUT/pgd.json"
   run precision_check 150 "$PY" -P benchmarks/precision_check.py \
-    --model assets/models/room_small.pt --room room --device "$DEVICE" --precision tf32,bf16 \
+    --model assets/models/room_small.pt --room room --device "$DEVICE" --precision "${PC_PRECISION:-tf32}" \
     "${PC_ARGS[@]}" --out "$RUNS/precision_check"
   run tests 100 "$PY" -m pytest -q -p no:cacheprovider tests/acoustics/test_synth_cuda.py \
     tests/attacks/test_defend_cuda.py tests/attacks/test_localizer_train.py \
