@@ -101,6 +101,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         type=float,
         help="stop after the epoch that ends past this many seconds (resume later)",
     )
+    p.add_argument(
+        "--checkpoint-every",
+        type=int,
+        default=1,
+        metavar="N",
+        help="write checkpoint.pt after every N-th epoch, the last and the time budget's "
+        "(default: 1)",
+    )
 
 
 def train_settings(args: argparse.Namespace) -> dict:
@@ -144,6 +152,7 @@ def run(args: argparse.Namespace) -> int:
         out,
         device=args.device,
         time_budget_s=args.time_budget,
+        checkpoint_every=args.checkpoint_every,
         progress=True,
         **train_settings(args),
     )

@@ -214,6 +214,7 @@ def train(
     fly_check: Callable[[np.ndarray], dict] | None = fly_learned_schedule,
     time_budget_s: float | None = None,
     progress: bool = False,
+    checkpoint_every: int = 1,
 ) -> TrainResult:
     """Train the localizer jointly with the modulation on the pose grid `poses` (n, 3).
 
@@ -226,11 +227,14 @@ def train(
     call with a wall-clock limit then ends on a checkpoint; `--resume` goes on from it).
     With `progress`, a bar over the epochs (steps within the epoch, ETA; dronesim.progress)
     replaces the per-step log lines; the per-epoch lines are printed above it.
+    `checkpoint_every` N > 1 writes checkpoint.pt only after every N-th epoch, the last one
+    and the one the time budget stops after (a paper-size checkpoint is ~0.5 GB with both
+    Adam states; a run killed in between resumes from the last one written, exactly).
     """
     return train_loop(
         synth, poses, meta, loc_cfg, cfg, out_dir, TrainStep(), resume=resume, device=device,
         dtype=dtype, log=log, fly_check=fly_check, time_budget_s=time_budget_s,
-        progress=progress,
+        progress=progress, checkpoint_every=checkpoint_every,
     )  # fmt: skip
 
 
@@ -250,12 +254,15 @@ def train_loop(
     fly_check: Callable[[np.ndarray], dict] | None = fly_learned_schedule,
     time_budget_s: float | None = None,
     progress: bool = False,
+    checkpoint_every: int = 1,
 ) -> TrainResult:
     """The one training loop (`train`'s documentation), with `step` deciding how this
     process takes part (`TrainStep`: one process; `attacks.distributed`: one rank of a
     data-parallel job, which passes time_budget_s=None so that every rank runs every
     epoch). Only the main process logs, writes files and runs `fly_check`."""
     t_start = time.perf_counter()
+    if not (isinstance(checkpoint_every, int) and checkpoint_every >= 1):
+        raise ValueError(f"checkpoint_every must be an integer >= 1, got {checkpoint_every!r}")
     out = Path(out_dir)
     main = step.is_main
     if main:
@@ -448,9 +455,12 @@ def train_loop(
             "rows": rows,
             **step.extra(),
         }
-        if main:
+        budget_hit = time_budget_s is not None and time.perf_counter() - t_start > time_budget_s
+        last = budget_hit or epoch + 1 == cfg.epochs or (epoch + 1) % checkpoint_every == 0
+        if main and last:
             with step.saving(model):
                 save_checkpoint(ckpt_path, model, meta, amplitudes, extra)
+        if main:
             _write_csv(out / "log.csv", rows)
         if tb is not None:
             for k in CSV_FIELDS[1:]:
@@ -460,7 +470,7 @@ def train_loop(
             f"val scaled RMS {val[0]:.4f} ± {val[1]:.4f}  peak φ' {row['peak_rate']:.2f} rad/s "
             f"φ'' {row['peak_accel']:.1f} rad/s²  ({row['epoch_s']:.1f} s)"
         )
-        if time_budget_s is not None and time.perf_counter() - t_start > time_budget_s:
+        if budget_hit:
             if epoch + 1 < cfg.epochs:
                 say(f"time budget {time_budget_s:.0f} s spent: stopping after epoch {epoch + 1}")
             break

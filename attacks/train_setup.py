@@ -118,6 +118,7 @@ def train_localizer(
     resume: bool = False,
     time_budget_s: float | None = None,
     progress: bool = False,
+    checkpoint_every: int = 1,
     **overrides,
 ) -> TrainResult:
     """Train the localizer of `room` jointly with the modulation (`prepare_training`, then
@@ -138,4 +139,5 @@ def train_localizer(
         device=device,
         time_budget_s=time_budget_s,
         progress=progress,
+        checkpoint_every=checkpoint_every,
     )

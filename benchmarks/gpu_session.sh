@@ -107,7 +107,7 @@ if part 3; then
   d="$RUNS/paper_alone"
   resume=(); [ -f "$d/checkpoint.pt" ] && resume=(--resume)
   run train_paper $((${TRAIN_BUDGET:-300} + 120)) "$PY" -m dronesim train --room room "${TRAIN_ARGS[@]}" --device "$DEVICE" \
-    --time-budget $((${TRAIN_BUDGET:-300} * T)) --out "$d" "${resume[@]}"
+    --time-budget $((${TRAIN_BUDGET:-300} * T)) --checkpoint-every ${CKPT_EVERY:-10} --out "$d" "${resume[@]}"
   if [ -f "$d/model.pt" ]; then  # finished: its test split
     run eval_paper 60 "$PY" -m dronesim evaluate --model "$d/model.pt" --room room \
       --device "$DEVICE" --out "$d/eval" --force

@@ -57,7 +57,17 @@ ADOPT = {"train": "checkpoint.pt", "attack-grid": "cells"}
 """The file that marks a results directory of these in-place jobs written before job
 markers existed (`dronesim.outputs.staged`'s `adopt`)."""
 
-JOB_IGNORE = {"out", "force", "resume", "device", "epochs", "time_budget", "command", "verbose"}
+JOB_IGNORE = {
+    "out",
+    "force",
+    "resume",
+    "device",
+    "epochs",
+    "time_budget",
+    "checkpoint_every",
+    "command",
+    "verbose",
+}
 """Arguments that do not identify a job (a resumed train may raise --epochs)."""
 
 

@@ -13,6 +13,7 @@ import csv
 import json
 import math
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -694,3 +695,31 @@ def test_locate_returns_metres_consistent_with_the_scaled_output():
     )
     one = locate(model, mic[0].numpy(), poses[0, 2], FIXTURE_BBOX)
     np.testing.assert_allclose(one, xy[:1], rtol=0, atol=1e-6)
+
+
+def test_checkpoint_every_writes_every_nth_the_last_and_resumes_exactly(tmp_path, monkeypatch):
+    import attacks.train as T
+
+    poses = _poses()
+    args = (BoxRoomFixtureSynth(), poses, _meta(poses), _tiny_cfg())
+    cfg = TrainConfig(epochs=3, batch=16, lr_localizer=1e-3)
+    kw = {"log": None, "fly_check": None}
+    saved = []
+    real = T.save_checkpoint
+
+    def spy(path, *a, **k):
+        if Path(path).name == "checkpoint.pt":  # (model.pt at the end is written too)
+            saved.append(a[-1]["epoch"])
+        return real(path, *a, **k)
+
+    monkeypatch.setattr(T, "save_checkpoint", spy)
+    whole = train(*args, cfg, tmp_path / "a", checkpoint_every=2, **kw)
+    assert saved == [2, 3]
+    saved.clear()
+    train(*args, cfg, tmp_path / "b", checkpoint_every=5, time_budget_s=0.0, **kw)
+    assert saved == [1]  # the budget's stop is written whatever N
+    done = train(*args, cfg, tmp_path / "b", resume=True, checkpoint_every=5, **kw)
+    assert saved == [1, 3]
+    assert [r["train_mse"] for r in done.rows] == [r["train_mse"] for r in whole.rows]
+    with pytest.raises(ValueError, match="checkpoint_every must be an integer >= 1"):
+        train(*args, cfg, tmp_path / "c", checkpoint_every=0, **kw)
