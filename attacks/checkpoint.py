@@ -285,3 +285,24 @@ def load_checkpoint(
         raise CheckpointError(f"{path}: weights do not fit the model config ({first})") from None
     model.to(device).eval()
     return model, meta, obj["amplitudes"].to(torch.float64)
+
+
+def export_half(src: str | os.PathLike, dst: str | os.PathLike) -> dict:
+    """Write `src`'s checkpoint to `dst` with its floating weights in float16 (half the
+    file; `load_checkpoint` casts them back to float32 on load, so what is evaluated is the
+    rounded model: evaluate the written file, not the source). The modulation amplitudes
+    and everything else are kept as they are. Returns {"bytes_src", "bytes_dst"}."""
+    obj = read_checkpoint(src)
+    obj["state_dict"] = {
+        k: v.to(torch.float16) if v.is_floating_point() else v for k, v in obj["state_dict"].items()
+    }
+    atomic_torch_save(obj, dst)
+    return {"bytes_src": Path(src).stat().st_size, "bytes_dst": Path(dst).stat().st_size}
+
+
+if __name__ == "__main__":  # python -m attacks.checkpoint --half IN OUT
+    import sys
+
+    if len(sys.argv) != 4 or sys.argv[1] != "--half":
+        sys.exit("usage: python -m attacks.checkpoint --half IN.pt OUT.pt")
+    print(export_half(sys.argv[2], sys.argv[3]))

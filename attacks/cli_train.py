@@ -101,6 +101,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         type=float,
         help="stop after the epoch that ends past this many seconds (resume later)",
     )
+    for name, what in (
+        ("width", "transformer width"),
+        ("nsub", "samples per channel after the subsampling"),
+        ("layers", "transformer layers"),
+        ("heads", "attention heads"),
+        ("ff", "feed-forward size"),
+    ):
+        p.add_argument(
+            f"--{name}", type=int, default=None, help=f"{what} (default: the --size preset's)"
+        )
+    p.add_argument(
+        "--init-partial",
+        action="store_true",
+        help="with --init-from of another size: copy the tensors whose shapes match",
+    )
     p.add_argument(
         "--checkpoint-every",
         type=int,
@@ -133,6 +148,7 @@ def train_settings(args: argparse.Namespace) -> dict:
         flown_modulation=getattr(args, "flown_modulation", False),
         balanced_modulation=getattr(args, "balanced_modulation", False),
         init_from=getattr(args, "init_from", "") or "",
+        init_partial=getattr(args, "init_partial", False),
         limit_modulation=getattr(args, "limit_modulation", False),
         lr_decay=getattr(args, "lr_decay", "none"),
         rate_limit=getattr(args, "rate_limit", DEFAULT_RATE_LIMIT),
@@ -145,6 +161,16 @@ def train_settings(args: argparse.Namespace) -> dict:
     return kw
 
 
+def localizer_settings(args: argparse.Namespace) -> dict:
+    """LocalizerConfig overrides given on the command line (--width, --nsub, ...)."""
+    names = ("width", "nsub", "layers", "heads", "ff")
+    out = {k: getattr(args, k) for k in names if getattr(args, k, None) is not None}
+    for k, v in out.items():
+        if v < 1:
+            raise ValueError(f"--{k} must be >= 1, got {v}")
+    return out
+
+
 def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     result = train_localizer(
@@ -153,6 +179,7 @@ def run(args: argparse.Namespace) -> int:
         device=args.device,
         time_budget_s=args.time_budget,
         checkpoint_every=args.checkpoint_every,
+        localizer=localizer_settings(args),
         progress=True,
         **train_settings(args),
     )

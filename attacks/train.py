@@ -303,9 +303,24 @@ def train_loop(
         init = torch.zeros(NROTOR, NMOD, dtype=torch.float64)
     if cfg.init_from:
         src = read_checkpoint(cfg.init_from)
-        if src.get("config") != loc_cfg.to_dict():
-            raise ValueError(f"--init-from {cfg.init_from}: localizer size differs from this run")
-        model.load_state_dict(src["state_dict"])
+        if src.get("config") != loc_cfg.to_dict() and not cfg.init_partial:
+            raise ValueError(
+                f"--init-from {cfg.init_from}: localizer size differs from this run "
+                "(--init-partial copies the tensors whose shapes match)"
+            )
+        if cfg.init_partial:
+            own = model.state_dict()
+            take = {
+                k: v for k, v in src["state_dict"].items() if k in own and own[k].shape == v.shape
+            }
+            model.load_state_dict(take, strict=False)
+            left = sorted(k for k in own if k not in take)
+            say(
+                f"init-from {cfg.init_from}: {len(take)} of {len(own)} tensors copied; "
+                f"fresh: {', '.join(left) if left else 'none'}"
+            )
+        else:
+            model.load_state_dict(src["state_dict"])
         model.to(device=device, dtype=dtype)
         init = src["amplitudes"].to(torch.float64)
         if cfg.collective_modulation:

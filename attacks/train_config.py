@@ -113,6 +113,10 @@ class TrainConfig:
     then balanced and projected as the options below say): fine-tuning a trained model for a
     changed modulation, e.g. the balanced rows phase-locked flight needs, costs a fraction
     of training it afresh. "" trains from scratch."""
+    init_partial: bool = False
+    """init_partial: with `init_from` of another localizer size, copy the tensors whose name
+    and shape match (e.g. the subsampling and input statistics into a wider transformer)
+    and keep the fresh init for the rest; without it a size mismatch is refused."""
     seed: int = 0
     """seed: seeds model init, A init, batch order (torch, numpy and python RNGs)."""
     split_seed: int = 0
@@ -162,6 +166,7 @@ class TrainConfig:
         d.setdefault("flown_modulation", False)
         d.setdefault("balanced_modulation", False)
         d.setdefault("init_from", "")
+        d.setdefault("init_partial", False)
         d.setdefault("limit_modulation", False)
         d.setdefault("lr_decay", "none")
         d["split"] = tuple(d["split"])

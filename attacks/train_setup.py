@@ -66,13 +66,15 @@ def prepare_training(
     norient: int = DEFAULT_NORIENT,
     device: str = "cpu",
     resume: bool = False,
+    localizer: dict | None = None,
     **overrides,
 ) -> TrainingSetup:
     """The training job of `room` (a built-in name, a plan file or a Room) written to `out`:
     the `size` preset's TrainConfig with `overrides` (TrainConfig fields: epochs, batch,
     seed, lr_localizer, train_modulation, ...), MicSynth at image order `order` on `device`,
     the pose grid (`spacing` [m], `norient` orientations per position) and the checkpoint's
-    meta. Refuses an `out` that already holds a checkpoint unless `resume`."""
+    meta. `localizer`: LocalizerConfig fields over the size preset (e.g. {"width": 256}).
+    Refuses an `out` that already holds a checkpoint unless `resume`."""
     if size not in SIZES:
         raise ValueError(f"size must be one of {', '.join(SIZES)}, got {size!r}")
     known = {f.name for f in fields(TrainConfig)}
@@ -89,7 +91,17 @@ def prepare_training(
     room = load_room(room)
     synth = build_signal_source(room, order, WINDOW, device)
     # The model's input length is the signal source's window (MicSynth keeps it as .window).
-    loc_cfg = LocalizerConfig.from_name(size, window=int(getattr(synth, "window", WINDOW)))
+    loc_over = dict(localizer or {})
+    loc_known = {f.name for f in fields(LocalizerConfig)} - {"window"}
+    bad = sorted(set(loc_over) - loc_known)
+    if bad:
+        raise ValueError(
+            f"unknown localizer setting(s) {', '.join(bad)} (LocalizerConfig fields: "
+            f"{', '.join(sorted(loc_known))})"
+        )
+    loc_cfg = LocalizerConfig.from_name(
+        size, window=int(getattr(synth, "window", WINDOW)), **loc_over
+    )
     poses = build_poses(room, spacing, norient)
     meta = CheckpointMeta(
         room=room.name,
@@ -119,6 +131,7 @@ def train_localizer(
     time_budget_s: float | None = None,
     progress: bool = False,
     checkpoint_every: int = 1,
+    localizer: dict | None = None,
     **overrides,
 ) -> TrainResult:
     """Train the localizer of `room` jointly with the modulation (`prepare_training`, then
@@ -126,7 +139,7 @@ def train_localizer(
     report.json (the learned schedule's flight check included)."""
     job = prepare_training(
         room, out, size=size, order=order, spacing=spacing, norient=norient, device=device,
-        resume=resume, **overrides,
+        resume=resume, localizer=localizer, **overrides,
     )  # fmt: skip
     return train(
         job.synth,

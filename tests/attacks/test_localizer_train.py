@@ -723,3 +723,34 @@ def test_checkpoint_every_writes_every_nth_the_last_and_resumes_exactly(tmp_path
     assert [r["train_mse"] for r in done.rows] == [r["train_mse"] for r in whole.rows]
     with pytest.raises(ValueError, match="checkpoint_every must be an integer >= 1"):
         train(*args, cfg, tmp_path / "c", checkpoint_every=0, **kw)
+
+
+def test_init_partial_copies_matching_tensors_and_half_export_round_trips(tmp_path):
+    from dataclasses import replace as _replace
+
+    from attacks.checkpoint import export_half, load_checkpoint, read_checkpoint
+
+    poses = _poses()
+    kw = {"log": None, "fly_check": None}
+    base = train(BoxRoomFixtureSynth(), poses, _meta(poses), _tiny_cfg(),
+                 TrainConfig(epochs=1, batch=16), tmp_path / "a", **kw)  # fmt: skip
+    src = tmp_path / "a" / "model.pt"
+    wide = _replace(_tiny_cfg(), width=48, ff=96)  # subsampling and input norm keep shapes
+    cfg = TrainConfig(epochs=0, batch=16, init_from=str(src))
+    with pytest.raises(ValueError, match="localizer size differs.*--init-partial"):
+        train(BoxRoomFixtureSynth(), poses, _meta(poses), wide, cfg, tmp_path / "b", **kw)
+    got = train(BoxRoomFixtureSynth(), poses, _meta(poses), wide,
+                _replace(cfg, init_partial=True), tmp_path / "c", **kw)  # fmt: skip
+    s0 = read_checkpoint(src)["state_dict"]
+    s1 = read_checkpoint(tmp_path / "c" / "model.pt")["state_dict"]
+    for k in ("subsample.weight", "input_norm.running_mean", "input_norm.running_var"):
+        assert torch.equal(s1[k], s0[k]), k
+    assert s1["embed.weight"].shape != s0["embed.weight"].shape
+    assert torch.equal(got.amplitudes, base.amplitudes)  # A comes from the source too
+    info = export_half(src, tmp_path / "half.pt")
+    assert info["bytes_dst"] < 0.6 * info["bytes_src"]
+    m16, _, a16 = load_checkpoint(tmp_path / "half.pt")
+    m32, _, a32 = load_checkpoint(src)
+    w16, w32 = m16.subsample.weight, m32.subsample.weight
+    assert w16.dtype == torch.float32 and torch.equal(w16, w32.half().float())
+    assert torch.equal(a16, a32)
