@@ -296,9 +296,11 @@ its switching, which falls off with distance from its harmonics) barely reaches 
 
 def _ls_residual(recs: torch.Tensor, shifts, period: int = P):
     """The fast delineation's per-bin LS residual Y_l − a_l D̂ − Ŝ (L, N, M, F) of
-    recordings (L, N, M, P) at `shifts`, and the bins where the 2 × 2 problem is solvable
-    (F,) bool. L >= 3 (with 2 shifts the fit is exact: no residual)."""
-    shifts = tuple(int(j) for j in shifts)
+    recordings (L, N, M, P) at `shifts` (samples; fractional shifts, e.g. the realized ones
+    a drone measures, enter the per-bin phase factor as they are), and the bins where the
+    2 × 2 problem is solvable (F,) bool. L >= 3 (with 2 shifts the fit is exact: no
+    residual)."""
+    shifts = tuple(float(j) for j in shifts)
     L = len(shifts)
     if L < 3:
         raise ValueError(f"the misfit detector needs >= 3 shifts, got {L}")
