@@ -170,6 +170,7 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--noise", type=float, default=0.01)
     ap.add_argument("--settle-periods", type=int, default=12, help="hover before the first")
+    ap.add_argument("--ramp", type=float, default=0.0, help="fade the modulation in [s]")
     ap.add_argument("--pose-error", type=float, default=0.05, help="p̂ − p in x and y [m]")
     args = ap.parse_args()
     import attacks
@@ -179,6 +180,8 @@ def main() -> None:
     room = load_room(args.room)
     base = attacks.load_localizer(f"assets/models/{args.room}_small.pt", room=args.room)
     base = base.modulation_schedule()
+    if args.ramp > 0:  # faded in as `dronesim fly` starts it (Schedule.ramped)
+        base = base.ramped(args.ramp)
     steps = tuple(int(s) for s in args.steps.split(","))
     shifts = adaptive.keyed_shifts(args.key, args.nshift, steps)
     poses = [tuple(float(v) for v in p.split(",")) for p in args.poses.split(";")]
