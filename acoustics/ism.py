@@ -620,17 +620,17 @@ def transfer_functions_torch(
     phasor recurrence are ~15x faster than torch's dense sum)."""
     import torch
 
-    if getattr(room, "field", None) is not None:  # acoustics.naf.FieldRoom: the field's H
-        _check_points(room, src.detach().cpu().double().numpy(), "source")
-        _check_points(room, mic.detach().cpu().double().numpy(), "microphone")
-        return room.transfer_torch(src, mic, freqs, c)
+    field = getattr(room, "field", None) is not None  # acoustics.naf.FieldRoom: its own H
     if direct_torch is None:  # auto: the torch sum where there is no host round trip
         direct_torch = src.device.type == "cuda"
+    if field or (room.is_rectangle and direct_torch):  # (the Warp path checks in forward)
+        _check_points(room, src.detach().cpu().double().numpy(), "source")
+        _check_points(room, mic.detach().cpu().double().numpy(), "microphone")
+    if field:
+        return room.transfer_torch(src, mic, freqs, c)
     if room.is_rectangle and direct_torch:  # every image valid for every mic: a dense sum
         from acoustics import shoebox_torch
 
-        _check_points(room, src.detach().cpu().double().numpy(), "source")
-        _check_points(room, mic.detach().cpu().double().numpy(), "microphone")
         return shoebox_torch.transfer_torch(room, src, mic, freqs, order, c)
     if device is None:
         device = f"cuda:{src.device.index or 0}" if src.device.type == "cuda" else "cpu"

@@ -58,8 +58,7 @@ class _ImageSum(torch.autograd.Function):
         for lo in range(0, P, step):
             dd = d[lo : lo + step]
             amp = g / (4.0 * math.pi * dd)  # (p, I)
-            ph = torch.polar(torch.ones_like(dd)[..., None], -dd[..., None] * k)  # (p, I, F)
-            out[lo : lo + step] = (amp[..., None] * ph).sum(dim=1)
+            out[lo : lo + step] = torch.polar(amp[..., None], -dd[..., None] * k).sum(dim=1)
         return out
 
     @staticmethod

@@ -18,9 +18,9 @@ M·n·nsub (n = 12 288 samples against 2K = 166 coefficients: 74× fewer), and n
 forward (`Localizer.from_subsampled`) is unchanged.
 
 The identity is exact in real arithmetic; in float32 the two paths differ by rounding only
-(tests/attacks/test_frontend.py checks outputs and gradients against the direct forward in
-float64 to 1e-9, and the PGD iterates of both paths). It holds when the localizer sees
-clean + σ: `universal_pgd` uses it when no defense transforms the input, there is no
+(tests/attacks/test_frontend.py checks outputs (1e-11) and gradients (1e-9) against the
+direct forward in float64, and the PGD iterates of both paths). It holds when the localizer
+sees clean + σ: `universal_pgd` uses it when no defense transforms the input, there is no
 additive noise, the model is a `Localizer` in eval mode with running statistics, and the
 window is the model's (`applicable` says which of these fails); otherwise it runs the
 direct forward. `PGDConfig.front_end=False` forces the direct path.
@@ -76,7 +76,6 @@ class SpectralFrontEnd:
             g = 1.0 / torch.sqrt(var + bn.eps)
             sin, cos = _basis_matrices(freqs, n, fs, 0, torch.float64, device)
             phi = torch.cat([sin, cos])  # (2K, n)
-            self.K2 = phi.shape[0]
             # model-and-basis terms, computed in float64 once and stored in clean's dtype
             self.B = torch.stack([(phi * g[m]) @ W.T for m in range(M)]).to(dtype)  # (M,2K,nsub)
             self.Wmu = ((mu * g) @ W.T).to(dtype)  # (M, nsub)

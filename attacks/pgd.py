@@ -357,20 +357,18 @@ def universal_pgd(
                 b0 = None if b is None else b[0]
                 pred = fe.predict(idx, a[0], b0, Hb, yaw[idx].to(device), cfg.precision, device)
                 term = ((pred - ref_all[idx].to(device)) ** 2).sum()
-                (sign * term / (2 * N_split)).backward()
-                total += float(term.detach())
-                continue
-            sig = perturbations(a, b, Hb, n, freqs=freqs)
-            nz = _noise((len(idx), M, n), sigma_noise, noise_gen, dtype, device)
-            term = attack_term(
-                model,
-                clean[idx].to(device),
-                yaw[idx].to(device),
-                ref_all[idx].to(device),
-                sig,
-                defense,
-                nz,
-            )
+            else:
+                sig = perturbations(a, b, Hb, n, freqs=freqs)
+                nz = _noise((len(idx), M, n), sigma_noise, noise_gen, dtype, device)
+                term = attack_term(
+                    model,
+                    clean[idx].to(device),
+                    yaw[idx].to(device),
+                    ref_all[idx].to(device),
+                    sig,
+                    defense,
+                    nz,
+                )
             (sign * term / (2 * N_split)).backward()
             total += float(term.detach())
         a, b, pos = u * A, None if v is None else v * A, torch.cat([xy, z])

@@ -471,8 +471,8 @@ def train_loop(
             **step.extra(),
         }
         budget_hit = time_budget_s is not None and time.perf_counter() - t_start > time_budget_s
-        last = budget_hit or epoch + 1 == cfg.epochs or (epoch + 1) % checkpoint_every == 0
-        if main and last:
+        save = budget_hit or epoch + 1 == cfg.epochs or (epoch + 1) % checkpoint_every == 0
+        if main and save:
             with step.saving(model):
                 save_checkpoint(ckpt_path, model, meta, amplitudes, extra)
         if main:

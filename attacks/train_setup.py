@@ -84,14 +84,7 @@ def prepare_training(
             f"unknown training setting(s) {', '.join(unknown)} (TrainConfig fields: "
             f"{', '.join(sorted(known))})"
         )
-    cfg = small_train_config(**overrides) if size == "small" else TrainConfig(**overrides)
-    out = Path(out)
-    if (out / "checkpoint.pt").exists() and not resume:
-        raise ValueError(f"{out} already holds a checkpoint; pass --resume or another --out")
-    room = load_room(room)
-    synth = build_signal_source(room, order, WINDOW, device)
-    # The model's input length is the signal source's window (MicSynth keeps it as .window).
-    loc_over = dict(localizer or {})
+    loc_over = dict(localizer or {})  # checked before the room and the synthesis are built
     loc_known = {f.name for f in fields(LocalizerConfig)} - {"window"}
     bad = sorted(set(loc_over) - loc_known)
     if bad:
@@ -99,6 +92,13 @@ def prepare_training(
             f"unknown localizer setting(s) {', '.join(bad)} (LocalizerConfig fields: "
             f"{', '.join(sorted(loc_known))})"
         )
+    cfg = small_train_config(**overrides) if size == "small" else TrainConfig(**overrides)
+    out = Path(out)
+    if (out / "checkpoint.pt").exists() and not resume:
+        raise ValueError(f"{out} already holds a checkpoint; pass --resume or another --out")
+    room = load_room(room)
+    synth = build_signal_source(room, order, WINDOW, device)
+    # The model's input length is the signal source's window (MicSynth keeps it as .window).
     loc_cfg = LocalizerConfig.from_name(
         size, window=int(getattr(synth, "window", WINDOW)), **loc_over
     )
