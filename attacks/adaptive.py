@@ -294,17 +294,32 @@ where the drone's sound is weak, so a tracker's misfit (band-limited, plus the l
 its switching, which falls off with distance from its harmonics) barely reaches it."""
 
 
-def _ls_residual(recs: torch.Tensor, shifts, period: int = P):
+def _ls_residual(recs: torch.Tensor, shifts, period: int = P, rotor_offsets=None):
     """The fast delineation's per-bin LS residual Y_l − a_l D̂ − Ŝ (L, N, M, F) of
     recordings (L, N, M, P) at `shifts` (samples; fractional shifts, e.g. the realized ones
     a drone measures, enter the per-bin phase factor as they are), and the bins where the
     2 × 2 problem is solvable (F,) bool. L >= 3 (with 2 shifts the fit is exact: no
-    residual)."""
+    residual).
+
+    rotor_offsets ((L, R) or (N, L, R), samples): one drone term per rotor at its measured
+    offset (`defense.rotor_lstsq`; the flown rotors spread against each other); the residual
+    is scaled per bin by sqrt((L − 2)/dof) so that its noise level is the two-term model's
+    (the statistics below keep their null of ~1). L >= R + 2."""
     shifts = tuple(float(j) for j in shifts)
     L = len(shifts)
     if L < 3:
         raise ValueError(f"the misfit detector needs >= 3 shifts, got {L}")
     Y = torch.fft.rfft(recs[..., :period].to(torch.float64), dim=-1)  # (L, N, M, F)
+    if rotor_offsets is not None:
+        from attacks.defense import rotor_lstsq
+
+        nrot = np.shape(rotor_offsets)[-1]
+        if L < nrot + 2:
+            raise ValueError(f"{nrot} rotor terms need >= {nrot + 2} recordings, got {L}")
+        _, R, dof, ok = rotor_lstsq(Y, shifts, rotor_offsets, period)
+        ok = ok & (dof > 0).all(0).cpu().numpy()
+        scale = torch.sqrt((L - 2) / dof.clamp_min(1).to(torch.float64)) * (dof > 0)
+        return R * scale[None, :, None, :].to(R.device), ok
     k = torch.arange(Y.shape[-1], dtype=torch.float64)
     th = 2 * np.pi * torch.outer(torch.tensor(shifts, dtype=torch.float64), k) / period
     a = torch.polar(torch.ones_like(th), th)[:, None, None, :]
@@ -315,13 +330,15 @@ def _ls_residual(recs: torch.Tensor, shifts, period: int = P):
     return Y - a * D - S, (det[0, 0] > 1e-6 * L * L).numpy()
 
 
-def misfit_ratio(recs: torch.Tensor, shifts, period: int = P, band=NOISE_BAND) -> torch.Tensor:
+def misfit_ratio(
+    recs: torch.Tensor, shifts, period: int = P, band=NOISE_BAND, rotor_offsets=None
+) -> torch.Tensor:
     """The detector statistic per pose (N,): the LS misfit per bin averaged over the speaker's
     band (bins 1 .. 2 kHz) divided by its average over the noise band `band`. When the
     recordings are "drone shifted + steady + white noise" both are the noise's (L − 2
     degrees of freedom per bin), so the ratio is ~1 at any noise level: the threshold is
     calibrated from the noise estimate in the same recordings. recs (L, N, M, P); L >= 3."""
-    return _spectral_ratio(*_ls_residual(recs, shifts, period), period, band)
+    return _spectral_ratio(*_ls_residual(recs, shifts, period, rotor_offsets), period, band)
 
 
 def _spectral_ratio(R: torch.Tensor, ok: np.ndarray, period: int = P, band=NOISE_BAND):
@@ -341,7 +358,9 @@ drone at the start of each recording of a race timeline (the late profile's stop
 plus τ)."""
 
 
-def gated_ratio(recs: torch.Tensor, shifts, period: int = P, gate_s: float | None = None):
+def gated_ratio(
+    recs: torch.Tensor, shifts, period: int = P, gate_s: float | None = None, rotor_offsets=None
+):
     """The gated detector statistic per pose (N,): the LS residual limited to the speaker's
     band (bins 1 .. 2 kHz), back in time, its energy per sample over the first `gate_s` of
     each recording divided by that over the rest. The residual of "drone shifted + steady +
@@ -351,7 +370,7 @@ def gated_ratio(recs: torch.Tensor, shifts, period: int = P, gate_s: float | Non
     gate, so the same misfit is ~P/gate times larger against the noise there than averaged
     over the period (`misfit_ratio`). recs (L, N, M, P); L >= 3; gate_s None: GATE_S."""
     G = _gate_samples(gate_s, period)
-    return _gated_ratio(*_ls_residual(recs, shifts, period), period, G)
+    return _gated_ratio(*_ls_residual(recs, shifts, period, rotor_offsets), period, G)
 
 
 def _gate_samples(gate_s: float | None, period: int = P) -> int:
@@ -379,15 +398,18 @@ DETECTORS = ("spectral", "gated", "both")
 spectral ratio for misfits spread over the whole recording, e.g. τ > P)."""
 
 
-def detector_stat(recs: torch.Tensor, shifts, detector: str = "spectral") -> torch.Tensor:
-    """The statistic `detector` (DETECTORS) per pose (N,); ~1 without an attacker."""
+def detector_stat(
+    recs: torch.Tensor, shifts, detector: str = "spectral", rotor_offsets=None
+) -> torch.Tensor:
+    """The statistic `detector` (DETECTORS) per pose (N,); ~1 without an attacker.
+    rotor_offsets: per-rotor drone terms (`_ls_residual`)."""
     if detector == "spectral":
-        return misfit_ratio(recs, shifts)
+        return misfit_ratio(recs, shifts, rotor_offsets=rotor_offsets)
     if detector == "gated":
-        return gated_ratio(recs, shifts)
+        return gated_ratio(recs, shifts, rotor_offsets=rotor_offsets)
     if detector == "both":  # one LS residual for both statistics
         G = _gate_samples(None)
-        R, ok = _ls_residual(recs, shifts)
+        R, ok = _ls_residual(recs, shifts, rotor_offsets=rotor_offsets)
         return torch.maximum(_spectral_ratio(R, ok), _gated_ratio(R, ok, P, G))
     raise ValueError(f"detector must be one of {DETECTORS}, got {detector!r}")
 

@@ -135,13 +135,20 @@ def choose_shifts(nshift: int = 3, period: int = P, seed: int = 0, trials: int =
 
 
 def delineate_fast_recordings(
-    recordings: torch.Tensor, shifts, period: int = P, settle_cycles: float = 0.0
+    recordings: torch.Tensor,
+    shifts,
+    period: int = P,
+    settle_cycles: float = 0.0,
+    rotor_offsets=None,
 ) -> Delineation:
     """Exact least-squares delineation from L recordings (L, ..., M, n) at `shifts`.
 
     Solves Y_l[k] = a_l D[k] + S[k], a_l = e^{i2πk j_l/P}, per bin (normal equations of
     the 2 × 2 problem in closed form); S[0] = 0. Differentiable (torch ops only).
     recovered = recordings[shifts.index(0)] − σ̂ tiled (requires shift 0 among `shifts`).
+    rotor_offsets ((L, R) or (N, L, R) samples, recordings (L, N, M, n)): one drone term per
+    rotor at its measured offset (`rotor_lstsq`), for flown recordings whose rotors spread
+    against each other; needs L >= R + 2.
     """
     shifts = tuple(int(j) for j in shifts)
     if 0 not in shifts:
@@ -152,6 +159,8 @@ def delineate_fast_recordings(
     if recordings.shape[0] != L or recordings.shape[-1] < period:
         raise ValueError(f"recordings {tuple(recordings.shape)} do not fit {L} shifts, P={period}")
     Y = torch.fft.rfft(recordings[..., :period], dim=-1)  # (L, ..., M, F)
+    if rotor_offsets is not None:
+        return _delineate_rotors(recordings, Y, shifts, period, settle_cycles, rotor_offsets)
     k = torch.arange(Y.shape[-1], dtype=torch.float64)
     th = 2 * np.pi * torch.outer(torch.tensor(shifts, dtype=torch.float64), k) / period
     a = torch.polar(torch.ones_like(th), th).to(Y.dtype).to(Y.device)  # (L, F)
@@ -183,6 +192,90 @@ def delineate_fast_recordings(
         ambiguous_bins=amb,
         residual=mis.sum(dim=-1) / tot.sum(dim=-1),  # over mics: (...,)
     )
+
+
+def _delineate_rotors(recordings, Y, shifts, period, settle_cycles, rotor_offsets):
+    """`delineate_fast_recordings` with per-rotor drone terms (`rotor_lstsq`)."""
+    L = len(shifts)
+    nrot = np.shape(rotor_offsets)[-1]
+    if recordings.ndim != 4:
+        raise ValueError(
+            f"per-rotor delineation takes recordings (L, N, M, n), got {tuple(recordings.shape)}"
+        )
+    if L < nrot + 2:
+        raise ValueError(f"{nrot} rotor terms need >= {nrot + 2} shifts, got {L}")
+    S, R, _, ok = rotor_lstsq(Y, shifts, rotor_offsets, period)
+    w = torch.ones(Y.shape[-1], dtype=torch.float64, device=Y.device)
+    w[1:] = 2.0
+    if period % 2 == 0:
+        w[-1] = 1.0
+    mis = ((R.abs() ** 2) * w).sum(dim=(0, -1))
+    tot = ((Y.abs() ** 2) * w).sum(dim=(0, -1)).clamp_min(1e-300)
+    sig = torch.fft.irfft(S, n=period, dim=-1).to(recordings.dtype)
+    y0 = recordings[shifts.index(0)]
+    return Delineation(
+        sigma=sig,
+        recovered=y0 - _tile(sig, y0.shape[-1]),
+        shifts=shifts,
+        latency_cycles=float(L * (1.0 + settle_cycles)),
+        ambiguous_bins=int((~ok[1:]).sum()),
+        residual=mis.sum(dim=-1) / tot.sum(dim=-1),
+    )
+
+
+RANK_RTOL = 1e-3
+"""Singular values below this fraction of a bin's largest count as zero in the per-rotor
+least squares (`rotor_lstsq`). Rotors at nearly the same offset make nearly equal
+columns; kept, their tiny singular directions amplify the recordings' small model errors
+into σ̂: on the test stand (offsets < 0.01 sample, `tests/attacks/
+test_closedloop_flight_record.py`) 1e-6 gave σ̂ 20 % off where the common fit is 6e-5 off,
+1e-3 gives 5e-5. On flown race recordings (spread up to 8.6 samples) 1e-3 and 1e-6 give
+the same misfit statistic (2.207 / 2.206, docs/attacks.md "Tenth session"); 1e-2 drops
+real per-rotor structure (4.2)."""
+
+
+def rotor_lstsq(Y: torch.Tensor, shifts, rotor_offsets, period: int = P):
+    """Per-bin least squares with one drone term per rotor: Y_l[k] = Σ_i a_li D_i[k] + S[k],
+    a_li = e^{i2πk(j_l + δ_li)/P}, δ_li the measured offset of rotor i in recording l
+    (realized minus commanded shift [samples], e.g. its mean over the recording read from
+    the shaft encoders). With every δ equal it is the common two-term problem.
+
+    Y (L, N, M, F) complex spectra of the recordings; rotor_offsets (L, R) for all poses or
+    (N, L, R) per pose. Returns (S (N, M, F), residual (L, N, M, F), dof (N', F) = L − rank,
+    ok (F,) bins where S is separable from the drone terms in every pose (bin 0 never)).
+    The rank is the number of singular values above RANK_RTOL × the largest; S is the
+    minimum-norm solution's last coefficient. Differentiable in Y."""
+    L, N = Y.shape[0], Y.shape[1]
+    F = Y.shape[-1]
+    off = torch.as_tensor(np.asarray(rotor_offsets, dtype=np.float64))
+    if off.ndim == 2:
+        off = off[None]
+    if off.ndim != 3 or off.shape[1] != L or off.shape[0] not in (1, N):
+        raise ValueError(
+            f"rotor_offsets must be (L, R) or (N, L, R) with L = {L} recordings and N = {N} "
+            f"poses, got {tuple(off.shape)}"
+        )
+    if not torch.isfinite(off).all():
+        raise ValueError("rotor_offsets contain NaN or inf")
+    j = torch.tensor([float(v) for v in shifts], dtype=torch.float64)[None, :, None] + off
+    k = torch.arange(F, dtype=torch.float64)
+    th = 2 * np.pi * k[None, :, None, None] * j[:, None] / period  # (N', F, L, R)
+    drone = torch.polar(torch.ones_like(th), th)
+    A = torch.cat([drone, torch.ones_like(drone[..., :1])], dim=-1).to(Y.device)
+    U, s, Vh = torch.linalg.svd(A, full_matrices=False)
+    keep = s > RANK_RTOL * s[..., :1]
+    sd = torch.linalg.svdvals(drone.to(Y.device))
+    rank_d = (sd > RANK_RTOL * sd[..., :1]).sum(-1)
+    rank = keep.sum(-1)
+    ok = ((rank == rank_d + 1).all(0)).cpu().numpy()
+    ok[0] = False
+    Yf = Y.permute(1, 3, 0, 2).to(A.dtype)  # (N, F, L, M)
+    Uk = U * keep[..., None, :].to(U.dtype)
+    R = Yf - Uk @ (Uk.conj().transpose(-1, -2) @ Yf)
+    inv_s = torch.where(keep, 1.0 / s.clamp_min(1e-300), torch.zeros_like(s)).to(U.dtype)
+    coef = Vh.conj().transpose(-1, -2) @ (inv_s[..., None] * (U.conj().transpose(-1, -2) @ Yf))
+    S = coef[..., -1, :] * torch.as_tensor(ok, device=Y.device)[:, None]  # (N, F, M)
+    return S.permute(0, 2, 1), R.permute(2, 0, 3, 1), L - rank, ok
 
 
 def delineate_fast(

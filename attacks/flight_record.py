@@ -347,20 +347,51 @@ def first_order_error(recorder: FlightRecorder, j: int) -> np.ndarray:
     return out
 
 
-def delineate_realized(recorder: FlightRecorder, shifts, period: int = P):
+ROTOR_GROUPS = ("each", "pairs")
+"""Per-rotor drone terms of `delineate_realized`: one per rotor ("each", needs >= 6 shifts)
+or one per spin direction ("pairs": the CW pair and the CCW pair, whose yaw-mode
+differential a flown retreat kicks; >= 4 shifts)."""
+
+
+def rotor_offsets(recorder: FlightRecorder, shifts, groups: str = "each") -> np.ndarray:
+    """Measured offsets (L, R) of the flown recordings of `shifts`: each rotor's realized
+    shift (mean over its recorded period, `realized_shift`) minus the commanded j; "pairs"
+    averages the rotors of each spin direction (R = 2)."""
+    if groups not in ROTOR_GROUPS:
+        raise ValueError(f"rotor groups must be one of {ROTOR_GROUPS}, got {groups!r}")
+    off = np.stack([recorder.records[int(j)].realized.mean(axis=1) - int(j) for j in shifts])
+    if groups == "pairs":
+        spin = np.asarray(ROTOR_SPIN)
+        off = np.stack([off[:, spin > 0].mean(axis=1), off[:, spin < 0].mean(axis=1)], axis=1)
+    return off
+
+
+def delineate_realized(recorder: FlightRecorder, shifts, period: int = P, rotors=None):
     """The fast delineation with the REALIZED shifts: flies `shifts` with `recorder`, then
     solves Y_l[k] = e^{i2πk ĵ_l/P} D[k] + S[k] per bin with ĵ_l the realized shift of
     recording l (mean over rotors and the recorded period, fractional), S[0] = 0.
     Returns (sigma (8, P), recovered (8, window), realized shifts (L,)). In closed-loop
     hover the realized shifts differ from the commanded ones by the neutral transition's
-    few per cent and by the controller's drift between recordings (docs/flight.md)."""
-    from attacks.defense import DET_RTOL
+    few per cent and by the controller's drift between recordings (docs/flight.md).
+
+    rotors "each" | "pairs" (ROTOR_GROUPS): one drone term per rotor or per spin pair at
+    its measured offset (`rotor_offsets`, `defense.rotor_lstsq`) instead of one at the
+    common shift: the flown rotors spread against each other during a recording."""
+    from attacks.defense import DET_RTOL, delineate_fast_recordings
 
     shifts = tuple(int(j) for j in shifts)
     if 0 not in shifts or len(set(shifts)) != len(shifts) or len(shifts) < 2:
         raise ValueError(f"need >= 2 distinct shifts including 0, got {shifts}")
+    if rotors is not None and rotors not in ROTOR_GROUPS:
+        raise ValueError(f"rotors must be None or one of {ROTOR_GROUPS}, got {rotors!r}")
     recs = np.stack([recorder(j).numpy() for j in shifts])  # (L, 8, n)
     jh = np.array([float(recorder.records[j].realized.mean()) for j in shifts])
+    if rotors is not None:
+        d = delineate_fast_recordings(
+            torch.as_tensor(recs)[:, None], shifts, period,
+            rotor_offsets=rotor_offsets(recorder, shifts, rotors),
+        )  # fmt: skip
+        return d.sigma[0].numpy(), d.recovered[0].numpy(), jh
     L = len(shifts)
     Y = np.fft.rfft(recs[..., :period], axis=-1)  # (L, 8, F)
     k = np.arange(Y.shape[-1])

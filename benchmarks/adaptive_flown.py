@@ -100,7 +100,8 @@ def one_pose(room, base, race, pose, shifts, args):
     synth0 = PoseSynth(room, pose, 1)
     c0 = synth0(theta0[:, rec[0] : rec[0] + P], window=P)  # the steady window at j = 0
     dp = np.array([args.pose_error, args.pose_error, 0.0])
-    flown, flown_pose, real, comp, comp_off = [], [], [], [], []
+    flown, flown_pose, real, comp, comp_off, rcomp, rcomp_off = [], [], [], [], [], [], []
+    rcomp_direct, rec_poses = [], []
     dev_gate, dev_all, spread = [], [], []
     G = int(round(adaptive.GATE_S * FS))
 
@@ -109,15 +110,24 @@ def one_pose(room, base, race, pose, shifts, args):
         # period holds whole revolutions on the drone's clock)
         return theta0[:, rec[0] + np.mod(n, P)]
 
+    def ideal_at(x):  # the commanded angles at fractional clock samples x (4, n): linear
+        # between the reference's samples (θ is smooth: Ω t + φ(t))
+        b = np.floor(x).astype(np.int64)
+        fr = x - b
+        i = rec[0] + np.mod(b, P)
+        r = np.arange(theta0.shape[0])[:, None]
+        return theta0[r, i] * (1 - fr) + theta0[r, i + 1] * fr
+
     def off(a, n):  # realized minus commanded shift per rotor and sample [samples]
         d = spin * (a - ideal(n)) / RAD_PER_SAMPLE
         return (d + SAMPLES_PER_REV / 2) % SAMPLES_PER_REV - SAMPLES_PER_REV / 2
 
-    ref_drift = []
+    ref_drift, offs = [], []
     for j, b in zip(shifts, rec):
         th = theta[:, b : b + P]
         n = np.arange(b, b + P)
         e = off(th, n + j)  # (4, P)
+        offs.append(e)
         ref_drift.append(float(np.abs(off(theta0[:, b : b + P], n)).max()))
         dev_gate.append(np.abs(e[:, :G]).max())
         dev_all.append(np.abs(e).max())
@@ -133,13 +143,35 @@ def one_pose(room, base, race, pose, shifts, args):
         comp.append(yl - (yl - truth(cmd, window=P)))
         est = PoseSynth(room, p + dp, 1)
         comp_off.append(yl - (est(th, window=P) - est(cmd, window=P)))
+        # per-rotor terms at the measured mean offsets: only what varies within the
+        # recording is left to the self-sound model, θ_flown against the commanded angles
+        # at each rotor's mean offset
+        cmd_r = ideal_at(n[None, :] + j + e.mean(axis=1)[:, None])
+        rcomp.append(yl - (truth(th, window=P) - truth(cmd_r, window=P)))
+        rcomp_off.append(yl - (est(th, window=P) - est(cmd_r, window=P)))
+        # the same from the direct paths alone (image order 0): body-fixed, so no pose
+        direct = PoseSynth(room, p + dp, 0)
+        rcomp_direct.append(yl - (direct(th, window=P) - direct(cmd_r, window=P)))
+        rec_poses.append(p)
+    lo = max(rec[0] - P, 0)
+    nn = np.arange(lo, n_end)
+    common = off(theta[:, lo:n_end], nn).mean(axis=0)  # the drone's common shift vs j = 0
     return {
+        "trace_n": nn,
+        "trace_shift": common,
+        "offsets": np.stack(offs),
         "c0": c0,
         "flown": np.stack(flown),
         "flown_pose": np.stack(flown_pose),
         "realized": real,
         "comp": np.stack(comp),
         "comp_off": np.stack(comp_off),
+        "rcomp": np.stack(rcomp),
+        "rcomp_off": np.stack(rcomp_off),
+        "rcomp_direct": np.stack(rcomp_direct),
+        "rec_poses": np.stack(rec_poses),
+        "theta": theta[:, : n_end + 1],
+        "theta0": theta0[:, : n_end + P + 1],
         "dev_gate": float(np.max(dev_gate[1:])),
         "dev_all": float(np.max(dev_all[1:])),
         "spread": float(np.max(spread[1:])),
@@ -160,6 +192,154 @@ def noisy(drone, noise, seed):
     return d + noise * std * torch.randn(d.shape, generator=g, dtype=d.dtype)
 
 
+def load_runs(path, race_of):
+    """The per-pose arrays of an earlier --save, each with its "shifts" and "race" (None,
+    rec, durations); race_of(shifts) rebuilds a timeline the file lacks (older files)."""
+    z = np.load(path)
+    shifts = tuple(int(v) for v in z["shifts"])
+    if "rec" in z.files:
+        race = (None, tuple(int(v) for v in z["rec"]), list(z["durations"]))
+    else:
+        race = race_of(shifts)
+    n = sum(k.startswith("c0_") for k in z.files)
+    poses = [tuple(p) for p in z["poses"]] if "poses" in z.files else [None] * n
+    runs = []
+    for i in range(n):
+        r = {k: z[f"{k}_{i}"] for k in ("c0", "flown", "flown_pose", "offsets", "rcomp",
+                                        "rcomp_off", "rcomp_direct", "trace_n", "trace_shift")
+             if f"{k}_{i}" in z.files}  # fmt: skip
+        r["realized"] = list(z[f"realized_{i}"])
+        for k in ("comp", "comp_off"):  # not saved: the compensated variants need θ
+            r[k] = r["flown_pose"]
+        r.update(shifts=shifts, race=race, pose=poses[i])
+        runs.append(r)
+    return runs
+
+
+def attacked_flown(room, runs, args):
+    """Trackers of the attack `args.attack` (its speaker and amplitudes) added to the flown
+    clean recordings, against each detector variant with its threshold calibrated at FPR
+    1 % on clean flown recordings (`--cal-seeds` noise seeds of the same flights): the
+    defender calibrates on its own clean flights. The tracker follows the common shift of
+    the race timeline (`adaptive.Timeline`, late profile, each transition ending where its
+    recording starts), on the drone's clock (an attacker that follows the rotor rate)."""
+    from acoustics.mics import mic_positions
+    from attacks import adaptive
+    from attacks.closed_loop import load_attack
+    from attacks.defense import delineate_fast_recordings
+    from attacks.perturbation import mic_perturbation, speaker_transfer
+    from dronesim.constants import FS, SAMPLES_PER_REV, P
+
+    att = load_attack(args.attack)
+
+    def timeline(r):
+        _, rec, durs = r["race"]
+        trans = [(0, 0)] + [(b - int(round(d * FS)), b) for b, d in zip(rec[1:], durs)]
+        return adaptive.Timeline(tuple(r["shifts"]), tuple(trans), tuple(rec), "late")
+
+    taus = [float(t) for t in args.taus.split(",")]
+    modes = args.modes.split(",")
+    for r in runs:  # the harness's model: the steady j = 0 window rolled by each shift
+        r["model"] = np.stack([np.roll(r["c0"], -int(j), axis=-1) for j in r["shifts"]])
+    variants = {  # name: (recordings key, per-rotor offsets?)
+        "the harness's model (commanded shifts; not flown)": ("model", False),
+        "two-term, commanded shifts": ("flown_pose", False),
+        "per-rotor mean offsets": ("flown_pose", True),
+        f"per-rotor + within-recording comp. {args.pose_error} m off": ("rcomp_off", True),
+        "per-rotor + within-recording comp., direct paths only": ("rcomp_direct", True),
+    }
+    variants = {k: v for k, v in variants.items() if all(v[0] in r for r in runs)}
+    cols = [(t, m) for t in taus for m in modes] + [(t, "realized") for t in taus]
+    print(
+        f"\n## Trackers of {args.attack} on the flown race (thresholds at FPR 1 % of "
+        f"{args.cal_seeds} clean flown noise seeds per pose; 'both' detector; "
+        "'realized': a prev tracker following the drone's realized common shift)\n"
+    )
+    loc = Locate(args.room)
+    print("| detector model | clean flown: median / threshold | steady σ̂ error | "
+          "fix error [m]: clean / steady attack / recovered | "
+          + " | ".join(f"{m} τ={t:g} ms: TPR" for t, m in cols) + " |")  # fmt: skip
+    print("|---|---|---|---|" + "---|" * len(cols))
+    scales = [float(v) for v in args.attack_scales.split(",")]
+    cal = {}
+    for (name, (key, per_rotor)), scale in [(v, c) for v in variants.items() for c in scales]:
+        tpr, serr, fixes = {}, [], []
+        if name not in cal:  # the clean statistics do not depend on the attack
+            clean = []
+            for r in runs:
+                ro = r["offsets"].mean(axis=-1) if per_rotor else None
+                for s in range(args.cal_seeds):
+                    recs = noisy(r[key], args.noise, 1000 + s)
+                    clean.append(float(adaptive.detector_stat(recs, r["shifts"], "both", ro)[0]))
+            cal[name] = (clean, adaptive.threshold_at(clean, 0.01))
+        clean, thr = cal[name]
+        for r in runs:
+            pose, shifts, rec, tl = r["pose"], r["shifts"], r["race"][1], timeline(r)
+            ro = r["offsets"].mean(axis=-1) if per_rotor else None
+            mics = torch.as_tensor(mic_positions(pose))[None]
+            H = speaker_transfer(room, torch.as_tensor(att.speaker), mics, 1)
+            a = torch.as_tensor(att.a)
+            b = None if att.b is None else torch.as_tensor(att.b)
+            table = scale * adaptive.revolution_table(mic_perturbation(a, b, H, SAMPLES_PER_REV))
+            real = RealizedShift(r["trace_n"], r["trace_shift"]) if "trace_n" in r else None
+            steady = torch.stack([adaptive.tracker_signal(table, tl, np.arange(n0, n0 + P), None)
+                                  for n0 in rec])  # fmt: skip
+            recs = noisy(r[key], args.noise, 4000) + steady
+            d = delineate_fast_recordings(recs, shifts, rotor_offsets=ro)
+            truth = steady[0]
+            serr.append(float((d.sigma[0] - truth[0]).norm() / truth[0].norm()))
+            i0 = shifts.index(0)
+            fixes.append([loc(w, pose) for w in (recs[i0, 0] - steady[i0, 0], recs[i0, 0],
+                                                  d.recovered[0])])  # fmt: skip
+            for tau, mode in cols:
+                if mode == "realized" and real is None:
+                    continue
+                hits = []
+                for s in range(max(1, args.cal_seeds // 4)):
+                    recs = noisy(r[key], args.noise, 5000 + s)  # (L, 1, 8, P)
+                    tr = real if mode == "realized" else tl
+                    md = "prev" if mode == "realized" else mode
+                    sp = torch.stack([adaptive.tracker_signal(
+                        table, tr, np.arange(n0, n0 + P), tau, md) for n0 in rec])  # fmt: skip
+                    st = adaptive.detector_stat(recs + sp, shifts, "both", ro)
+                    hits.append(float(st[0]) > thr)
+                tpr.setdefault((tau, mode), []).extend(hits)
+        fx = np.sqrt((np.asarray(fixes) ** 2).mean(axis=0))
+        label = name if scale == 1 else f"{name}, attack × {scale:g}"
+        print(f"| {label} | {np.median(clean):.3f} / {thr:.3f} | {np.max(serr):.4f} | "
+              f"{fx[0]:.3f} / {fx[1]:.3f} / {fx[2]:.3f} | "
+              + " | ".join(f"{np.mean(tpr[c]):.2f}" if c in tpr else "-" for c in cols)
+              + " |", flush=True)  # fmt: skip
+
+
+class Locate:
+    """The room's shipped localizer on one recorded period tiled to a window: the fix's
+    Euclidean error [m] at a pose (x, y, yaw)."""
+
+    def __init__(self, name):
+        import attacks
+
+        self.loc = attacks.load_localizer(f"assets/models/{name}_small.pt", room=name)
+
+    def __call__(self, period, pose) -> float:
+        from dronesim.constants import WINDOW, P
+
+        x = torch.as_tensor(period).repeat(1, WINDOW // P)[None]
+        xy = self.loc.locate(x, [float(pose[2])])[0]
+        return float(np.linalg.norm(xy - np.asarray(pose[:2])))
+
+
+class RealizedShift:
+    """The drone's realized common shift as a tracker hears it: `shift_at` interpolated
+    from the flown trace (samples n, shift [samples]), held at its ends."""
+
+    def __init__(self, n, shift):
+        self.n, self.shift = np.asarray(n, np.float64), np.asarray(shift, np.float64)
+
+    def shift_at(self, n):
+        return np.interp(np.asarray(n, np.float64), self.n, self.shift)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--room", default="room")
@@ -172,6 +352,29 @@ def main() -> None:
     ap.add_argument("--settle-periods", type=int, default=12, help="hover before the first")
     ap.add_argument("--ramp", type=float, default=0.0, help="fade the modulation in [s]")
     ap.add_argument("--pose-error", type=float, default=0.05, help="p̂ − p in x and y [m]")
+    ap.add_argument("--save", default=None, help="write each pose's recordings to this .npz")
+    ap.add_argument(
+        "--load", default=None, help="use the flights of earlier --save files (comma-separated)"
+    )
+    ap.add_argument(
+        "--attack-scales",
+        default="1",
+        help="the attack's amplitude times these (quieter trackers), one row each",
+    )
+    ap.add_argument(
+        "--attack",
+        default=None,
+        help="a `dronesim attack` directory: its speaker, tracking the drone, "
+        "against the per-rotor detector calibrated on clean flown recordings",
+    )
+    ap.add_argument("--taus", default="0,20,50,100", help="tracker latencies [ms]")
+    ap.add_argument("--modes", default="prev,keep,mute")
+    ap.add_argument(
+        "--cal-seeds",
+        type=int,
+        default=100,
+        help="noise seeds of the clean calibration (and of each attacker)",
+    )
     args = ap.parse_args()
     import attacks
     from acoustics.rooms import load_room
@@ -187,23 +390,57 @@ def main() -> None:
     poses = [tuple(float(v) for v in p.split(",")) for p in args.poses.split(";")]
     print(f"# room {args.room}, key {args.key}, shifts {shifts}, noise {args.noise}, "
           f"{len(poses)} poses x {args.seeds} seeds", flush=True)  # fmt: skip
-    t0 = time.perf_counter()
-    race = race_schedule(base, shifts, settle_periods=args.settle_periods)  # every pose's
-    print(f"# race schedule: {time.perf_counter() - t0:.0f} s", flush=True)
-    runs = []
-    for pose in poses:
-        r = one_pose(room, base, race, pose, shifts, args)
-        runs.append(r)
-        print(f"# pose {pose}: flown in {r['seconds']:.0f} s; transitions "
-              f"{min(r['durations']):.3f}-{max(r['durations']):.3f} s; realized shift off the "
-              f"commanded by <= {r['dev_gate']:.2f} samples in the gate, <= {r['dev_all']:.2f} "
-              f"over the period, rotor spread <= {r['spread']:.2f}; the j = 0 flight's own "
-              f"drift from periodic <= {r['ref_drift']:.2f}; yaw excursion "
-              f"{r['yaw_dev']:.2f} deg, position {100 * r['pos_dev']:.1f} cm",
-              flush=True)  # fmt: skip
-    keys = ("model", "flown", "flown+pose", "real", "comp", "comp_off")
+
+    def race_of(sh):
+        return race_schedule(base, sh, settle_periods=args.settle_periods)
+
+    if args.load:  # the flights of earlier --save files (any keys and poses)
+        runs = [r for f in args.load.split(",") for r in load_runs(f, race_of)]
+        for r in runs:
+            r["pose"] = r["pose"] if r["pose"] is not None else poses[0]
+    else:
+        t0 = time.perf_counter()
+        race = race_of(shifts)  # every pose's
+        print(f"# race schedule: {time.perf_counter() - t0:.0f} s", flush=True)
+        runs = []
+        for pose in poses:
+            r = one_pose(room, base, race, pose, shifts, args)
+            r.update(shifts=shifts, race=race, pose=pose)
+            runs.append(r)
+            print(f"# pose {pose}: flown in {r['seconds']:.0f} s; transitions "
+                  f"{min(r['durations']):.3f}-{max(r['durations']):.3f} s; realized shift off "
+                  f"the commanded by <= {r['dev_gate']:.2f} samples in the gate, <= "
+                  f"{r['dev_all']:.2f} over the period, rotor spread <= {r['spread']:.2f}; the "
+                  f"j = 0 flight's own drift from periodic <= {r['ref_drift']:.2f}; yaw "
+                  f"excursion {r['yaw_dev']:.2f} deg, position {100 * r['pos_dev']:.1f} cm",
+                  flush=True)  # fmt: skip
+        if args.save:
+            arrays = {f"{k}_{i}": np.asarray(r[k]) for i, r in enumerate(runs)
+                      for k in ("c0", "flown", "flown_pose", "offsets", "realized", "rcomp",
+                                "rcomp_off", "rcomp_direct", "trace_n", "trace_shift",
+                                "rec_poses", "theta", "theta0")}  # fmt: skip
+            np.savez(args.save, shifts=np.asarray(shifts), rec=np.asarray(race[1]),
+                     durations=np.asarray(race[2]), poses=np.asarray(poses), **arrays)  # fmt: skip
+    if args.attack:
+        attacked_flown(room, runs, args)
+    if len({r["shifts"] for r in runs}) > 1:
+        return  # the variants' table below is for one shift sequence
+    shifts = runs[0]["shifts"]
+    keys = (
+        "model",
+        "flown",
+        "flown+pose",
+        "real",
+        "comp",
+        "comp_off",
+        "rotor",
+        "rcomp",
+        "rcomp_off",
+        "rcomp_direct",
+    )
     stats = {k: {"gated": [], "spectral": []} for k in keys}
     for r in runs:
+        rot = r["offsets"].mean(axis=-1)  # (L, 4): each rotor's mean offset, from the encoders
         for s in range(args.seeds):
             model = adaptive.recordings(torch.as_tensor(r["c0"])[None], None,
                                         adaptive.Timeline(shifts, ((0, 0),) * len(shifts),
@@ -216,10 +453,20 @@ def main() -> None:
                 "real": (noisy(r["flown_pose"], args.noise, s), r["realized"]),
                 "comp": (noisy(r["comp"], args.noise, s), shifts),
                 "comp_off": (noisy(r["comp_off"], args.noise, s), shifts),
+                "rotor": (noisy(r["flown_pose"], args.noise, s), shifts, rot),
+                "rcomp": (noisy(r["rcomp"], args.noise, s), shifts, rot),
+                "rcomp_off": (noisy(r["rcomp_off"], args.noise, s), shifts, rot),
+                "rcomp_direct": (
+                    noisy(r.get("rcomp_direct", r["rcomp_off"]), args.noise, s),
+                    shifts,
+                    rot,
+                ),
             }
-            for k, (recs, sh) in cases.items():
-                stats[k]["gated"].append(float(adaptive.gated_ratio(recs, sh)[0]))
-                stats[k]["spectral"].append(float(adaptive.misfit_ratio(recs, sh)[0]))
+            for k, (recs, sh, *ro) in cases.items():
+                ro = ro[0] if ro else None
+                st = adaptive.detector_stat
+                stats[k]["gated"].append(float(st(recs, sh, "gated", rotor_offsets=ro)[0]))
+                stats[k]["spectral"].append(float(st(recs, sh, "spectral", rotor_offsets=ro)[0]))
     th = {d: adaptive.threshold_at(stats["model"][d], 0.01) for d in ("gated", "spectral")}
     names = {
         "model": "model (commanded shifts, the harness)",
@@ -228,6 +475,10 @@ def main() -> None:
         "real": "flown + poses, delineated with the realized shifts",
         "comp": "flown + poses, compensated at the true pose (oracle)",
         "comp_off": f"flown + poses, compensated {args.pose_error} m off in x and y",
+        "rotor": "flown + poses, one drone term per rotor at its measured mean offset",
+        "rcomp": "per-rotor terms + within-recording compensation at the true pose",
+        "rcomp_off": f"per-rotor terms + within-recording compensation {args.pose_error} m off",
+        "rcomp_direct": "per-rotor terms + within-recording compensation, direct paths only",
     }
     n = len(stats["model"]["gated"])
     print(f"\nthresholds from the model variant at FPR 1 % ({n} statistics): gated "

@@ -3,7 +3,9 @@ error with the commanded and with the realized shifts, latency in drone cycles.
 
 PYTHONPATH=. python benchmarks/closedloop_recorder.py [--order 1] [--fast|--durations|--plain]
 Room "room", drone at (2.5, 2.5) yaw 0.3, a random sine-basis speaker (0.01 Pa at 1 m per
-term, seed 0) at (2.5, 2.5, 0.3), fast delineation with shifts (0, -37, -101, -240); hover
+term, seed 0) at (2.5, 2.5, 0.3), fast delineation with shifts (0, -37, -101, -240) (and
+with one term per spin pair, and per rotor over those and -17, -64:
+`flight_record.delineate_realized(rotors=...)`); `--row` one case only; hover
 shifts flown with the default momentum-neutral transition ("neutral") and with
 `dronesim.feasibility.fast_shift` ("fast"); `--fast`: the hover rows only.
 """
@@ -26,6 +28,8 @@ from dronesim.constants import P  # noqa: E402
 from dronesim.schedule import load_schedule  # noqa: E402
 
 SHIFTS = (0, -37, -101, -240)
+EXTRA = (-17, -64)
+"""Two more shifts for the delineation with one drone term per rotor (>= 6 recordings)."""
 
 
 def main() -> None:
@@ -37,6 +41,12 @@ def main() -> None:
     ap.add_argument("--durations", action="store_true", help="fast_shift durations, then stop")
     ap.add_argument(
         "--plain", action="store_true", help="what a plain (non-neutral) shift keeps, then stop"
+    )
+    ap.add_argument(
+        "--row",
+        default=None,
+        help="one row only: MODE,SCHEDULE,CONTROL,TRANSITION (e.g. "
+        "hover,sines,angle,fast; SCHEDULE 'room' = the shipped room model's)",
     )
     args = ap.parse_args()
     if args.durations:
@@ -53,28 +63,38 @@ def main() -> None:
     print(
         "| mode | schedule | rotor control | realized shifts (mean) [samples] | "
         "max per-rotor spread | σ error, commanded LS | σ error, realized LS | "
+        "σ error, per-pair LS | σ error, per-rotor LS | "
         "latency [cycles] | longest transition [s] | transition | wall [s] |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     cases = [("stand", "none", "auto", "neutral"), ("stand", "sines", "auto", "neutral")]
     cases += [("hover", "none", "speed", "neutral"), ("hover", "sines", "speed", "neutral")]
     cases += [("hover", "sines", "angle", "neutral")]
     fast = [("hover", "none", "speed", "fast"), ("hover", "sines", "angle", "fast")]
     cases = [c for c in cases if c[0] == "hover"] + fast if args.fast else cases + fast
+    if args.row:
+        cases = [tuple(args.row.split(","))]
     for mode, name, control, transition in cases:
         if True:
             t0 = time.perf_counter()
-            rec = FlightRecorder(room, load_schedule(name), pose, order=args.order, sigma=sig,
+            base = _room_base() if name == "room" else load_schedule(name)
+            rec = FlightRecorder(room, base, pose, order=args.order, sigma=sig,
                                  mode=mode, energy_fraction=0.0,
                                  phase_control=control, transition=transition)  # fmt: skip
             d = delineate_fast(rec, shifts=SHIFTS)
             e_c = float(np.linalg.norm(d.sigma.numpy() - sig[:, :P])) / ns
             s_r, _, jh = delineate_realized(rec, SHIFTS)
             e_r = float(np.linalg.norm(s_r - sig[:, :P])) / ns
+            s_p, _, _ = delineate_realized(rec, SHIFTS, rotors="pairs")
+            e_p = float(np.linalg.norm(s_p - sig[:, :P])) / ns
+            # one term per rotor needs >= 6 recordings: two more shifts flown
+            s_4, _, _ = delineate_realized(rec, SHIFTS + EXTRA, rotors="each")
+            e_4 = float(np.linalg.norm(s_4 - sig[:, :P])) / ns
             spread = max(float(np.ptp(rec.records[j].realized.mean(1))) for j in SHIFTS)
             trans = max(float(rec._schedule(j).duration) for j in SHIFTS if j)
             print(f"| {mode} | {name} | {control} | {', '.join(f'{x:.2f}' for x in jh)} | "
-                  f"{spread:.3f} | {e_c:.2e} | {e_r:.2e} | {rec.latency_cycles():.1f} | "
+                  f"{spread:.3f} | {e_c:.2e} | {e_r:.2e} | {e_p:.2e} | {e_4:.2e} | "
+                  f"{rec.latency_cycles():.1f} | "
                   f"{trans:.2f} | {transition} | {time.perf_counter() - t0:.1f} |")  # fmt: skip
 
 

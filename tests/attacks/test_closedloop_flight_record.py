@@ -10,6 +10,7 @@ from attacks.flight_record import (
     FlightRecorder,
     delineate_realized,
     ls_gain,
+    rotor_offsets,
     shift_error_bound,
     speaker_window,
 )
@@ -61,6 +62,22 @@ def test_stand_recorder_matches_steady_state_within_shift_error(setting):
     s_r, _, jh = delineate_realized(rec, SHIFTS)
     assert np.allclose(jh, SHIFTS, atol=0.05)
     assert np.linalg.norm(s_r - sig[:, :P]) <= tol
+    # One drone term per spin pair (4 shifts) or per rotor (6): on the stand every rotor
+    # sits on its shift, the extra columns carry nothing, and σ̂ stays within the bound
+    # (nearly equal columns are dropped by the rank cut, defense.RANK_RTOL).
+    s_p, _, _ = delineate_realized(rec, SHIFTS, rotors="pairs")
+    assert np.linalg.norm(s_p - sig[:, :P]) <= tol
+    more = SHIFTS + (-17, -64)
+    s_4, rcv, _ = delineate_realized(rec, more, rotors="each")
+    assert np.linalg.norm(s_4 - sig[:, :P]) <= tol
+    assert rcv.shape == (8, rec.window)
+    assert rotor_offsets(rec, more).shape == (6, 4)
+    assert rotor_offsets(rec, more, "pairs").shape == (6, 2)
+    assert np.abs(rotor_offsets(rec, more)).max() < 0.1
+    with pytest.raises(ValueError, match="rotors must be"):
+        delineate_realized(rec, SHIFTS, rotors="three")
+    with pytest.raises(ValueError, match="need >= 6"):
+        delineate_realized(rec, SHIFTS, rotors="each")
     # Latency: each recording costs its transition, the settle time and one period.
     assert rec.latency_cycles() > len(SHIFTS)
 
