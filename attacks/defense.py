@@ -223,15 +223,16 @@ def _delineate_rotors(recordings, Y, shifts, period, settle_cycles, rotor_offset
     )
 
 
-RANK_RTOL = 1e-3
+RANK_RTOL = 1e-4
 """Singular values below this fraction of a bin's largest count as zero in the per-rotor
-least squares (`rotor_lstsq`). Rotors at nearly the same offset make nearly equal
-columns; kept, their tiny singular directions amplify the recordings' small model errors
-into σ̂: on the test stand (offsets < 0.01 sample, `tests/attacks/
-test_closedloop_flight_record.py`) 1e-6 gave σ̂ 20 % off where the common fit is 6e-5 off,
-1e-3 gives 5e-5. On flown race recordings (spread up to 8.6 samples) 1e-3 and 1e-6 give
-the same misfit statistic (2.207 / 2.206, docs/attacks.md "Tenth session"); 1e-2 drops
-real per-rotor structure (4.2)."""
+least squares (`rotor_lstsq`). Rotors at nearly the same offset make nearly equal columns;
+kept, their tiny singular directions amplify the recordings' small model errors into σ̂;
+cut too high, the real per-rotor structure is lost. Measured (σ̂ error relative to σ,
+`tests/attacks/test_closedloop_flight_record.py`'s speaker, six shifts, one term per
+rotor): on the test stand (offsets < 0.01 sample) 1e-6 gives 0.20, 1e-5 to 1e-3 give
+4.6e-5 (the common fit's); flown with fast transitions in hover (spread 10 samples) 1e-6
+to 1e-4 give 0.010-0.011 and 1e-3 gives 0.117 (the common fit: 0.075). On the flown race
+(docs/attacks.md, "Tenth session") 1e-6 to 1e-4 give the same misfit statistic."""
 
 
 def rotor_lstsq(Y: torch.Tensor, shifts, rotor_offsets, period: int = P):

@@ -3,7 +3,9 @@ on clean flights when the drone's part of each recording comes from the shaft an
 motors realized instead of the commanded shift (issue 16's open caveat).
 
     PYTHONPATH=. python benchmarks/adaptive_flown.py [--room room] [--key 0] [--nshift 16]
-        [--steps 8,12,16] [--poses "1.5,1.5,0;3.5,2.5,2"] [--seeds 5]
+        [--steps 8,12,16] [--poses "1.5,1.5,0;3.5,2.5,2"] [--seeds 5] [--ramp 1.024]
+        [--save F.npz] [--load F1.npz,F2.npz] [--attack DIR --cal-seeds 100 --att-seeds 8
+        --taus 0,20,100 --modes prev,mute --attack-scales 1,0.3,0.1]
 
 Per pose: the keyed sequence (`adaptive.keyed_shifts`) flown one after the other while
 hovering (phase-locked rotors), each transition the fastest feasible late-profile retreat
@@ -22,13 +24,27 @@ every rotor and sample (`FlightRecorder.realized_shift`'s formula). Variants:
 - compensated: `flown+pose` minus the drone's own estimate of what its measured angles
   changed, S(p̂, θ_flown) − S(p̂, θ_commanded) synthesized at an estimated pose p̂ (the
   rotor compensation of the closed loop, `WindowLocalizer.compensate`): p̂ the true pose
-  (oracle) and `--pose-error` metres off it in x and y (a fix's error).
+  (oracle) and `--pose-error` metres off it in x and y (a fix's error);
+- per rotor: `flown+pose` delineated with one drone term per rotor at its measured mean
+  offset over the recording (`defense.rotor_lstsq`; what the encoders give);
+- per rotor + within-recording compensation: besides, what varies *within* each recording
+  is taken out with the self-sound model, S(p̂, θ_flown) − S(p̂, θ_commanded at each rotor's
+  mean offset), at the true pose, `--pose-error` off, and from the direct paths alone
+  (image order 0: body-fixed, no pose needed).
 
 Prints, per variant, the detector statistics (gated, spectral; `adaptive.detector_stat`)
 over poses × noise seeds: median, max, and the fraction above the threshold that the
 `model` variant's statistics give at FPR 1 % (and above the harness's published 1.0344),
 and the realized shifts' deviation from the commanded ones (in the gate, over the period,
-spread across rotors).
+spread across rotors). `--attack DIR` (a `dronesim attack` directory) adds the trackers
+(`adaptive.tracker_signal`: following the commanded timeline, and "realized": following the
+drone's realized common shift) to the flown clean recordings, and reports for each detector
+model the clean flown statistic ("both") with its FPR 1 % threshold over `--cal-seeds` noise
+seeds of every loaded flight, the steady speaker's σ̂ error and the localizer's fix errors
+(clean, undefended, recovered), and the TPR of every tracker. A flight is deterministic and
+does not depend on the pose (only the acoustics do): flights differ by their key.
+`--save`/`--load` keep the flights (θ included) so that the evaluation is re-run without
+flying.
 """
 
 import argparse
@@ -295,7 +311,7 @@ def attacked_flown(room, runs, args):
                 if mode == "realized" and real is None:
                     continue
                 hits = []
-                for s in range(max(1, args.cal_seeds // 4)):
+                for s in range(args.att_seeds):
                     recs = noisy(r[key], args.noise, 5000 + s)  # (L, 1, 8, P)
                     tr = real if mode == "realized" else tl
                     md = "prev" if mode == "realized" else mode
@@ -367,14 +383,16 @@ def main() -> None:
         help="a `dronesim attack` directory: its speaker, tracking the drone, "
         "against the per-rotor detector calibrated on clean flown recordings",
     )
+    ap.add_argument("--att-seeds", type=int, default=10, help="noise seeds per attacker")
     ap.add_argument("--taus", default="0,20,50,100", help="tracker latencies [ms]")
     ap.add_argument("--modes", default="prev,keep,mute")
     ap.add_argument(
         "--cal-seeds",
         type=int,
         default=100,
-        help="noise seeds of the clean calibration (and of each attacker)",
+        help="noise seeds of the clean calibration",
     )
+    ap.add_argument("--att-seeds", type=int, default=10, help="noise seeds per attacker")
     args = ap.parse_args()
     import attacks
     from acoustics.rooms import load_room
