@@ -225,8 +225,6 @@ def load_runs(path, race_of):
                                         "rcomp_off", "rcomp_direct", "trace_n", "trace_shift")
              if f"{k}_{i}" in z.files}  # fmt: skip
         r["realized"] = list(z[f"realized_{i}"])
-        for k in ("comp", "comp_off"):  # not saved: the compensated variants need θ
-            r[k] = r["flown_pose"]
         r.update(shifts=shifts, race=race, pose=poses[i])
         runs.append(r)
     return runs
@@ -308,8 +306,8 @@ def attacked_flown(room, runs, args):
             fixes.append([loc(w, pose) for w in (recs[i0, 0] - steady[i0, 0], recs[i0, 0],
                                                   d.recovered[0])])  # fmt: skip
             for tau, mode in cols:
-                if mode == "realized" and real is None:
-                    continue
+                if mode == "realized" and (real is None or key == "model"):
+                    continue  # (the model's drone is not flown: no realized shift to follow)
                 hits = []
                 for s in range(args.att_seeds):
                     recs = noisy(r[key], args.noise, 5000 + s)  # (L, 1, 8, P)
@@ -392,7 +390,6 @@ def main() -> None:
         default=100,
         help="noise seeds of the clean calibration",
     )
-    ap.add_argument("--att-seeds", type=int, default=10, help="noise seeds per attacker")
     args = ap.parse_args()
     import attacks
     from acoustics.rooms import load_room
@@ -469,17 +466,18 @@ def main() -> None:
                 "flown": (noisy(r["flown"], args.noise, s), shifts),
                 "flown+pose": (noisy(r["flown_pose"], args.noise, s), shifts),
                 "real": (noisy(r["flown_pose"], args.noise, s), r["realized"]),
-                "comp": (noisy(r["comp"], args.noise, s), shifts),
-                "comp_off": (noisy(r["comp_off"], args.noise, s), shifts),
-                "rotor": (noisy(r["flown_pose"], args.noise, s), shifts, rot),
-                "rcomp": (noisy(r["rcomp"], args.noise, s), shifts, rot),
-                "rcomp_off": (noisy(r["rcomp_off"], args.noise, s), shifts, rot),
-                "rcomp_direct": (
-                    noisy(r.get("rcomp_direct", r["rcomp_off"]), args.noise, s),
-                    shifts,
-                    rot,
-                ),
+                "comp": ("comp", shifts),
+                "comp_off": ("comp_off", shifts),
+                "rotor": ("flown_pose", shifts, rot),
+                "rcomp": ("rcomp", shifts, rot),
+                "rcomp_off": ("rcomp_off", shifts, rot),
+                "rcomp_direct": ("rcomp_direct", shifts, rot),
             }
+            cases = {  # the variants this flight holds (a loaded one lacks "comp*")
+                k: (v[0], *v[1:]) if not isinstance(v[0], str) else
+                (noisy(r[v[0]], args.noise, s), *v[1:])
+                for k, v in cases.items() if not isinstance(v[0], str) or v[0] in r
+            }  # fmt: skip
             for k, (recs, sh, *ro) in cases.items():
                 ro = ro[0] if ro else None
                 st = adaptive.detector_stat
@@ -506,6 +504,8 @@ def main() -> None:
           "| > model thr. | > 1.0344 | both > 1.0344 |")  # fmt: skip
     print("|---|---|---|---|---|---|---|---|")
     for k, v in stats.items():
+        if not v["gated"]:
+            continue  # (a variant the loaded flights do not hold)
         g, sp = np.asarray(v["gated"]), np.asarray(v["spectral"])
         both = np.maximum(g, sp)
         print(f"| {names[k]} | {np.median(g):.4f} / {g.max():.4f} | {(g > th['gated']).mean():.2f} "

@@ -5,7 +5,7 @@ PYTHONPATH=. python benchmarks/closedloop_recorder.py [--order 1] [--fast|--dura
 Room "room", drone at (2.5, 2.5) yaw 0.3, a random sine-basis speaker (0.01 Pa at 1 m per
 term, seed 0) at (2.5, 2.5, 0.3), fast delineation with shifts (0, -37, -101, -240) (and
 with one term per spin pair, and per rotor over those and -17, -64:
-`flight_record.delineate_realized(rotors=...)`); `--row` one case only; hover
+`flight_record.rotor_offsets`, `defense.rotor_lstsq`); `--row` one case only; hover
 shifts flown with the default momentum-neutral transition ("neutral") and with
 `dronesim.feasibility.fast_shift` ("fast"); `--fast`: the hover rows only.
 """
@@ -20,9 +20,10 @@ _HERE = Path(__file__).resolve().parent
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
 
 import numpy as np  # noqa: E402
+import torch  # noqa: E402
 
-from attacks.defense import delineate_fast  # noqa: E402
-from attacks.flight_record import FlightRecorder, delineate_realized, speaker_window  # noqa: E402
+from attacks.defense import delineate_fast_recordings  # noqa: E402
+from attacks.flight_record import FlightRecorder, rotor_offsets, speaker_window  # noqa: E402
 from attacks.perturbation import basis_freqs  # noqa: E402
 from dronesim.constants import P  # noqa: E402
 from dronesim.schedule import load_schedule  # noqa: E402
@@ -63,10 +64,10 @@ def main() -> None:
     print(
         "| mode | schedule | rotor control | realized shifts (mean) [samples] | "
         "max per-rotor spread | σ error, commanded LS | σ error, realized LS | "
-        "σ error, per-pair LS | σ error, per-rotor LS | "
+        "σ error, per-pair LS | σ error, commanded LS, 6 shifts | σ error, per-rotor LS | "
         "latency [cycles] | longest transition [s] | transition | wall [s] |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     cases = [("stand", "none", "auto", "neutral"), ("stand", "sines", "auto", "neutral")]
     cases += [("hover", "none", "speed", "neutral"), ("hover", "sines", "speed", "neutral")]
     cases += [("hover", "sines", "angle", "neutral")]
@@ -81,19 +82,24 @@ def main() -> None:
             rec = FlightRecorder(room, base, pose, order=args.order, sigma=sig,
                                  mode=mode, energy_fraction=0.0,
                                  phase_control=control, transition=transition)  # fmt: skip
-            d = delineate_fast(rec, shifts=SHIFTS)
-            e_c = float(np.linalg.norm(d.sigma.numpy() - sig[:, :P])) / ns
-            s_r, _, jh = delineate_realized(rec, SHIFTS)
-            e_r = float(np.linalg.norm(s_r - sig[:, :P])) / ns
-            s_p, _, _ = delineate_realized(rec, SHIFTS, rotors="pairs")
-            e_p = float(np.linalg.norm(s_p - sig[:, :P])) / ns
-            # one term per rotor needs >= 6 recordings: two more shifts flown
-            s_4, _, _ = delineate_realized(rec, SHIFTS + EXTRA, rotors="each")
-            e_4 = float(np.linalg.norm(s_4 - sig[:, :P])) / ns
+            # every shift flown once; each fit reads the same recordings
+            six = SHIFTS + EXTRA
+            recs = torch.stack([rec(j) for j in six])[:, None]  # (6, 1, 8, window)
+
+            def err(shifts, offsets=None, recs=recs):
+                d = delineate_fast_recordings(recs[: len(shifts)], shifts, rotor_offsets=offsets)
+                return float(np.linalg.norm(d.sigma[0].numpy() - sig[:, :P])) / ns
+
+            jh = np.array([float(rec.records[j].realized.mean()) for j in SHIFTS])
+            e_c = err(SHIFTS)  # the commanded shifts
+            e_r = err(SHIFTS, (jh - np.asarray(SHIFTS))[:, None])  # the realized common shift
+            e_p = err(SHIFTS, rotor_offsets(rec, SHIFTS, "pairs"))  # one term per spin pair
+            e_c6 = err(six)
+            e_4 = err(six, rotor_offsets(rec, six))  # one term per rotor: >= 6 recordings
             spread = max(float(np.ptp(rec.records[j].realized.mean(1))) for j in SHIFTS)
             trans = max(float(rec._schedule(j).duration) for j in SHIFTS if j)
             print(f"| {mode} | {name} | {control} | {', '.join(f'{x:.2f}' for x in jh)} | "
-                  f"{spread:.3f} | {e_c:.2e} | {e_r:.2e} | {e_p:.2e} | {e_4:.2e} | "
+                  f"{spread:.3f} | {e_c:.2e} | {e_r:.2e} | {e_p:.2e} | {e_c6:.2e} | {e_4:.2e} | "
                   f"{rec.latency_cycles():.1f} | "
                   f"{trans:.2f} | {transition} | {time.perf_counter() - t0:.1f} |")  # fmt: skip
 
