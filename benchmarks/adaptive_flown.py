@@ -263,6 +263,9 @@ def attacked_flown(room, runs, args):
         "per-rotor + within-recording comp., direct paths only": ("rcomp_direct", True),
     }
     variants = {k: v for k, v in variants.items() if all(v[0] in r for r in runs)}
+    if args.variants:  # a subset, by position in the list above
+        keep = [int(i) for i in args.variants.split(",")]
+        variants = {k: v for i, (k, v) in enumerate(variants.items()) if i in keep}
     cols = [(t, m) for t in taus for m in modes] + [(t, "realized") for t in taus]
     print(
         f"\n## Trackers of {args.attack} on the flown race (thresholds at FPR 1 % of "
@@ -272,12 +275,13 @@ def attacked_flown(room, runs, args):
     loc = Locate(args.room)
     print("| detector model | clean flown: median / threshold | steady σ̂ error | "
           "fix error [m]: clean / steady attack / recovered | "
-          + " | ".join(f"{m} τ={t:g} ms: TPR" for t, m in cols) + " |")  # fmt: skip
+          + " | ".join(f"{m} τ={t:g} ms: TPR / recovered [m]" for t, m in cols)
+          + " |")  # fmt: skip
     print("|---|---|---|---|" + "---|" * len(cols))
     scales = [float(v) for v in args.attack_scales.split(",")]
     cal = {}
     for (name, (key, per_rotor)), scale in [(v, c) for v in variants.items() for c in scales]:
-        tpr, serr, fixes = {}, [], []
+        tpr, serr, fixes, rfix = {}, [], [], {}
         if name not in cal:  # the clean statistics do not depend on the attack
             clean = []
             for r in runs:
@@ -317,12 +321,16 @@ def attacked_flown(room, runs, args):
                         table, tr, np.arange(n0, n0 + P), tau, md) for n0 in rec])  # fmt: skip
                     st = adaptive.detector_stat(recs + sp, shifts, "both", ro)
                     hits.append(float(st[0]) > thr)
+                    if s == 0:  # what the tracker leaves in the defended fix
+                        dt = delineate_fast_recordings(recs + sp, shifts, rotor_offsets=ro)
+                        rfix.setdefault((tau, mode), []).append(loc(dt.recovered[0], pose))
                 tpr.setdefault((tau, mode), []).extend(hits)
         fx = np.sqrt((np.asarray(fixes) ** 2).mean(axis=0))
         label = name if scale == 1 else f"{name}, attack × {scale:g}"
         print(f"| {label} | {np.median(clean):.3f} / {thr:.3f} | {np.max(serr):.4f} | "
               f"{fx[0]:.3f} / {fx[1]:.3f} / {fx[2]:.3f} | "
-              + " | ".join(f"{np.mean(tpr[c]):.2f}" if c in tpr else "-" for c in cols)
+              + " | ".join(f"{np.mean(tpr[c]):.2f} / {np.sqrt(np.mean(np.square(rfix[c]))):.3f}"
+                           if c in tpr else "-" for c in cols)
               + " |", flush=True)  # fmt: skip
 
 
@@ -382,6 +390,12 @@ def main() -> None:
         "against the per-rotor detector calibrated on clean flown recordings",
     )
     ap.add_argument("--att-seeds", type=int, default=10, help="noise seeds per attacker")
+    ap.add_argument(
+        "--variants",
+        default=None,
+        help="detector models of the tracker table, by index (0 the harness's "
+        "model, 1 common fit, 2 per rotor, 3 + compensation off, 4 + direct)",
+    )
     ap.add_argument("--taus", default="0,20,50,100", help="tracker latencies [ms]")
     ap.add_argument("--modes", default="prev,keep,mute")
     ap.add_argument(
