@@ -334,6 +334,101 @@ def attacked_flown(room, runs, args):
               + " |", flush=True)  # fmt: skip
 
 
+def pgd_flown(room, runs, args):
+    """A tracker optimized through the per-rotor delineation and its detector on the flown
+    recordings (`--pgd WEIGHT:TAU_MS:MODE`, MODE prev or realized): Adam on the attack's
+    sine amplitudes (start: `--attack`'s) to maximize the defended fix's scaled error summed
+    over the loaded flights, with WEIGHT × log(max(stat/threshold, 1)) as the detector's
+    penalty (as `adaptive.adaptive_pgd`); each step the budget projection (β = 1, γ = 2 of
+    the flights' own clean windows), fresh noise. The threshold is the direct-path variant's
+    at FPR 1 % of `--cal-seeds` clean seeds per flight. Prints the optimized tracker's TPR
+    over `--att-seeds` seeds and its defended fix [m]."""
+    from acoustics.mics import mic_positions
+    from attacks import adaptive
+    from attacks.closed_loop import load_attack
+    from attacks.defense import delineate_fast_recordings
+    from attacks.perturbation import budget_scale, mic_perturbation, speaker_transfer
+    from dronesim.constants import FS, SAMPLES_PER_REV, WINDOW, P
+
+    weight, tau, mode = args.pgd.split(":")
+    weight, tau = float(weight), float(tau)
+    att = load_attack(args.attack)
+    loc = Locate(args.room)
+    model = args.pgd_variant == "model"  # the harness's commanded model, two-term fit
+    key = "model" if model else "rcomp_direct"
+    for r in runs:
+        r["model"] = np.stack([np.roll(r["c0"], -int(j), axis=-1) for j in r["shifts"]])
+    clean = []
+    for r in runs:
+        ro = None if model else r["offsets"].mean(axis=-1)
+        for s in range(args.cal_seeds):
+            recs = noisy(r[key], args.noise, 1000 + s)
+            clean.append(float(adaptive.detector_stat(recs, r["shifts"], "both", ro)[0]))
+    thr = adaptive.threshold_at(clean, 0.01)
+    prep = []
+    for r in runs:
+        _, rec, durs = r["race"]
+        trans = [(0, 0)] + [(b - int(round(d * FS)), b) for b, d in zip(rec[1:], durs)]
+        tl = adaptive.Timeline(tuple(r["shifts"]), tuple(trans), tuple(rec), "late")
+        tr = RealizedShift(r["trace_n"], r["trace_shift"]) if mode == "realized" else tl
+        mics = torch.as_tensor(mic_positions(r["pose"]))[None]
+        H = speaker_transfer(room, torch.as_tensor(att.speaker), mics, 1)
+        if model and mode == "realized":
+            raise SystemExit("--pgd-variant model has no realized shift to follow")
+        prep.append((r, tr, H, None if model else r["offsets"].mean(axis=-1)))
+    c0 = torch.stack([torch.as_tensor(r["c0"]).repeat(1, WINDOW // P) for r in runs])
+    scale = budget_scale(c0)
+    a0 = adaptive.project_budget(torch.as_tensor(att.a), scale, 1.0, 2.0)
+    a = a0.clone().requires_grad_(True)
+    opt = torch.optim.Adam([a], lr=0.1 * float(a0.abs().mean()))
+    md = "prev" if mode == "realized" else mode
+
+    def cell(amp, seed, grad):
+        errs, stats, fixes = [], [], []
+        for r, tr, H, ro in prep:
+            table = adaptive.revolution_table(mic_perturbation(amp, None, H, SAMPLES_PER_REV))
+            sp = torch.stack([adaptive.tracker_signal(table, tr, np.arange(n0, n0 + P), tau, md)
+                              for n0 in r["race"][1]])  # fmt: skip
+            recs = noisy(r[key], args.noise, seed) + sp
+            d = delineate_fast_recordings(recs, r["shifts"], rotor_offsets=ro)
+            x = d.recovered[0].repeat(1, WINDOW // P)[None].float()
+            with torch.set_grad_enabled(grad):
+                u = loc.loc.model(x, torch.tensor([float(r["pose"][2])]))[0].double()
+            x0, y0, x1, y1 = loc.loc.meta.bbox
+            t = torch.tensor([(r["pose"][0] - x0) / (x1 - x0), (r["pose"][1] - y0) / (y1 - y0)])
+            errs.append(((u - t) ** 2).mean())
+            stats.append(adaptive.detector_stat(recs, r["shifts"], "both", ro)[0])
+            box = torch.tensor([x1 - x0, y1 - y0], dtype=torch.float64)
+            fixes.append(float((((u - t) * box) ** 2).sum().detach().sqrt()))
+        return torch.stack(errs), torch.stack(stats), fixes
+
+    t0 = time.perf_counter()
+    for it in range(args.pgd_iterations):
+        errs, stats, _ = cell(a, 7000 + it, True)
+        pen = torch.log(torch.clamp(stats / thr, min=1.0)).mean()
+        loss = -torch.sqrt(errs.mean()) + weight * pen
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        with torch.no_grad():
+            a.copy_(adaptive.project_budget(a, scale, 1.0, 2.0))
+        if it % 5 == 0 or it == args.pgd_iterations - 1:
+            print(f"#  pgd {it}: scaled err {float(torch.sqrt(errs.mean())):.4f}, penalty "
+                  f"{float(pen):.4f}, flagged {float((stats > thr).double().mean()):.2f} "
+                  f"({time.perf_counter() - t0:.0f} s)", flush=True)  # fmt: skip
+    hits, fx = [], []
+    for s in range(args.att_seeds):
+        with torch.no_grad():
+            _, st, f = cell(a.detach(), 5000 + s, False)
+        hits += [float(v) > thr for v in st]
+        fx += f
+    ratio = float(a.detach().norm() / a0.norm())
+    print(f"\n| optimized tracker ({args.pgd}, {args.pgd_variant}) | threshold {thr:.3f} | "
+          f"TPR {np.mean(hits):.2f} | "
+          f"defended fix RMS {np.sqrt(np.mean(np.square(fx))):.3f} m | amplitude vs start "
+          f"{ratio:.2f} |")  # fmt: skip
+
+
 class Locate:
     """The room's shipped localizer on one recorded period tiled to a window: the fix's
     Euclidean error [m] at a pose (x, y, yaw)."""
@@ -390,6 +485,20 @@ def main() -> None:
         "against the per-rotor detector calibrated on clean flown recordings",
     )
     ap.add_argument("--att-seeds", type=int, default=10, help="noise seeds per attacker")
+    ap.add_argument(
+        "--pgd",
+        default=None,
+        help="WEIGHT:TAU_MS:MODE: a tracker optimized through the per-rotor "
+        "delineation and detector (with --attack; MODE prev or realized)",
+    )
+    ap.add_argument("--pgd-iterations", type=int, default=30)
+    ap.add_argument(
+        "--pgd-variant",
+        default="rotor",
+        choices=("rotor", "model"),
+        help="rotor: flown + per-rotor fit + direct-path compensation; model: the "
+        "harness's commanded recordings and two-term fit (the baseline)",
+    )
     ap.add_argument(
         "--variants",
         default=None,
@@ -450,6 +559,8 @@ def main() -> None:
                                 "rec_poses", "theta", "theta0")}  # fmt: skip
             np.savez(args.save, shifts=np.asarray(shifts), rec=np.asarray(race[1]),
                      durations=np.asarray(race[2]), poses=np.asarray(poses), **arrays)  # fmt: skip
+    if args.attack and args.pgd:
+        return pgd_flown(room, runs, args)
     if args.attack:
         attacked_flown(room, runs, args)
     if len({r["shifts"] for r in runs}) > 1:
