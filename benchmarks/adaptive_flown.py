@@ -102,6 +102,19 @@ def fly(schedule, pose, n_end):
     return log, theta
 
 
+_FLIGHTS = {}
+
+
+def _moved(flight, pose):
+    """A flight (log, θ) flown from (0, 0) moved to start at pose's x, y (a copy)."""
+    import copy
+
+    log, theta = flight
+    log = copy.copy(log)
+    log.pos = log.pos + np.array([float(pose[0]), float(pose[1]), 0.0])
+    return log, theta
+
+
 def one_pose(room, base, race, pose, shifts, args):
     from attacks import adaptive
     from attacks.flight_record import RAD_PER_SAMPLE, PoseSynth
@@ -110,8 +123,14 @@ def one_pose(room, base, race, pose, shifts, args):
     t0 = time.perf_counter()
     sch, rec, durs = race
     n_end = rec[-1] + P
-    log, theta = fly(sch, pose, n_end)
-    log0, theta0 = fly(base, pose, n_end + P)
+    # the flight does not depend on where in the room it hovers (only the acoustics do):
+    # flown once per race and yaw, moved to each pose
+    memo = _FLIGHTS.setdefault((id(race), float(pose[2])), {})
+    if not memo:
+        memo["race"] = fly(sch, (0.0, 0.0, pose[2]), n_end)
+        memo["ref"] = fly(base, (0.0, 0.0, pose[2]), n_end + P)
+    log, theta = _moved(memo["race"], pose)
+    log0, theta0 = _moved(memo["ref"], pose)
     spin = np.asarray(ROTOR_SPIN, dtype=np.float64)[:, None]
     synth0 = PoseSynth(room, pose, 1)
     c0 = synth0(theta0[:, rec[0] : rec[0] + P], window=P)  # the steady window at j = 0
