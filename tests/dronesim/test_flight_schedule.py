@@ -218,3 +218,27 @@ def test_ramp_fades_the_base_in_and_rejects_bad_durations():
     for bad in (0.0, -1.0, float("nan")):
         with pytest.raises(ValueError, match="ramp duration"):
             sines.ramped(bad)
+
+
+@pytest.mark.parametrize("duck", [0.0, 1.0])
+def test_chained_shifts_lazy_equal_the_dense_reference(monkeypatch, duck):
+    """A race of chained shifts (quintic and late, plain and neutral, ducked or not) gives
+    the same phase, rate and acceleration evaluated lazily (the base only where the blend
+    needs it) as with the base evaluated at t and t + j/fs everywhere; scalars too."""
+    import dronesim.schedule as S
+
+    sch = SineSchedule(default_sine_amplitudes())
+    steps = [(-8, 0.4, 0.30, "late", True), (13, 1.0, 0.25, "quintic", False),
+             (-20, 1.5, 0.50, "late", True), (-5, 2.3, 0.0, "quintic", False)]  # fmt: skip
+    for j, t0, dur, prof, neu in steps:
+        sch = sch.shifted(j, t0=t0, duration=dur, profile=prof, neutral=neu,
+                          duck=duck if neu else 0.0, dither_hz=10.0)  # fmt: skip
+    # every regime: before, inside and after each transition, and its end points
+    t = np.concatenate([np.linspace(0.0, 3.0, 401), [0.4, 0.7, 1.0, 1.25, 2.3, 2.0]])
+    lazy = [sch.phase(t), sch.rate(t), sch.accel(t), sch.rate(0.55), sch.accel(1.7)]
+    monkeypatch.setattr(S, "LAZY_SHIFTS", False)
+    dense = [sch.phase(t), sch.rate(t), sch.accel(t), sch.rate(0.55), sch.accel(1.7)]
+    for a, b in zip(lazy, dense):
+        # after a transition the lazy form is base(t + j/fs) where the dense one adds
+        # base(t) + (base(t + j/fs) - base(t)): equal up to rounding of the phase's size
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-12 * max(1.0, np.abs(b).max()))
