@@ -53,7 +53,7 @@ from dronesim.sensors import Measurement, Sensor
 WINDOW_S = WINDOW / FS
 """Duration of one localization window [s] (1.024 s)."""
 
-DEFENSES = (None, "fast", "paper")
+DEFENSES = (None, "fast", "paper", "flown")
 
 CLOCK_MARGIN_S = 0.2
 """Extra flight [s] past an acoustic episode's duration, so that its last window on the
@@ -173,7 +173,7 @@ class WindowLocalizer:
     attack: Attack | None = None
     """attack: the speaker playing during the episode, or None."""
     defense: str | None = None
-    """defense: None, "fast" or "paper"."""
+    """defense: None, "fast", "paper" or "flown" (the shifts flown, `attacks.closed_loop_race`)."""
     nshift: int = 4
     """nshift: shifts of the fast delineation."""
     synthesis: str = "per-period"
@@ -189,13 +189,28 @@ class WindowLocalizer:
     which does not depend on the position, so p̂ need not be exact. Needs `theta_ref` in
     `fix`; the self-sound model is the simulator's own (a real drone would fit it,
     `dronesim rotor fit`)."""
+    race: int = 6
+    """race: recordings per delineation of the flown defense (>= 6: four rotor terms and
+    the speaker's per bin, and a residual)."""
+    race_key: int = 0
+    """race_key: the secret key of the flown defense's shift sequence (`keyed_shifts`)."""
+    race_settle: int = 6
+    """race_settle: periods of hover before the flown defense's first transition."""
+    noise: float = 0.0
+    """noise: white microphone noise of the flown defense's recordings, × their clean std."""
     info: list = field(default_factory=list)
     """info: per-window diagnostics (dicts) of the fixes computed."""
 
     def __post_init__(self):
         if self.defense not in DEFENSES:
-            raise ValueError(f"defense must be one of fast, paper, got {self.defense!r}")
-        if self.defense is not None and self.attack is None:
+            raise ValueError(f"defense must be one of fast, paper, flown, got {self.defense!r}")
+        if not isinstance(self.race, int) or self.race < 6:
+            raise ValueError(f"the flown defense needs race >= 6 recordings, got {self.race!r}")
+        if not isinstance(self.race_settle, int) or self.race_settle < 0:
+            raise ValueError(f"race_settle must be an int >= 0, got {self.race_settle!r}")
+        if not (np.isfinite(self.noise) and self.noise >= 0):
+            raise ValueError(f"noise must be finite and >= 0, got {self.noise}")
+        if self.defense in ("fast", "paper") and self.attack is None:
             raise ValueError("a defense needs an attack (--attack DIR)")
         if self.synthesis not in ("per-period", "last-period"):
             raise ValueError(f"synthesis must be per-period or last-period, {self.synthesis!r}")
@@ -332,6 +347,8 @@ class ClosedLoopResult:
     prefix_max_diff: float
     """prefix_max_diff: largest |position| difference between the last re-run and each
     earlier one over their common time [m] (0: the re-runs repeat exactly)."""
+    race: dict | None = None
+    """race: the flown defense's shifts, recording starts and transition durations."""
 
 
 def encoder_window_start(log, s0: int) -> int:
@@ -417,6 +434,17 @@ def fly_acoustic(
     from dronesim.episode import Episode, EpisodeSpec, resolve_phase_control
     from dronesim.schedule import commanded_shaft_angles, load_schedule
 
+    if localizer.defense == "flown":
+        if angles != "flown" or timing != "clock" or rerun:
+            raise ValueError(
+                "the flown defense flies its shifts: it needs flown rotor angles, clock "
+                f"timing and the stepped loop (got angles={angles!r}, timing={timing!r}, "
+                f"rerun={rerun})"
+            )
+        from attacks.closed_loop_race import fly_race
+
+        return fly_race(localizer, schedule, duration, start, waypoints=waypoints, yaw=yaw,
+                        seed=seed, config=config, fix_latency=fix_latency)  # fmt: skip
     cfg = config or acoustic_episode_config(duration=duration)
     # The drone's clock runs a few ms off real time (the thrust loop's common corrections):
     # fly a little past `duration` so that the last window on the clock can end.
@@ -594,6 +622,17 @@ def compare(result: ClosedLoopResult, reference, bbox, target_m=None) -> dict:
     if rel:
         out["sigma_error_rel_max"] = float(max(rel))
     return out
+
+
+def fixes_vs(result: ClosedLoopResult, other: ClosedLoopResult) -> float | None:
+    """RMS distance [m] between the fixes of two runs over the windows (or race slots) both
+    have; None if they share none."""
+    a = {f["window"]: np.asarray(f["fix"]) for f in result.fixes}
+    b = {f["window"]: np.asarray(f["fix"]) for f in other.fixes}
+    common = sorted(set(a) & set(b))
+    if not common:
+        return None
+    return float(np.sqrt(np.mean([np.sum((a[k] - b[k]) ** 2) for k in common])))
 
 
 def plot_comparison(path, reference, runs: dict, room=None, attack=None, target_m=None):

@@ -235,7 +235,7 @@ to 1e-4 give 0.010-0.011 and 1e-3 gives 0.117 (the common fit: 0.075). On the fl
 (docs/attacks.md, "Tenth session") 1e-6 to 1e-4 give the same misfit statistic."""
 
 
-def rotor_lstsq(Y: torch.Tensor, shifts, rotor_offsets, period: int = P):
+def rotor_lstsq(Y: torch.Tensor, shifts, rotor_offsets, period: int = P, drone_terms: bool = False):
     """Per-bin least squares with one drone term per rotor: Y_l[k] = Σ_i a_li D_i[k] + S[k],
     a_li = e^{i2πk(j_l + δ_li)/P}, δ_li the measured offset of rotor i in recording l
     (realized minus commanded shift [samples], e.g. its mean over the recording read from
@@ -245,7 +245,9 @@ def rotor_lstsq(Y: torch.Tensor, shifts, rotor_offsets, period: int = P):
     (N, L, R) per pose. Returns (S (N, M, F), residual (L, N, M, F), dof (N', F) = L − rank,
     ok (F,) bins where S is separable from the drone terms in every pose (bin 0 never)).
     The rank is the number of singular values above RANK_RTOL × the largest; S is the
-    minimum-norm solution's last coefficient. Differentiable in Y."""
+    minimum-norm solution's last coefficient. Differentiable in Y. drone_terms=True appends the
+    drone terms D (N, R, M, F) of the same solution (rotor i at offset 0: the drone's sound
+    on its schedule)."""
     L, N = Y.shape[0], Y.shape[1]
     F = Y.shape[-1]
     off = torch.as_tensor(np.asarray(rotor_offsets, dtype=np.float64))
@@ -276,7 +278,10 @@ def rotor_lstsq(Y: torch.Tensor, shifts, rotor_offsets, period: int = P):
     inv_s = torch.where(keep, 1.0 / s.clamp_min(1e-300), torch.zeros_like(s)).to(U.dtype)
     coef = Vh.conj().transpose(-1, -2) @ (inv_s[..., None] * (U.conj().transpose(-1, -2) @ Yf))
     S = coef[..., -1, :] * torch.as_tensor(ok, device=Y.device)[:, None]  # (N, F, M)
-    return S.permute(0, 2, 1), R.permute(2, 0, 3, 1), L - rank, ok
+    out = (S.permute(0, 2, 1), R.permute(2, 0, 3, 1), L - rank, ok)
+    if drone_terms:
+        out = out + (coef[..., :-1, :].permute(0, 2, 3, 1),)  # (N, R, M, F)
+    return out
 
 
 def delineate_fast(

@@ -41,8 +41,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--attack", default=None, help="attack directory of `dronesim attack` (acoustic)"
     )
     parser.add_argument(
-        "--defense", choices=("paper", "fast"), default=None,
-        help="acoustic: delineate each window by rotor phase shifts (default: none)",
+        "--defense", choices=("paper", "fast", "flown"), default=None,
+        help="acoustic: delineate each window by rotor phase shifts (default: none); flown: "
+        "the shifts flown as a keyed race, one fix per recording (attacks.closed_loop_race; "
+        "runs without --attack too)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--race", type=int, default=6,
+        help="--defense flown: recordings per delineation (>= 6)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--race-key", type=int, default=0, help="--defense flown: the shift sequence's key"
+    )
+    parser.add_argument(
+        "--race-noise", type=float, default=0.01,
+        help="--defense flown: white microphone noise of its recordings, x their clean std",
     )  # fmt: skip
     parser.add_argument(
         "--order", type=int, default=None, help="image order of the synthesis (default: model's)"
@@ -256,14 +269,24 @@ def _run_acoustic(args: argparse.Namespace) -> int:
     acoustic run and the defended one)."""
     if not args.model:
         raise CLIError("--sensor acoustic needs --model CKPT (a localizer checkpoint)")
-    if args.defense and not args.attack:
-        raise CLIError("--defense needs --attack DIR")
+    if args.defense in ("paper", "fast") and not args.attack:
+        raise CLIError(f"--defense {args.defense} needs --attack DIR")
+    if args.defense == "flown":
+        if args.race < 6:
+            raise CLIError(
+                f"--race must be >= 6 (four rotor terms, the speaker, a residual), got {args.race}"
+            )
+        if not (np.isfinite(args.race_noise) and args.race_noise >= 0):
+            raise CLIError(f"--race-noise must be finite and >= 0, got {args.race_noise}")
+        if args.rotor_angles != "flown":
+            raise CLIError("--defense flown flies its shifts: it needs --rotor-angles flown")
     from attacks.checkpoint import load_checkpoint, read_checkpoint  # lazy: torch
     from attacks.closed_loop import (
         WINDOW_S,
         WindowLocalizer,
         acoustic_episode_config,
         compare,
+        fixes_vs,
         fly_acoustic,
         load_attack,
         plot_comparison,
@@ -337,6 +360,8 @@ def _run_acoustic(args: argparse.Namespace) -> int:
         yaw=args.yaw, seed=args.seed, config=cfg,
     )  # fmt: skip
     variants = [("acoustic", None, None)]
+    if args.defense == "flown":  # its like-for-like clean run: the same race, no speaker
+        variants.append(("clean + flown defense", None, "flown"))
     if attack is not None:
         variants.append(("attacked", attack, None))
         if args.defense:
@@ -346,10 +371,16 @@ def _run_acoustic(args: argparse.Namespace) -> int:
     compensate = args.rotor_compensation == "on" and args.rotor_angles == "flown"
     for name, at, dfn in variants:
         loc = WindowLocalizer(room, model, bbox, order, attack=at, defense=dfn,
-                              synthesis=args.synthesis, compensate=compensate)  # fmt: skip
+                              synthesis=args.synthesis, compensate=compensate, race=args.race,
+                              race_key=args.race_key, noise=args.race_noise)  # fmt: skip
         res = fly_acoustic(loc, **common)
         runs[name] = res
         summary[name] = compare(res, ref, bbox, target_m=target_m)
+        if res.race is not None:
+            summary[name]["race"] = res.race
+        if at is not None and dfn is not None:  # the defended fixes against the clean run's
+            clean = runs["clean + flown defense" if dfn == "flown" else "acoustic"]
+            summary[name]["fixes_vs_clean_rms_m"] = fixes_vs(res, clean)
         ls = res.log.summary()
         for key in ("schedule_deviation_rms_samples", "schedule_deviation_max_samples",
                     "clock_offset_end_samples", "position_rms_error_m"):  # fmt: skip
@@ -365,6 +396,7 @@ def _run_acoustic(args: argparse.Namespace) -> int:
         "yaw": args.yaw, "seed": args.seed, "dt": args.dt, "control_rate": cfg.control_rate,
         "phase_tilt_rate": cfg.phase_tilt_rate,
         "schedule": sched.to_dict(), "attack": args.attack, "defense": args.defense,
+        "race": args.race, "race_key": args.race_key, "race_noise": args.race_noise,
         "fix_latency": args.fix_latency, "synthesis": args.synthesis,
         "ramp_windows": args.ramp_windows, "window_timing": args.window_timing,
         "rotor_angles": args.rotor_angles, "drag_target": args.drag_target,
@@ -384,6 +416,8 @@ def _run_acoustic(args: argparse.Namespace) -> int:
         extra = ""
         if "pulled_toward_target_m" in s:
             extra = f", pulled {s['pulled_toward_target_m']:.3f} m toward the target"
+        if s.get("fixes_vs_clean_rms_m") is not None:
+            extra += f", fixes vs the clean run's RMS {s['fixes_vs_clean_rms_m']:.4f} m"
         print(
             f"{name}: position RMS vs truth-sensor path {s['position_rms_vs_reference_m']:.4f} m, "
             f"max deviation {s['max_deviation_m']:.4f} m, fix error RMS "

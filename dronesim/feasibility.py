@@ -107,12 +107,16 @@ def check_analytic(
     params: QuadParams | None = None,
     duration: float | None = None,
     fs: float = FS,
+    start: float = 0.0,
 ) -> Verdict:
-    """Analytic bounds on a grid at fs over `duration` (default: the schedule's own)."""
+    """Analytic bounds on a grid at fs over [start, duration] (default: the schedule's own
+    duration from 0)."""
     sch = load_schedule(schedule)
     p = params or load_quadrotor().params
     T = sch.natural_duration if duration is None else float(duration)
-    t = np.arange(int(np.ceil(T * fs)) + 1) / fs
+    if not (np.isfinite(start) and 0.0 <= start < T):
+        raise ValueError(f"check start must be in [0, {T}) s, got {start}")
+    t = start + np.arange(int(np.ceil((T - start) * fs)) + 1) / fs
     speed = OMEGA + sch.rate(t)
     acc = sch.accel(t)
     tau = required_torque(p, speed, acc)
