@@ -119,8 +119,8 @@ def race_schedule(base, shifts, profile: str = "late", settle_periods: int = 12)
         d = float(probe.duration)
         for _ in range(PLACE_TRIES):  # placed on the base's phase there, confirmed
             b = int(np.ceil((free + d * FS) / P)) * P
-            new = sch.shifted(j - jp, t0=b / FS - d, duration=d, neutral=True,
-                              dither_hz=probe.dither_hz, duck=probe.duck, profile=profile)  # fmt: skip
+            kw = dict(dither_hz=probe.dither_hz, duck=probe.duck, profile=profile)
+            new = sch.shifted(j - jp, t0=b / FS - d, duration=d, neutral=True, **kw)
             v = check_analytic(new, duration=b / FS, start=b / FS - d)
             rip = max(THRUST_RIPPLE_MAX, ripple0)
             if not [x for x in v.violations if x.limit != "thrust_ripple"] and (
