@@ -189,9 +189,9 @@ class WindowLocalizer:
     which does not depend on the position, so p̂ need not be exact. Needs `theta_ref` in
     `fix`; the self-sound model is the simulator's own (a real drone would fit it,
     `dronesim rotor fit`)."""
-    race: int = 6
+    race: int = 8
     """race: recordings per delineation of the flown defense (>= 6: four rotor terms and
-    the speaker's per bin, and a residual)."""
+    the speaker's per bin, and a residual; `closed_loop_race.RACE_LENGTH`)."""
     race_key: int = 0
     """race_key: the secret key of the flown defense's shift sequence (`keyed_shifts`)."""
     race_settle: int = 6

@@ -66,9 +66,16 @@ WITHIN_ORDER = -1
 (-1, the default: the localizer's order at the latest fix, measured 1.0 % σ̂ error against
 3.0 % at rest in `room`; 0: the direct paths alone, body-fixed, no position needed)."""
 
-RACE_LENGTH = 6
-"""Recordings per delineation: one drone term per rotor and the speaker's make five unknowns
-per bin, so six is the least that leaves a residual."""
+WITHIN_AT_TRUTH = False
+"""Diagnostic (an oracle no drone has): the within-recording model at the true pose instead
+of the latest fix."""
+
+RACE_LENGTH = 8
+"""Recordings per delineation (the default): one drone term per rotor and the speaker's make
+five unknowns per bin, so six is the least that leaves a residual; with six (one degree of
+freedom) 1 % microphone noise is amplified into the speaker's estimate and the fixes degrade
+within three slots (measured in `room`: 0.04, 0.03, 0.18, 0.20 m with the within-recording
+model at the true pose), with eight (three) they hold (0.049, 0.068, 0.075 m)."""
 
 
 PLACE_TRIES = 20
@@ -265,7 +272,8 @@ class RaceDefense:
         mean = shift.mean(axis=1)
         # what varies within the recording around each rotor's mean shift, from the direct
         # paths (image order 0, body-fixed: any position in the room will do)
-        direct = PoseSynth(loc.room, np.array([est_xy[0], est_xy[1], pose[2]]),
+        at = pose[:2] if WITHIN_AT_TRUTH else est_xy
+        direct = PoseSynth(loc.room, np.array([at[0], at[1], pose[2]]),
                            WITHIN_ORDER if WITHIN_ORDER >= 0 else loc.order,
                            model=loc.source_model)  # fmt: skip
         cmd_mean = commanded_at_offsets(self.base, c, mean)
@@ -399,7 +407,8 @@ def fly_race(localizer, schedule, duration: float, start, waypoints=(), yaw: flo
         log = ep.logs()[0]
         if log.clock_time()[-1] < n_end / FS - 1e-12:
             raise ValueError(f"race recording {l} was not flown to its end (episode too short)")
-        t_end = _real_time(log, n_end, True)
+        # the recording is one period of real time from its clock start: flown to its end
+        t_end = max(_real_time(log, n_end, True), _real_time(log, rec[l], True) + (P + 2) / FS)
         k_stop = int(math.ceil((t_end + fix_latency) / (cfg.dt * nsub) - 1e-9)) * nsub
         k_stop = min(max(k_stop, log.t.size - 1), ep.nstep)
         if k_stop != log.t.size - 1:

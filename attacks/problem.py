@@ -310,7 +310,8 @@ def build_inputs(
     )
 
     def transfer(idx, pos):
-        H = speaker_transfer(room, pos.to(torch.float64), mics[idx].to(torch.float64), order)
+        m = mics[idx].to(pos.device, torch.float64)  # the mics stay on the CPU; pos may not
+        H = speaker_transfer(room, pos.to(torch.float64), m, order)
         return H.to(torch.complex64)
 
     def sdf(pos):

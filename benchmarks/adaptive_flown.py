@@ -64,29 +64,13 @@ quantile of its 48 clean statistics under the commanded-shift model."""
 
 
 def race_schedule(base, shifts, profile="late", settle_periods=12):
-    """The schedule that flies `shifts` one after the other, each transition the fastest
-    feasible momentum-neutral retreat (`fast_shift` of the base by the same retreat: its
-    duration, dither and duck) ending at a multiple of P where its recording starts.
-    The first recording starts after `settle_periods` periods of hover (the rotors'
-    differential phases settle over the first ~3 s of an episode: the modulation trim).
-    Returns (schedule, recording starts [samples], transition durations [s])."""
-    from dronesim.constants import FS, P
-    from dronesim.feasibility import fast_shift
+    """The race timeline (`attacks.closed_loop_race.race_schedule`, the closed loop's; since
+    the eleventh session its retreats are searched on the base without its fade-in and
+    confirmed feasible where they are placed, so they run 10-50 % longer than the tenth
+    session's flights of this script)."""
+    from attacks.closed_loop_race import race_schedule as race
 
-    sch, rec, durs, probes = base, [(settle_periods + 1) * P], [], {}
-    for jp, j in zip(shifts[:-1], shifts[1:]):
-        free = rec[-1] + P
-        if j - jp not in probes:  # searched once per retreat, on the base (a nested
-            # schedule's search is ~10x dearer per level; the retreat's limits are the base's)
-            probes[j - jp] = fast_shift(base, j - jp, t0=0.05, profile=profile)
-        probe = probes[j - jp]
-        d = float(probe.duration)
-        b = int(np.ceil((free + d * FS) / P)) * P
-        sch = sch.shifted(j - jp, t0=b / FS - d, duration=d, neutral=True,
-                          dither_hz=probe.dither_hz, duck=probe.duck, profile=profile)  # fmt: skip
-        rec.append(b)
-        durs.append(d)
-    return sch, rec, durs
+    return race(base, shifts, profile=profile, settle_periods=settle_periods)
 
 
 def fly(schedule, pose, n_end):

@@ -47,8 +47,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "runs without --attack too)",
     )  # fmt: skip
     parser.add_argument(
-        "--race", type=int, default=6,
-        help="--defense flown: recordings per delineation (>= 6)",
+        "--race", type=int, default=8,
+        help="--defense flown: recordings per delineation (>= 6; docs/closed-loop.md)",
     )  # fmt: skip
     parser.add_argument(
         "--race-key", type=int, default=0, help="--defense flown: the shift sequence's key"

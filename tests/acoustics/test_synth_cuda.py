@@ -69,7 +69,7 @@ def test_modulation_bins_on_cuda_equal_cpu(case):
 
 
 @pytest.mark.parametrize("room_name", ["room", "office"])
-def test_micsynth_in_a_room_cuda_equals_cpu(room_name):
+def test_micsynth_in_a_room_cuda_equals_cpu(case, room_name):
     """On CUDA a shoebox takes the batched shoebox kernel and a polygon room the image-source
     kernels on the GPU; both equal the CPU's per-pose image-source path."""
     from acoustics.rooms import load_room

@@ -141,7 +141,7 @@ def test_flown_defense_recovers_the_speaker_at_rest(room, shipped_model):
     g = np.random.default_rng(3)
     at = Attack(0.02 * g.standard_normal(len(basis_freqs())), None, np.array([2.5, 2.5, 0.3]))
     loc = WindowLocalizer(room, model, tuple(meta.bbox), meta.order, attack=at,
-                          defense="flown", noise=0.0)  # fmt: skip
+                          defense="flown", race=6, noise=0.0)  # fmt: skip
     res = fly_acoustic(loc, sched, 9.6, START, settle_windows=1)
     assert res.race["shifts"][:6] == [0, -16, -28, -40, -48, -56]
     assert max(res.race["transitions_s"]) < 1.0
