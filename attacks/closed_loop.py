@@ -435,16 +435,10 @@ def fly_acoustic(
     from dronesim.schedule import commanded_shaft_angles, load_schedule
 
     if localizer.defense == "flown":
-        if angles != "flown" or timing != "clock" or rerun:
-            raise ValueError(
-                "the flown defense flies its shifts: it needs flown rotor angles, clock "
-                f"timing and the stepped loop (got angles={angles!r}, timing={timing!r}, "
-                f"rerun={rerun})"
-            )
-        from attacks.closed_loop_race import fly_race
-
-        return fly_race(localizer, schedule, duration, start, waypoints=waypoints, yaw=yaw,
-                        seed=seed, config=config, fix_latency=fix_latency)  # fmt: skip
+        raise ValueError(
+            "the flown defense flies its own schedule (a race): use "
+            "attacks.closed_loop_race.fly_race"
+        )
     cfg = config or acoustic_episode_config(duration=duration)
     # The drone's clock runs a few ms off real time (the thrust loop's common corrections):
     # fly a little past `duration` so that the last window on the clock can end.

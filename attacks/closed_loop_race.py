@@ -364,10 +364,22 @@ def _on_phase_window(y, j: int) -> np.ndarray:
 
 
 def fly_race(localizer, schedule, duration: float, start, waypoints=(), yaw: float = 0.0,
-             seed: int = 0, config=None, fix_latency: float = 0.0):  # fmt: skip
+             seed: int = 0, config=None, fix_latency: float = 0.0, settle_windows: int = 0,
+             timing: str = "clock", angles: str = "flown", rerun: bool = False):  # fmt: skip
     """`closed_loop.fly_acoustic` with the flown defense (module docstring): the episode
     flies the race schedule built on `schedule`; one fix per recording from the last
-    `localizer.race`. Returns a `ClosedLoopResult` whose fixes carry the race diagnostics."""
+    `localizer.race`. Returns a `ClosedLoopResult` whose fixes carry the race diagnostics.
+    The arguments are fly_acoustic's; the race needs flown angles, clock timing and the
+    stepped loop, and its first fix waits for `localizer.race` recordings whatever
+    `settle_windows` says."""
+    if localizer.defense != "flown":
+        raise ValueError(f"fly_race flies the flown defense, not {localizer.defense!r}")
+    if angles != "flown" or timing != "clock" or rerun:
+        raise ValueError(
+            "the flown defense flies its shifts: it needs flown rotor angles, clock "
+            f"timing and the stepped loop (got angles={angles!r}, timing={timing!r}, "
+            f"rerun={rerun})"
+        )
     from attacks.closed_loop import (
         CLOCK_MARGIN_S,
         ClosedLoopResult,

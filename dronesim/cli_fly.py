@@ -373,7 +373,12 @@ def _run_acoustic(args: argparse.Namespace) -> int:
         loc = WindowLocalizer(room, model, bbox, order, attack=at, defense=dfn,
                               synthesis=args.synthesis, compensate=compensate, race=args.race,
                               race_key=args.race_key, noise=args.race_noise)  # fmt: skip
-        res = fly_acoustic(loc, **common)
+        if dfn == "flown":
+            from attacks.closed_loop_race import fly_race
+
+            res = fly_race(loc, **common)
+        else:
+            res = fly_acoustic(loc, **common)
         runs[name] = res
         summary[name] = compare(res, ref, bbox, target_m=target_m)
         if res.race is not None:

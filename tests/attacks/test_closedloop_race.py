@@ -8,6 +8,7 @@ import torch
 
 from attacks import closed_loop_race as R
 from attacks.closed_loop import Attack, WindowLocalizer, fly_acoustic
+from attacks.closed_loop_race import fly_race
 from attacks.defense import rotor_lstsq
 from dronesim.constants import FLIGHT_HEIGHT, FS, WINDOW, P
 
@@ -120,9 +121,13 @@ def test_flown_defense_refusals(room):
     loc = WindowLocalizer(room, m, bbox, 0, defense="flown")
     sched = SineSchedule(default_sine_amplitudes()).ramped(1.024)
     with pytest.raises(ValueError, match="holds .* race recordings"):
-        fly_acoustic(loc, sched, 4.096, START)
+        fly_race(loc, sched, 4.096, START)
     with pytest.raises(ValueError, match="flown rotor angles"):
-        fly_acoustic(loc, sched, 8.192, START, angles="commanded")
+        fly_race(loc, sched, 8.192, START, angles="commanded")
+    with pytest.raises(ValueError, match="use attacks.closed_loop_race.fly_race"):
+        fly_acoustic(loc, sched, 8.192, START)
+    with pytest.raises(ValueError, match="not None"):
+        fly_race(WindowLocalizer(room, m, bbox, 0), sched, 8.192, START)
 
 
 def test_flown_defense_recovers_the_speaker_at_rest(room, shipped_model):
@@ -142,7 +147,7 @@ def test_flown_defense_recovers_the_speaker_at_rest(room, shipped_model):
     at = Attack(0.02 * g.standard_normal(len(basis_freqs())), None, np.array([2.5, 2.5, 0.3]))
     loc = WindowLocalizer(room, model, tuple(meta.bbox), meta.order, attack=at,
                           defense="flown", race=6, noise=0.0)  # fmt: skip
-    res = fly_acoustic(loc, sched, 9.6, START, settle_windows=1)
+    res = fly_race(loc, sched, 9.6, START, settle_windows=1)
     assert res.race["shifts"][:6] == [0, -16, -28, -40, -48, -56]
     assert max(res.race["transitions_s"]) < 1.0
     f = res.fixes[0]
@@ -159,3 +164,26 @@ without the per-rotor terms a common shift leaves 0.07-0.1 (docs/closed-loop.md)
 RACE_FIX_M = 0.12
 """Fix error accepted for the first defended fix [m], as in the CI hover (HOVER_FIX_M):
 measured 0.051-0.065 m."""
+
+
+def test_cli_flown_defense_refusals(room, tmp_path, capsys):
+    """`dronesim fly --defense flown` names what is wrong: too few recordings per race, the
+    commanded-angle assumption (it flies its shifts), noise, an episode too short for one
+    race (after the clean runs that need no race)."""
+    from dronesim.cli import main
+    from tests.attacks.test_closedloop_fly import _checkpoint
+
+    ck = tmp_path / "model.pt"
+    _checkpoint(room, ck)
+    base = ["fly", "--sensor", "acoustic", "--model", str(ck), "--room", "room",
+            "--defense", "flown", "--no-plots"]  # fmt: skip
+    cases = [
+        (["--race", "4"], "--race must be >= 6"),
+        (["--rotor-angles", "commanded"], "needs --rotor-angles flown"),
+        (["--race-noise", "nan"], "--race-noise must be finite"),
+        (["--duration", "3.072"], "race recordings"),
+    ]
+    for extra, needle in cases:
+        rc = main(base + extra + ["--out", str(tmp_path / "o")])
+        err = capsys.readouterr().err
+        assert rc == 2 and needle in err, (extra, rc, err)

@@ -21,6 +21,7 @@ COMMAND_UPWARD = {
     ("dronesim.cli_fly", "acoustics.rooms"): "`fly --room NAME` loads the room",
     ("dronesim.cli_fly", "attacks.checkpoint"): "`fly --sensor acoustic` loads the localizer",
     ("dronesim.cli_fly", "attacks.closed_loop"): "`fly --sensor acoustic` closes the loop",
+    ("dronesim.cli_fly", "attacks.closed_loop_race"): "`fly --defense flown` flies its race",
     ("dronesim.cli_fly", "attacks.train"): "`fly --sensor acoustic`: the model's mic array",
 }
 """Upward imports of command modules (inside their run functions): `dronesim fly` is the
