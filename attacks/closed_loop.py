@@ -195,7 +195,8 @@ class WindowLocalizer:
     race_key: int = 0
     """race_key: the secret key of the flown defense's shift sequence (`keyed_shifts`)."""
     race_settle: int = 6
-    """race_settle: periods of hover before the flown defense's first transition."""
+    """race_settle: periods of hover before the flown defense's first transition (2.05 s:
+    the modulation's fade-in and the first second of the rotors' trim)."""
     noise: float = 0.0
     """noise: white microphone noise of the flown defense's recordings, × their clean std."""
     info: list = field(default_factory=list)

@@ -57,10 +57,6 @@ import torch
 
 from dronesim.constants import FS, NROTOR, OMEGA, ROTOR_SPIN, SAMPLES_PER_REV, WINDOW, P
 
-RACE_SETTLE_PERIODS = 6
-"""Periods of hover before the first transition of the race (2.05 s): the modulation's
-fade-in (one window) and the first second of the rotors' trim."""
-
 WITHIN_ORDER = -1
 """Image order of the self-sound model that takes out what varies within a recording
 (-1, the default: the localizer's order at the latest fix, measured 1.0 % σ̂ error against
@@ -115,6 +111,7 @@ def race_schedule(base, shifts, profile: str = "late", settle_periods: int = 12)
     ripple0 = check_analytic(probe_base, duration=probe_base.natural_duration).figures[
         "max_thrust_ripple"
     ]
+    rip = max(THRUST_RIPPLE_MAX, ripple0)
     sch, rec, durs, probes = base, [(settle_periods + 1) * P], [], {}
     for jp, j in zip(shifts[:-1], shifts[1:]):
         if j >= jp:
@@ -129,7 +126,6 @@ def race_schedule(base, shifts, profile: str = "late", settle_periods: int = 12)
             kw = dict(dither_hz=probe.dither_hz, duck=probe.duck, profile=profile)
             new = sch.shifted(j - jp, t0=b / FS - d, duration=d, neutral=True, **kw)
             v = check_analytic(new, duration=b / FS, start=b / FS - d)
-            rip = max(THRUST_RIPPLE_MAX, ripple0)
             if not [x for x in v.violations if x.limit != "thrust_ripple"] and (
                 v.figures["max_thrust_ripple"] <= rip * (1 + 1e-9)
             ):
@@ -166,19 +162,6 @@ def plan_race(base, duration: float, key: int, race: int, settle_periods: int):
 def _wrap_samples(d):
     half = SAMPLES_PER_REV / 2
     return (d + half) % SAMPLES_PER_REV - half
-
-
-def rotor_offsets_flown(theta, sched, n0: int) -> np.ndarray:
-    """Per rotor and sample of the recording starting at clock sample n0 (4, P): measured
-    minus commanded shaft angle [samples] (wrapped into one revolution), the commanded
-    angles the schedule's at the drone's clock."""
-    from dronesim.schedule import commanded_shaft_angles
-
-    n = np.arange(n0, n0 + P)
-    cmd = commanded_shaft_angles(sched, n / FS)
-    spin = np.asarray(ROTOR_SPIN, dtype=np.float64)[:, None]
-    rad = 2 * np.pi / SAMPLES_PER_REV
-    return _wrap_samples(spin * (theta[:, n0 : n0 + P] - cmd) / rad)
 
 
 def commanded_at_offsets(sched, n0: int, offsets) -> np.ndarray:
@@ -302,7 +285,7 @@ class RaceDefense:
         Y = np.stack([np.fft.rfft(r["y"] - r["within"], axis=-1) for r in recs])
         Yr = torch.as_tensor(Y * rot[:, None, :])[:, None]  # (L, 1, 8, F)
         offs = np.stack([r["offsets"] for r in recs])
-        S, resid, dof, ok, D = rotor_lstsq(Yr, [r["j"] for r in recs], offs, drone_terms=True)
+        S, _, dof, ok, D = rotor_lstsq(Yr, [r["j"] for r in recs], offs, drone_terms=True)
         last = recs[-1]
         S = S[0].numpy() / rot[-1][None, :]
         sig_hat = np.fft.irfft(S, n=P, axis=-1)
