@@ -366,3 +366,48 @@ def pose_grid(
     out[:, :2] = np.repeat(centres, norient, axis=0)
     out[:, 2] = np.tile(yaw, centres.shape[0])
     return out
+
+
+def clamp_inside(room: Room, xy, clearance: float) -> np.ndarray:
+    """The floor point nearest to `xy` (2,) [m] whose distance to every wall is at least
+    `clearance` [m]: `xy` itself when it has that clearance. What a position estimate is
+    clamped to before a drone's sound is synthesized there (a fix near a wall may put the
+    microphone ring, MIC_RADIUS around it, through the wall).
+
+    Moves the point to `clearance` from its nearest wall point, along the line through it,
+    and repeats (near a corner the other wall may then be the nearer); should that not
+    converge, the nearest point of a 1 cm grid of the admissible region. ValueError if
+    the room has no point with that clearance."""
+    p0 = np.asarray(xy, dtype=np.float64).reshape(-1)
+    if p0.shape[0] < 2 or not np.all(np.isfinite(p0[:2])):
+        raise ValueError(f"a floor position needs 2 finite coordinates, got {xy!r}")
+    if not (np.isfinite(clearance) and clearance >= 0):
+        raise ValueError(f"clearance must be finite and >= 0 m, got {clearance}")
+    floor = np.asarray(room.floor, dtype=np.float64)
+    a, ab = floor, np.roll(floor, -1, axis=0) - floor
+    target = -float(clearance) - 1e-9
+    p = p0[:2].copy()
+    for _ in range(50):
+        if float(room_sdf(room, p[None, :])[0]) <= target:
+            return p
+        t = np.clip(np.sum((p - a) * ab, -1) / np.sum(ab * ab, -1), 0.0, 1.0)
+        q = a + t[:, None] * ab
+        w = int(np.argmin(np.sum((p - q) ** 2, -1)))
+        inside = bool(_inside_2d(floor, p[None, :])[0])
+        d = p - q[w]
+        nd = float(np.linalg.norm(d))
+        if nd < 1e-12:  # on the wall: its inward normal (the floor is counter-clockwise or not)
+            nrm = np.array([-ab[w, 1], ab[w, 0]]) / np.linalg.norm(ab[w])
+            if not _inside_2d(floor, (q[w] + 1e-6 * nrm)[None, :])[0]:
+                nrm = -nrm
+        else:
+            nrm = d / nd if inside else -d / nd
+        p = q[w] + (float(clearance) + 1e-6) * nrm
+    lo, hi = room.bbox
+    xs = np.arange(lo[0], hi[0] + 1e-9, 0.01)
+    ys = np.arange(lo[1], hi[1] + 1e-9, 0.01)
+    g = np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1).reshape(-1, 2)
+    g = g[np.asarray(room_sdf(room, g)) <= target]
+    if g.shape[0] == 0:
+        raise ValueError(f"room {room.name!r} has no point {clearance} m from every wall")
+    return g[int(np.argmin(np.sum((g - p0[:2]) ** 2, axis=1)))]

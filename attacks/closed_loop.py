@@ -47,13 +47,17 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dronesim.constants import FS, NROTOR, OMEGA, WINDOW, P
+from dronesim.constants import FS, MIC_RADIUS, NROTOR, OMEGA, WINDOW, P
 from dronesim.sensors import Measurement, Sensor
 
 WINDOW_S = WINDOW / FS
 """Duration of one localization window [s] (1.024 s)."""
 
 DEFENSES = (None, "fast", "paper", "flown")
+
+SYNTH_CLEARANCE = 0.02
+"""Clearance [m] of the microphone ring from the walls where the self-sound model is
+synthesized at a position estimate (`WindowLocalizer.synthesis_point`)."""
 
 CLOCK_MARGIN_S = 0.2
 """Extra flight [s] past an acoustic episode's duration, so that its last window on the
@@ -197,6 +201,10 @@ class WindowLocalizer:
     race_settle: int = 6
     """race_settle: periods of hover before the flown defense's first transition (2.05 s:
     the modulation's fade-in and the first second of the rotors' trim)."""
+    race_gap: int | None = None
+    """race_gap: None, a fix per recording of the flown defense from its last `race`
+    (sliding); an int, the hold mode: races of `race` fresh recordings, `race_gap` periods
+    of hover after each fix before the next race (`closed_loop_race.RACE_GAP`)."""
     noise: float = 0.0
     """noise: white microphone noise of the flown defense's recordings, × their clean std."""
     info: list = field(default_factory=list)
@@ -209,6 +217,8 @@ class WindowLocalizer:
             raise ValueError(f"the flown defense needs race >= 6 recordings, got {self.race!r}")
         if not isinstance(self.race_settle, int) or self.race_settle < 0:
             raise ValueError(f"race_settle must be an int >= 0, got {self.race_settle!r}")
+        if self.race_gap is not None and (not isinstance(self.race_gap, int) or self.race_gap < 0):
+            raise ValueError(f"race_gap must be None or an int >= 0, got {self.race_gap!r}")
         if not (np.isfinite(self.noise) and self.noise >= 0):
             raise ValueError(f"noise must be finite and >= 0, got {self.noise}")
         if self.defense in ("fast", "paper") and self.attack is None:
@@ -224,6 +234,14 @@ class WindowLocalizer:
         # Delays (j <= 0): cheap for a real drone (docs/flight.md) and, here, angles the
         # window's log already holds. Negating keeps the coherence (complex conjugate).
         self.shifts = tuple(-j for j in choose_shifts(self.nshift))
+
+    def synthesis_point(self, xy) -> np.ndarray:
+        """Where the self-sound model is synthesized for a position estimate xy: xy
+        clamped to the room with the microphone ring and SYNTH_CLEARANCE inside the walls
+        (`acoustics.rooms.clamp_inside`; a fix at a wall would put the ring through it)."""
+        from acoustics.rooms import clamp_inside
+
+        return clamp_inside(self.room, xy, MIC_RADIUS + SYNTH_CLEARANCE)
 
     def _synth(self, pose):
         from attacks.flight_record import PoseSynth
@@ -324,7 +342,8 @@ class WindowLocalizer:
         yaw = float(np.mean(poses[:, 2]))
         xy, u = self._locate(x, yaw)
         if self.compensate:
-            est = np.array([[xy[0], xy[1], poses[p, 2]] for p in range(3)])
+            at = self.synthesis_point(xy)
+            est = np.array([[at[0], at[1], poses[p, 2]] for p in range(3)])
             flown, sched = self._drone_window([theta, theta_ref], starts, est)
             comp = flown - sched
             info.update(

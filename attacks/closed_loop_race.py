@@ -66,6 +66,13 @@ WITHIN_AT_TRUTH = False
 """Diagnostic (an oracle no drone has): the within-recording model at the true pose instead
 of the latest fix."""
 
+RACE_GAP = 9
+"""The hold mode's periods of hover between a race's fix and the next race's first
+transition (3.1 s): the drone's correction toward that fix flies then, so that the next race
+hears a drone at rest. In the sliding mode (a fix per recording) each fix moves the drone
+while the race that spans it is recorded (measured in `room`: 1.5-14 cm over a race, the
+speaker's estimate 10-94 % off, docs/closed-loop.md "Eleventh session")."""
+
 RACE_LENGTH = 8
 """Recordings per delineation (the default): one drone term per rotor and the speaker's make
 five unknowns per bin, so six is the least that leaves a residual; with six (one degree of
@@ -91,14 +98,18 @@ def _unramped(schedule):
     return schedule
 
 
-def race_schedule(base, shifts, profile: str = "late", settle_periods: int = 12):
+def race_schedule(base, shifts, profile: str = "late", settle_periods: int = 12, waits=None,
+                  until: float | None = None):  # fmt: skip
     """The schedule that flies `shifts` one after the other, each transition the fastest
     feasible momentum-neutral retreat (`fast_shift`: its duration, dither and duck; lengthened
     where its placement needs it, PLACE_TRIES) ending on a multiple of P where its recording
     starts; the first recording starts after
     `settle_periods` periods of hover. The retreats are searched on the base without its
     fade-in (`Schedule.ramped`): a transition flown at full modulation must pass the limits
-    there. Returns (schedule, recording starts [samples], transition durations [s])."""
+    there. waits: {recording index: periods of hover before its transition} (the hold
+    mode's gaps between races, `RACE_GAP`); until [samples]: no transition placed whose
+    recording would end after it (None: every shift flown). Returns (schedule, recording
+    starts [samples], transition durations [s])."""
     from dronesim.feasibility import THRUST_RIPPLE_MAX, check_analytic, fast_shift
 
     shifts = [int(j) for j in shifts]
@@ -106,6 +117,9 @@ def race_schedule(base, shifts, profile: str = "late", settle_periods: int = 12)
         raise ValueError(f"a race starts at shift 0, got {shifts[:3]}")
     if settle_periods < 0:
         raise ValueError(f"settle_periods must be >= 0, got {settle_periods}")
+    waits = {} if waits is None else {int(k): int(v) for k, v in dict(waits).items()}
+    if any(v < 0 for v in waits.values()):
+        raise ValueError(f"waits must be >= 0 periods, got {waits}")
     probe_base = _unramped(base)
     # the base's own peak ripple: a modulation at the ripple limit may touch it anyway
     ripple0 = check_analytic(probe_base, duration=probe_base.natural_duration).figures[
@@ -113,10 +127,10 @@ def race_schedule(base, shifts, profile: str = "late", settle_periods: int = 12)
     ]
     rip = max(THRUST_RIPPLE_MAX, ripple0)
     sch, rec, durs, probes = base, [(settle_periods + 1) * P], [], {}
-    for jp, j in zip(shifts[:-1], shifts[1:]):
+    for m, (jp, j) in enumerate(zip(shifts[:-1], shifts[1:]), start=1):
         if j >= jp:
             raise ValueError(f"a race's shifts are retreats (decreasing), got {jp} then {j}")
-        free = rec[-1] + P
+        free = rec[-1] + P + waits.get(m, 0) * P
         if j - jp not in probes:  # searched once per retreat (a nested schedule is dearer)
             probes[j - jp] = fast_shift(probe_base, j - jp, t0=0.05, profile=profile)
         probe = probes[j - jp]
@@ -133,30 +147,47 @@ def race_schedule(base, shifts, profile: str = "late", settle_periods: int = 12)
             d *= 1.0 + PLACE_STEP
         else:
             raise ValueError(f"no feasible transition by {j - jp} samples at {b / FS:.3f} s")
+        if until is not None and b + P > until:
+            break
         sch = new
         rec.append(b)
         durs.append(d)
     return sch, rec, durs
 
 
-def plan_race(base, duration: float, key: int, race: int, settle_periods: int):
+def plan_race(base, duration: float, key: int, race: int, settle_periods: int,
+              gap: int | None = None):  # fmt: skip
     """Keyed shifts enough for `duration` seconds of the drone's clock and their race:
     (schedule, shifts, recording starts, durations), only recordings that end within
-    `duration` kept. Refuses a duration too short for one delineation."""
+    `duration` kept. gap: None, a fix per recording from the last `race` (sliding); an
+    int, the hold mode (`RACE_GAP`): races of `race` fresh recordings, each after `gap`
+    periods of hover following the previous race's fix, only whole races kept. Refuses a
+    duration too short for one delineation."""
     from attacks.adaptive import keyed_shifts
 
+    if gap is not None and (not isinstance(gap, int) or gap < 0):
+        raise ValueError(f"the race gap must be an int >= 0 periods, got {gap!r}")
     n_avail = int(math.floor(duration * FS / P)) - settle_periods - 1
     nmax = max(race, n_avail // 2 + 1)  # a slot is >= 2 periods (a transition + a record)
     shifts = keyed_shifts(key, max(nmax, 3))
-    sch, rec, durs = race_schedule(base, shifts, settle_periods=settle_periods)
+    waits = None if gap is None else {m: gap for m in range(race, len(shifts), race)}
+    sch, rec, durs = race_schedule(base, shifts, settle_periods=settle_periods, waits=waits,
+                                   until=duration * FS + 1e-9)  # fmt: skip
     n = sum(1 for b in rec if b + P <= duration * FS + 1e-9)
+    if gap is not None:
+        n -= n % race
     if n < race:
         raise ValueError(
             f"a {duration:g} s episode holds {n} race recordings; the flown defense needs "
             f"{race} for its first fix (a longer --duration)"
         )
-    # the schedule keeps its later transitions (beyond the episode they are never flown)
     return sch, tuple(shifts[:n]), tuple(rec[:n]), tuple(durs[: n - 1])
+
+
+def fix_slots(nrec: int, race: int, gap: int | None) -> list[int]:
+    """The recordings at whose end a fix is made: every one from the `race`-th (sliding,
+    gap None), or the last of each whole race (the hold mode)."""
+    return list(range(race - 1, nrec, 1 if gap is None else race))
 
 
 def _wrap_samples(d):
@@ -255,7 +286,7 @@ class RaceDefense:
         mean = shift.mean(axis=1)
         # what varies within the recording around each rotor's mean shift, from the direct
         # paths (image order 0, body-fixed: any position in the room will do)
-        at = pose[:2] if WITHIN_AT_TRUTH else est_xy
+        at = pose[:2] if WITHIN_AT_TRUTH else loc.synthesis_point(est_xy)
         direct = PoseSynth(loc.room, np.array([at[0], at[1], pose[2]]),
                            WITHIN_ORDER if WITHIN_ORDER >= 0 else loc.order,
                            model=loc.source_model)  # fmt: skip
@@ -383,8 +414,9 @@ def fly_race(localizer, schedule, duration: float, start, waypoints=(), yaw: flo
             "the flown defense needs phase-locked rotors (phase control 'angle'): its "
             "recordings are sampled on the drone's clock and its shifts held by the phase loop"
         )
+    gap = localizer.race_gap
     sched, shifts, rec, durs = plan_race(
-        base, duration, localizer.race_key, localizer.race, localizer.race_settle
+        base, duration, localizer.race_key, localizer.race, localizer.race_settle, gap
     )
     sensor = ReplaySensor({"defense": "flown", "attack": localizer.attack.path
                            if localizer.attack else None})  # fmt: skip
@@ -395,7 +427,7 @@ def fly_race(localizer, schedule, duration: float, start, waypoints=(), yaw: flo
     state = RaceDefense(localizer, base, sched, shifts, rec, seed=seed)
     fixes = []
     est_xy = np.asarray(start, dtype=np.float64)[:2]
-    for l in range(localizer.race - 1, len(rec)):
+    for l in fix_slots(len(rec), localizer.race, gap):
         n_end = rec[l] + P
         while ep.k < ep.nstep and ep.k * cfg.dt + ep.log_clock[0, ep.k] / OMEGA < n_end / FS:
             ep.advance(min(ep.k + nsub, ep.nstep))
@@ -422,6 +454,6 @@ def fly_race(localizer, schedule, duration: float, start, waypoints=(), yaw: flo
                       "truth": truth.tolist(), "error_m": float(np.linalg.norm(xy - truth)),
                       "clock_start": rec[l], **info})  # fmt: skip
     ep.advance()
-    race = {"shifts": list(shifts), "record_starts": list(rec),
+    race = {"shifts": list(shifts), "record_starts": list(rec), "gap_periods": gap,
             "transitions_s": [float(d) for d in durs]}  # fmt: skip
     return ClosedLoopResult(ep.logs()[0], fixes, 0.0, race=race)

@@ -54,6 +54,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--race-key", type=int, default=0, help="--defense flown: the shift sequence's key"
     )
     parser.add_argument(
+        "--race-gap", type=int, default=None, metavar="PERIODS",
+        help="--defense flown, hold mode: races of fresh recordings, PERIODS periods of hover "
+        "after each fix before the next race (e.g. 9; default: sliding, a fix per recording)",
+    )  # fmt: skip
+    parser.add_argument(
         "--race-noise", type=float, default=0.01,
         help="--defense flown: white microphone noise of its recordings, x their clean std",
     )  # fmt: skip
@@ -276,6 +281,8 @@ def _run_acoustic(args: argparse.Namespace) -> int:
             raise CLIError(
                 f"--race must be >= 6 (four rotor terms, the speaker, a residual), got {args.race}"
             )
+        if args.race_gap is not None and args.race_gap < 0:
+            raise CLIError(f"--race-gap must be >= 0 periods, got {args.race_gap}")
         if not (np.isfinite(args.race_noise) and args.race_noise >= 0):
             raise CLIError(f"--race-noise must be finite and >= 0, got {args.race_noise}")
         if args.rotor_angles != "flown":
@@ -372,7 +379,8 @@ def _run_acoustic(args: argparse.Namespace) -> int:
     for name, at, dfn in variants:
         loc = WindowLocalizer(room, model, bbox, order, attack=at, defense=dfn,
                               synthesis=args.synthesis, compensate=compensate, race=args.race,
-                              race_key=args.race_key, noise=args.race_noise)  # fmt: skip
+                              race_key=args.race_key, race_gap=args.race_gap,
+                              noise=args.race_noise)  # fmt: skip
         if dfn == "flown":
             from attacks.closed_loop_race import fly_race
 
@@ -402,6 +410,7 @@ def _run_acoustic(args: argparse.Namespace) -> int:
         "phase_tilt_rate": cfg.phase_tilt_rate,
         "schedule": sched.to_dict(), "attack": args.attack, "defense": args.defense,
         "race": args.race, "race_key": args.race_key, "race_noise": args.race_noise,
+        "race_gap": args.race_gap,
         "fix_latency": args.fix_latency, "synthesis": args.synthesis,
         "ramp_windows": args.ramp_windows, "window_timing": args.window_timing,
         "rotor_angles": args.rotor_angles, "drag_target": args.drag_target,

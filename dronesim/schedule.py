@@ -477,23 +477,53 @@ class ShiftSchedule(Schedule):
             return _late_step(t, self.t0, self.duration)
         return _smoothstep(t, self.t0, self.duration)
 
-    def phase(self, t) -> np.ndarray:
+    def _split(self, t, order: int, full):
+        """`full(t)` (the order's closed form) only at the times inside the transition:
+        before it the schedule is the base's, after it the base's at t + j/fs (plus Δ for
+        the phase). A time lies inside at most one transition of a race, so each level of
+        a chain costs its base's call, not its own profile's, elsewhere."""
         t = _times(t)
+        if not LAZY_SHIFTS:
+            return full(t)
+        T = self.duration
+        before = t <= self.t0 if T > 0 else t < self.t0
+        after = ~before & (t >= self.t0 + T)
+        inside = ~(before | after)
+        if inside.all():
+            return full(t)
+        fn = (self.base.phase, self.base.rate, self.base.accel)[order]
+        out = np.empty((NROTOR, t.size))
+        if before.any():
+            out[:, before] = fn(t[before])
+        if after.any():
+            out[:, after] = fn(t[after] + self.j / self.fs) + (self.delta if order == 0 else 0.0)
+        if inside.any():
+            out[:, inside] = full(t[inside])
+        return out
+
+    def phase(self, t) -> np.ndarray:
+        return self._split(t, 0, self._phase_full)
+
+    def rate(self, t) -> np.ndarray:
+        return self._split(t, 1, self._rate_full)
+
+    def accel(self, t) -> np.ndarray:
+        return self._split(t, 2, self._accel_full)
+
+    def _phase_full(self, t) -> np.ndarray:
         r, dr, ddr = self._step(t)
         q, _, _ = self._duck(t)
         m = self._pattern(t, r, dr, ddr, 0)
         return q * m + r * self.delta + self._dither(t, 0)
 
-    def rate(self, t) -> np.ndarray:
-        t = _times(t)
+    def _rate_full(self, t) -> np.ndarray:
         r, dr, ddr = self._step(t)
         q, q1, _ = self._duck(t)
         m0 = self._ducked_part(t, r, dr, ddr, 0, q1 != 0)
         m1 = self._pattern(t, r, dr, ddr, 1)
         return q * m1 + q1 * m0 + dr * self.delta + self._dither(t, 1)
 
-    def accel(self, t) -> np.ndarray:
-        t = _times(t)
+    def _accel_full(self, t) -> np.ndarray:
         r, dr, ddr = self._step(t)
         q, q1, q2 = self._duck(t)
         m2 = self._pattern(t, r, dr, ddr, 2)

@@ -9,6 +9,7 @@ from acoustics.rooms import (
     BUILTIN_ROOMS,
     Room,
     check_inside,
+    clamp_inside,
     load_room,
     pose_grid,
     room_from_dict,
@@ -125,3 +126,35 @@ def test_pose_grid():
     assert ga.shape[0] > 0 and np.all(room_sdf(a, ga[:, :2]) <= -(MIC_RADIUS + 0.1))
     with pytest.raises(ValueError, match="spacing"):
         pose_grid(r, spacing=0)
+
+
+@pytest.mark.parametrize("name", BUILTIN_ROOMS)
+def test_clamp_inside_is_the_nearest_admissible_point(name):
+    """Against brute force: the nearest point of a 1 cm grid of the region with the
+    clearance. Every grid point is admissible, so the clamp is never farther than the
+    grid's best; the grid's best is within one cell diagonal (14.2 mm) of the region's
+    nearest point."""
+    room = load_room(name)
+    lo, hi = np.asarray(room.bbox[0]), np.asarray(room.bbox[1])
+    c = MIC_RADIUS + 0.02
+    xs, ys = np.arange(lo[0], hi[0], 0.01), np.arange(lo[1], hi[1], 0.01)
+    g = np.stack(np.meshgrid(xs, ys, indexing="ij"), -1).reshape(-1, 2)
+    g = g[room_sdf(room, g) <= -c]
+    pts = np.random.default_rng(3).uniform(lo - 0.5, hi + 0.5, size=(30, 2))
+    for p in pts:
+        q = clamp_inside(room, p, c)
+        assert room_sdf(room, q[None])[0] <= -c + 1e-9
+        best = np.sqrt(np.min(np.sum((g - p) ** 2, axis=1)))
+        assert best - 0.0142 <= np.linalg.norm(q - p) <= best + 1e-9
+        if room_sdf(room, p[None])[0] <= -c:
+            assert np.array_equal(q, p)  # an admissible point stays where it is
+
+
+def test_clamp_inside_refuses():
+    room = load_room("room")
+    with pytest.raises(ValueError, match="2 finite coordinates"):
+        clamp_inside(room, [np.nan, 1.0], 0.5)
+    with pytest.raises(ValueError, match="clearance"):
+        clamp_inside(room, [1.0, 1.0], -1.0)
+    with pytest.raises(ValueError, match="no point 10"):
+        clamp_inside(room, [1.0, 1.0], 10.0)

@@ -108,6 +108,29 @@ def test_race_schedule_is_feasible_and_lands_on_its_shifts():
         R.race_schedule(base, (-8, -16))
 
 
+def test_hold_mode_plans_whole_races_after_their_gaps():
+    """The hold mode (`race_gap`): races of `race` recordings, each after `gap` periods of
+    hover past the previous race's last recording (its transition on top), only whole
+    races kept; fixes at each race's last recording. Sliding: a fix per recording."""
+    from dronesim.schedule import SineSchedule, default_sine_amplitudes
+
+    base = SineSchedule(default_sine_amplitudes()).ramped(1.024)
+    race, gap = 6, 5
+    sch, shifts, rec, durs = R.plan_race(base, 20.0, key=1, race=race, settle_periods=6,
+                                         gap=gap)  # fmt: skip
+    assert len(rec) % race == 0 and len(rec) >= 2 * race and rec[-1] + P <= 20.0 * FS
+    assert R.fix_slots(len(rec), race, gap) == list(range(race - 1, len(rec), race))
+    assert R.fix_slots(10, 6, None) == [5, 6, 7, 8, 9]
+    for m in range(1, len(rec)):
+        wait = rec[m] - rec[m - 1] - P - round(durs[m - 1] * FS)  # hover before the transition
+        if m % race == 0:
+            assert wait >= gap * P
+        else:
+            assert 0 <= wait < P  # the transition starts right after the recording
+    with pytest.raises(ValueError, match="race gap"):
+        R.plan_race(base, 20.0, key=1, race=race, settle_periods=6, gap=-1)
+
+
 def test_flown_defense_refusals(room):
     from attacks.localizer import Localizer, LocalizerConfig
     from dronesim.schedule import SineSchedule, default_sine_amplitudes
@@ -118,6 +141,8 @@ def test_flown_defense_refusals(room):
         WindowLocalizer(room, m, bbox, 0, defense="flown", race=4)
     with pytest.raises(ValueError, match="noise"):
         WindowLocalizer(room, m, bbox, 0, defense="flown", noise=-0.1)
+    with pytest.raises(ValueError, match="race_gap"):
+        WindowLocalizer(room, m, bbox, 0, defense="flown", race_gap=-2)
     loc = WindowLocalizer(room, m, bbox, 0, defense="flown")
     sched = SineSchedule(default_sine_amplitudes()).ramped(1.024)
     with pytest.raises(ValueError, match="holds .* race recordings"):
