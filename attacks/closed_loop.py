@@ -55,6 +55,15 @@ WINDOW_S = WINDOW / FS
 
 DEFENSES = (None, "fast", "paper", "flown")
 
+RACE_GAP = 15
+"""The flown defense's hold mode (the default): periods of hover between a race's fix and
+the next race's first transition (5.1 s). The drone's correction toward a fix takes ~2.5 s
+(time constant; measured in `room`: 5.5 cm in ~8 s); flying it before the next race begins
+lets that race hear a drone at rest. In the sliding mode (a fix per recording from the last
+`race`) each fix moves the drone while the races that span it are recorded (measured in
+`room`: 1.5-14 cm over a race, the speaker's estimate 10-94 % off; docs/closed-loop.md,
+"Eleventh session")."""
+
 SYNTH_CLEARANCE = 0.02
 """Clearance [m] of the microphone ring from the walls where the self-sound model is
 synthesized at a position estimate (`WindowLocalizer.synthesis_point`)."""
@@ -201,10 +210,10 @@ class WindowLocalizer:
     race_settle: int = 6
     """race_settle: periods of hover before the flown defense's first transition (2.05 s:
     the modulation's fade-in and the first second of the rotors' trim)."""
-    race_gap: int | None = None
-    """race_gap: None, a fix per recording of the flown defense from its last `race`
-    (sliding); an int, the hold mode: races of `race` fresh recordings, `race_gap` periods
-    of hover after each fix before the next race (`closed_loop_race.RACE_GAP`)."""
+    race_gap: int | None = RACE_GAP
+    """race_gap: the flown defense's hold mode: races of `race` fresh recordings, `race_gap`
+    periods of hover after each fix before the next race (`RACE_GAP`); None: sliding, a fix
+    per recording from the last `race`."""
     noise: float = 0.0
     """noise: white microphone noise of the flown defense's recordings, × their clean std."""
     info: list = field(default_factory=list)

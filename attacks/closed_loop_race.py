@@ -55,6 +55,7 @@ from dataclasses import replace
 import numpy as np
 import torch
 
+from attacks.closed_loop import RACE_GAP as RACE_GAP  # the hold mode's gap (re-exported)
 from dronesim.constants import FS, NROTOR, OMEGA, ROTOR_SPIN, SAMPLES_PER_REV, WINDOW, P
 
 WITHIN_ORDER = -1
@@ -66,13 +67,6 @@ WITHIN_AT_TRUTH = False
 """Diagnostic (an oracle no drone has): the within-recording model at the true pose instead
 of the latest fix."""
 
-RACE_GAP = 9
-"""The hold mode's periods of hover between a race's fix and the next race's first
-transition (3.1 s): the drone's correction toward that fix flies then, so that the next race
-hears a drone at rest. In the sliding mode (a fix per recording) each fix moves the drone
-while the race that spans it is recorded (measured in `room`: 1.5-14 cm over a race, the
-speaker's estimate 10-94 % off, docs/closed-loop.md "Eleventh session")."""
-
 RACE_LENGTH = 8
 """Recordings per delineation (the default): one drone term per rotor and the speaker's make
 five unknowns per bin, so six is the least that leaves a residual; with six (one degree of
@@ -81,12 +75,14 @@ within three slots (measured in `room`: 0.04, 0.03, 0.18, 0.20 m with the within
 model at the true pose), with eight (three) they hold (0.049, 0.068, 0.075 m)."""
 
 
-PLACE_TRIES = 20
+PLACE_TRIES = 40
 """Tries to place a transition: `fast_shift` finds its duration at one phase of the base;
 placed where the race needs it, the modulation's phase there may push the torque command
-a few per cent over its bound (measured 2.30-2.34 N m against 2.25), so the placed
-transition is checked (`check_analytic` over it) and lengthened by PLACE_STEP until it
-passes."""
+a few per cent over its bound (measured 2.30-2.34 N m against 2.25) or the thrust ripple
+over its own, so the placed transition is checked (`check_analytic` over it) and
+lengthened by PLACE_STEP until it passes. The ripple is not monotonic in the duration (the
+dither beats against the modulation: in `office` at 40.5 s, 0.29 at 0.9 s, 0.33 at 1.1 s,
+0.23 at 1.3 s, 0.33 at 1.7 s against its 0.25 bound), hence the many tries."""
 PLACE_STEP = 0.05
 
 
@@ -137,6 +133,8 @@ def race_schedule(base, shifts, profile: str = "late", settle_periods: int = 12,
         d = float(probe.duration)
         for _ in range(PLACE_TRIES):  # placed on the base's phase there, confirmed
             b = int(np.ceil((free + d * FS) / P)) * P
+            if until is not None and b + P > until:
+                break  # its recording would end past the episode: the race ends here
             kw = dict(dither_hz=probe.dither_hz, duck=probe.duck, profile=profile)
             new = sch.shifted(j - jp, t0=b / FS - d, duration=d, neutral=True, **kw)
             v = check_analytic(new, duration=b / FS, start=b / FS - d)

@@ -43,7 +43,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--defense", choices=("paper", "fast", "flown"), default=None,
         help="acoustic: delineate each window by rotor phase shifts (default: none); flown: "
-        "the shifts flown as a keyed race, one fix per recording (attacks.closed_loop_race; "
+        "the shifts flown as keyed races, a fix after each (attacks.closed_loop_race; "
         "runs without --attack too)",
     )  # fmt: skip
     parser.add_argument(
@@ -54,9 +54,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--race-key", type=int, default=0, help="--defense flown: the shift sequence's key"
     )
     parser.add_argument(
-        "--race-gap", type=int, default=None, metavar="PERIODS",
-        help="--defense flown, hold mode: races of fresh recordings, PERIODS periods of hover "
-        "after each fix before the next race (e.g. 9; default: sliding, a fix per recording)",
+        "--race-gap", type=int, default=15, metavar="PERIODS",
+        help="--defense flown: races of fresh recordings, PERIODS periods of hover after each "
+        "fix before the next race (default 15: 5.1 s; attacks.closed_loop.RACE_GAP)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--race-sliding", action="store_true",
+        help="--defense flown: a fix per recording from the last --race (no gap; the drone "
+        "moves within its races: docs/closed-loop.md)",
     )  # fmt: skip
     parser.add_argument(
         "--race-noise", type=float, default=0.01,
@@ -379,7 +384,8 @@ def _run_acoustic(args: argparse.Namespace) -> int:
     for name, at, dfn in variants:
         loc = WindowLocalizer(room, model, bbox, order, attack=at, defense=dfn,
                               synthesis=args.synthesis, compensate=compensate, race=args.race,
-                              race_key=args.race_key, race_gap=args.race_gap,
+                              race_key=args.race_key,
+                              race_gap=None if args.race_sliding else args.race_gap,
                               noise=args.race_noise)  # fmt: skip
         if dfn == "flown":
             from attacks.closed_loop_race import fly_race
@@ -410,7 +416,7 @@ def _run_acoustic(args: argparse.Namespace) -> int:
         "phase_tilt_rate": cfg.phase_tilt_rate,
         "schedule": sched.to_dict(), "attack": args.attack, "defense": args.defense,
         "race": args.race, "race_key": args.race_key, "race_noise": args.race_noise,
-        "race_gap": args.race_gap,
+        "race_gap": None if args.race_sliding else args.race_gap,
         "fix_latency": args.fix_latency, "synthesis": args.synthesis,
         "ramp_windows": args.ramp_windows, "window_timing": args.window_timing,
         "rotor_angles": args.rotor_angles, "drag_target": args.drag_target,
