@@ -378,6 +378,26 @@ class ClosedLoopResult:
     earlier one over their common time [m] (0: the re-runs repeat exactly)."""
     race: dict | None = None
     """race: the flown defense's shifts, recording starts and transition durations."""
+    wall_contact: dict | None = None
+    """wall_contact: where the drone's microphone ring first touched a wall ({"t": s,
+    "pos": [x, y]}; `wall_contact`): the episode ends there (it crashed). None: it never did."""
+
+
+def wall_contact(room, log, i0: int = 0) -> tuple[dict | None, int]:
+    """The first logged step from index i0 at which the drone's microphone ring (radius
+    MIC_RADIUS around its position, the drone's widest part) reaches a wall: ({"t", "pos"}
+    or None, the index to resume the search from). MuJoCo's world has no walls; the closed
+    loop ends an episode there, since no window can be heard from beyond a wall."""
+    from acoustics.rooms import room_sdf
+
+    xy = np.asarray(log.pos[i0:, :2], dtype=np.float64)
+    if xy.shape[0] == 0:
+        return None, i0
+    bad = np.flatnonzero(np.asarray(room_sdf(room, xy)) > -MIC_RADIUS)
+    if bad.size == 0:
+        return None, i0 + xy.shape[0]
+    i = i0 + int(bad[0])
+    return {"t": float(log.t[i]), "pos": [float(v) for v in log.pos[i, :2]]}, i
 
 
 def encoder_window_start(log, s0: int) -> int:
@@ -502,6 +522,7 @@ def fly_acoustic(
     nsub = int(round(1.0 / (cfg.dt * cfg.control_rate)))
     ep = Episode([spec], cfg)
     fixes, runs = [], []
+    contact, i_wall = None, 0
     sched_angles = np.empty((NROTOR, 0))  # commanded_shaft_angles on k / FS, k < its length
 
     def flown_to(k_stop: int):
@@ -540,6 +561,9 @@ def fly_acoustic(
         k_stop = min(max(k_stop, log.t.size - 1), ep.nstep)
         if k_stop != log.t.size - 1:
             log = flown_to(k_stop)
+        contact, i_wall = wall_contact(localizer.room, log, i_wall)
+        if contact is not None:
+            break
         if on_clock:
             ts, theta = log.shaft_angles_on_clock()
         else:
@@ -590,7 +614,9 @@ def fly_acoustic(
                 **{key: v for key, v in info.items() if key not in ("fix",)},
             }
         )
-    if rerun:
+    if contact is not None:  # it crashed: the episode ends at the contact
+        log, diff = log.until(i_wall), 0.0
+    elif rerun:
         fresh = Episode([spec], cfg)
         fresh.advance()
         log = fresh.logs()[0]
@@ -599,7 +625,7 @@ def fly_acoustic(
         ep.advance()
         log = ep.logs()[0]
         diff = 0.0
-    return ClosedLoopResult(log, fixes, diff)
+    return ClosedLoopResult(log, fixes, diff, wall_contact=contact)
 
 
 def compare(result: ClosedLoopResult, reference, bbox, target_m=None) -> dict:
@@ -617,11 +643,12 @@ def compare(result: ClosedLoopResult, reference, bbox, target_m=None) -> dict:
         "position_rms_vs_reference_m": float(np.sqrt(np.mean(dev**2))),
         "max_deviation_m": float(dev.max()),
         "end_deviation_m": float(dev[-1]),
-        "fix_error_rms_m": float(np.sqrt(np.mean(err**2))),
-        "fix_error_max_m": float(err.max()),
-        "fix_scaled_rms": float(np.sqrt(np.mean(np.square(sc)))),
+        "fix_error_rms_m": float(np.sqrt(np.mean(err**2))) if err.size else None,
+        "fix_error_max_m": float(err.max()) if err.size else None,
+        "fix_scaled_rms": float(np.sqrt(np.mean(np.square(sc)))) if err.size else None,
         "nfix": len(result.fixes),
         "rerun_prefix_max_diff_m": result.prefix_max_diff,
+        "wall_contact": result.wall_contact,
     }
     if target_m is not None:
         t = np.asarray(target_m, dtype=float)

@@ -398,6 +398,7 @@ def fly_race(localizer, schedule, duration: float, start, waypoints=(), yaw: flo
         ReplaySensor,
         _real_time,
         acoustic_episode_config,
+        wall_contact,
     )
     from dronesim.episode import Episode, EpisodeSpec, resolve_phase_control
     from dronesim.schedule import load_schedule
@@ -423,7 +424,7 @@ def fly_race(localizer, schedule, duration: float, start, waypoints=(), yaw: flo
     nsub = int(round(1.0 / (cfg.dt * cfg.control_rate)))
     ep = Episode([spec], cfg)
     state = RaceDefense(localizer, base, sched, shifts, rec, seed=seed)
-    fixes = []
+    fixes, contact, i_wall = [], None, 0
     est_xy = np.asarray(start, dtype=np.float64)[:2]
     for l in fix_slots(len(rec), localizer.race, gap):
         n_end = rec[l] + P
@@ -439,6 +440,9 @@ def fly_race(localizer, schedule, duration: float, start, waypoints=(), yaw: flo
         if k_stop != log.t.size - 1:
             ep.advance(k_stop)
             log = ep.logs()[0]
+        contact, i_wall = wall_contact(localizer.room, log, i_wall)
+        if contact is not None:
+            break
         xy, info = state.fix(l, log.shaft_angles_at_fs(), log, est_xy)
         est_xy = xy
         t_mid = _real_time(log, rec[l] + P / 2, True)
@@ -451,7 +455,11 @@ def fly_race(localizer, schedule, duration: float, start, waypoints=(), yaw: flo
         fixes.append({"window": l, "t_mid": t_mid, "t_available": t_av, "fix": xy.tolist(),
                       "truth": truth.tolist(), "error_m": float(np.linalg.norm(xy - truth)),
                       "clock_start": rec[l], **info})  # fmt: skip
-    ep.advance()
+    if contact is None:
+        ep.advance()
+    log = ep.logs()[0]
+    if contact is not None:  # it crashed: the episode ends at the contact
+        log = log.until(i_wall)
     race = {"shifts": list(shifts), "record_starts": list(rec), "gap_periods": gap,
             "transitions_s": [float(d) for d in durs]}  # fmt: skip
-    return ClosedLoopResult(ep.logs()[0], fixes, 0.0, race=race)
+    return ClosedLoopResult(log, fixes, 0.0, race=race, wall_contact=contact)

@@ -438,10 +438,17 @@ def _run_acoustic(args: argparse.Namespace) -> int:
             extra = f", pulled {s['pulled_toward_target_m']:.3f} m toward the target"
         if s.get("fixes_vs_clean_rms_m") is not None:
             extra += f", fixes vs the clean run's RMS {s['fixes_vs_clean_rms_m']:.4f} m"
+        if s.get("wall_contact"):
+            w = s["wall_contact"]
+            x, y = w["pos"]
+            extra += f"; CRASHED: its ring hit a wall at {w['t']:.2f} s, ({x:.2f}, {y:.2f})"
+        fixes = "no fix"
+        if s["fix_error_rms_m"] is not None:
+            rms, mx = s["fix_error_rms_m"], s["fix_error_max_m"]
+            fixes = f"fix error RMS {rms:.4f} m (max {mx:.4f} m)"
         print(
             f"{name}: position RMS vs truth-sensor path {s['position_rms_vs_reference_m']:.4f} m, "
-            f"max deviation {s['max_deviation_m']:.4f} m, fix error RMS "
-            f"{s['fix_error_rms_m']:.4f} m (max {s['fix_error_max_m']:.4f} m), rotor phase "
+            f"max deviation {s['max_deviation_m']:.4f} m, {fixes}, rotor phase "
             f"error max {max(s['schedule_deviation_max_samples']):.2f} samples{extra}"
         )
     print(f"wrote {out}")

@@ -189,6 +189,18 @@ class EpisodeLog:
         if self.clock is None:
             self.clock = np.zeros_like(self.t)
 
+    def until(self, i: int) -> "EpisodeLog":
+        """The log up to and including step i (its first i + 1 states, the i commands between
+        them, the controller updates at or before t[i]): an episode that ended there."""
+        if not 0 <= i < self.t.size:
+            raise ValueError(f"step {i} is not in a log of {self.t.size} states")
+        state = {k: getattr(self, k)[: i + 1] for k in
+                 ("t", "pos", "quat", "vel", "shaft_angle", "shaft_speed", "ref_angle",
+                  "schedule_angle", "clock")}  # fmt: skip
+        m = int(np.searchsorted(self.t_ctrl, self.t[i], side="right"))
+        ctrl = {k: getattr(self, k)[:m] for k in ("t_ctrl", "pos_des", "pos_est")}
+        return replace(self, torque=self.torque[:i], saturated=self.saturated[:i], **state, **ctrl)
+
     def shaft_angles_at_fs(self, fs: float = FS) -> tuple[np.ndarray, np.ndarray]:
         """Shaft angles resampled at fs: t (n,) = k/fs over the episode, theta (nrotor, n).
 

@@ -114,6 +114,42 @@ def test_a_biased_localizer_drags_the_drone_the_other_way(room):
     assert c["pulled_toward_target_m"] > 0.05
 
 
+def test_wall_contact_is_the_first_step_the_ring_reaches_a_wall(room):
+    """Closed form in the 5 m x 5 m room: the ring (MIC_RADIUS) touches the west wall where
+    x = MIC_RADIUS; the search resumes where it left off."""
+    from types import SimpleNamespace
+
+    from attacks.closed_loop import wall_contact
+    from dronesim.constants import MIC_RADIUS
+
+    x = np.linspace(2.0, 0.5, 151)
+    log = SimpleNamespace(t=np.arange(151) * 0.01, pos=np.stack([x, 2.5 + 0 * x, 1.5 + 0 * x], 1))
+    hit, i = wall_contact(room, log)
+    first = int(np.flatnonzero(x < MIC_RADIUS)[0])
+    assert hit == {"t": pytest.approx(first * 0.01), "pos": [x[first], 2.5]} and i == first
+    safe = SimpleNamespace(t=log.t[:first], pos=log.pos[:first])
+    assert wall_contact(room, safe) == (None, first)
+    assert wall_contact(room, log, first + 3)[1] == first + 3
+
+
+def test_a_drone_dragged_into_a_wall_ends_its_episode_there(room):
+    """A localizer that always says "0.3 m east of where you are" drags a drone started
+    near the west wall into it: the closed loop stops at the contact (no window synthesized
+    with microphones beyond the wall), and the summary says so."""
+    from dronesim.constants import MIC_RADIUS
+
+    start = (MIC_RADIUS + 0.12, 2.5, FLIGHT_HEIGHT)
+    loc = WindowLocalizer(room, constant_localizer(room, (start[0] + 0.3, 2.5)), bbox_of(room), 0)
+    T = 6 * WINDOW / 12000
+    res = fly_acoustic(loc, "none", T, start)
+    w = res.wall_contact
+    assert w is not None and w["pos"][0] <= MIC_RADIUS + 1e-9
+    assert res.log.t[-1] == pytest.approx(w["t"], abs=0.05)  # the episode ends there
+    assert 1 <= len(res.fixes) < 6 and all(f["t_available"] <= w["t"] for f in res.fixes)
+    ref = run_episode("none", duration=T, start=start)
+    assert compare(res, ref, bbox_of(room))["wall_contact"] == w
+
+
 def test_window_synthesis_is_the_steady_state_synthesis_of_the_logged_angles(room):
     """Per period: acoustics.mics.mic_signals on that period's logged angles and pose."""
     from acoustics.mics import mic_signals

@@ -180,3 +180,22 @@ def test_room_centre_is_inside_even_for_an_l_shaped_room():
     u = np.array([[0, 0], [6, 0], [6, 5], [4, 5], [4, 1], [2, 1], [2, 5], [0, 5]], float)
     c = room_centre(u)
     assert point_in_polygon(c, u)
+
+
+def test_episode_log_until_is_the_prefix():
+    """EpisodeLog.until(i): every per-state array cut after state i, the commands before
+    it, the controller updates at or before t[i]; out-of-range refused."""
+    from dronesim.episode import run_episode
+
+    log = run_episode("none", duration=0.5, start=(2.5, 2.5, 1.5))
+    i = log.t.size // 2
+    cut = log.until(i)
+    assert cut.t.size == i + 1 and cut.t[-1] == log.t[i]
+    np.testing.assert_array_equal(cut.pos, log.pos[: i + 1])
+    np.testing.assert_array_equal(cut.shaft_angle, log.shaft_angle[: i + 1])
+    np.testing.assert_array_equal(cut.clock, log.clock[: i + 1])
+    assert cut.torque.shape[0] == i and cut.saturated.shape[0] == i
+    assert cut.t_ctrl.size and cut.t_ctrl[-1] <= log.t[i] < log.t_ctrl[cut.t_ctrl.size]
+    assert cut.pos_est.shape[0] == cut.t_ctrl.size == cut.pos_des.shape[0]
+    with pytest.raises(ValueError, match="not in a log"):
+        log.until(log.t.size)
