@@ -89,6 +89,12 @@ class EpisodeConfig:
     could balance; the trim balances them with the rotors' own mean-square speed instead
     (a 3 % amplitude change moves a rotor's mean thrust by ~6 % of its modulation's
     ⟨φ'²⟩), so the offsets stay bounded. 0 disables it."""
+    trim_modes: str = "all"
+    """trim_modes: which differential phase offsets the modulation trim acts on: "all" (the
+    default), or "tilt": the roll and pitch modes only, the yaw mode (CW rotors against
+    CCW) left to the phase loop. Trimming the yaw mode scales the CW rotors' modulation
+    against the CCW rotors', which changes their drag torques against each other: a yaw
+    torque the yaw loop answers with a yaw-mode speed difference, which feeds the trim."""
     fix_blend: float = 0.1
     """fix_blend: time constant [s] over which the estimator blends in a position fix's
     correction (`AlphaBetaEstimator.tau_blend`); longer is gentler on the attitude loop."""
@@ -352,6 +358,8 @@ def _validate_config(config: EpisodeConfig) -> int:
         raise ValueError(f"phase feedback must be >= 0 [1/s], got {config.phase_feedback}")
     if not (np.isfinite(config.fix_blend) and config.fix_blend > 0):
         raise ValueError(f"fix blend must be > 0 s, got {config.fix_blend}")
+    if config.trim_modes not in ("all", "tilt"):
+        raise ValueError(f"trim_modes must be 'all' or 'tilt', got {config.trim_modes!r}")
     if not (np.isfinite(config.phase_trim) and config.phase_trim >= 0):
         raise ValueError(f"phase trim must be >= 0 [1/(rad s)], got {config.phase_trim}")
     if not (np.isfinite(config.phase_tilt_rate) and config.phase_tilt_rate > 0):
@@ -656,6 +664,8 @@ class Episode:
                 continue
             # Trim: g' = k χ_d, ramped over the interval like the speed correction.
             chi_d = self.chi[b] - self.chi[b].mean()
+            if cfg.trim_modes == "tilt":  # the yaw mode (CW against CCW) left to the phase loop
+                chi_d = chi_d - (chi_d @ self.S / NROTOR) * self.S
             g_new = self.trim[b] + cfg.phase_trim * chi_d * (nsub * dt)
             g_new = np.clip(g_new - g_new.mean(), -MAX_TRIM, MAX_TRIM)
             g = self.trim[b][None, :] + u * (g_new - self.trim[b])[None, :]

@@ -137,3 +137,22 @@ def test_bad_phase_settings_are_refused():
         run_episode("sines", duration=0.1, config=EpisodeConfig(phase_feedback=-1.0))
     with pytest.raises(ValueError, match="control rate"):
         run_episode("sines", duration=0.1, config=EpisodeConfig(control_rate=0.0))
+
+
+def test_tilt_trim_leaves_the_yaw_mode_alone(quad):
+    """`trim_modes="tilt"`: the modulation trim acts on the roll and pitch modes only (its
+    yaw-mode part stays zero, to rounding), while "all" trims the yaw mode too; the hover
+    holds either way; a bad mode is refused."""
+    sch = SineSchedule(balanced_amplitudes()).ramped(WINDOW / FS)
+    s = np.array(ROTOR_SPIN, float)
+    trims = {}
+    for modes in ("all", "tilt"):
+        cfg = EpisodeConfig(duration=3.0, trim_modes=modes)
+        ep = Episode([EpisodeSpec(schedule=sch, start=(2.5, 2.5, 1.5))], cfg, quad=quad)
+        ep.advance()
+        trims[modes] = np.asarray(ep.trim[0])
+        assert ep.logs()[0].summary()["position_max_error_m"] < 0.01
+    assert abs(trims["tilt"] @ s) < 1e-12 and np.abs(trims["tilt"]).max() > 0
+    assert abs(trims["all"] @ s) > 1e-6
+    with pytest.raises(ValueError, match="trim_modes"):
+        run_episode("sines", duration=0.1, config=EpisodeConfig(trim_modes="yaw"))
