@@ -67,6 +67,15 @@ WITHIN_AT_TRUTH = False
 """Diagnostic (an oracle no drone has): the within-recording model at the true pose instead
 of the latest fix."""
 
+RECORD_DELAY = 2
+"""Periods of hover between a transition's end and its recording's start (0.68 s). Right
+after a retreat the rotors and the drone's clock are still settling, and what changes
+within a real-time recording is what the self-sound model at the estimate must take out.
+Measured (`benchmarks/race_trim.py`, clean race in `room`, fixes 1 and 2): delay 0 → the
+within-recording part 0.198, 0.464 of the drone's sound, fixes 0.051, 0.125 m; delay 1 →
+0.103, 0.269 and 0.061, 0.059 m; delay 2 → 0.049, 0.149 and 0.039, 0.045 m
+(docs/closed-loop.md, "Twelfth session")."""
+
 RACE_LENGTH = 8
 """Recordings per delineation (the default): one drone term per rotor and the speaker's make
 five unknowns per bin, so six is the least that leaves a residual; with six (one degree of
@@ -95,7 +104,7 @@ def _unramped(schedule):
 
 
 def race_schedule(base, shifts, profile: str = "late", settle_periods: int = 12, waits=None,
-                  until: float | None = None):  # fmt: skip
+                  until: float | None = None, delay: int | None = None):  # fmt: skip
     """The schedule that flies `shifts` one after the other, each transition the fastest
     feasible momentum-neutral retreat (`fast_shift`: its duration, dither and duck; lengthened
     where its placement needs it, PLACE_TRIES) ending on a multiple of P where its recording
@@ -104,7 +113,8 @@ def race_schedule(base, shifts, profile: str = "late", settle_periods: int = 12,
     fade-in (`Schedule.ramped`): a transition flown at full modulation must pass the limits
     there. waits: {recording index: periods of hover before its transition} (the hold
     mode's gaps between races, `RACE_GAP`); until [samples]: no transition placed whose
-    recording would end after it (None: every shift flown). Returns (schedule, recording
+    recording would end after it (None: every shift flown); delay: periods of hover between
+    a transition's end and its recording (None: RECORD_DELAY). Returns (schedule, recording
     starts [samples], transition durations [s])."""
     from dronesim.feasibility import THRUST_RIPPLE_MAX, check_analytic, fast_shift
 
@@ -114,6 +124,9 @@ def race_schedule(base, shifts, profile: str = "late", settle_periods: int = 12,
     if settle_periods < 0:
         raise ValueError(f"settle_periods must be >= 0, got {settle_periods}")
     waits = {} if waits is None else {int(k): int(v) for k, v in dict(waits).items()}
+    delay = RECORD_DELAY if delay is None else int(delay)
+    if delay < 0:
+        raise ValueError(f"the recording delay must be >= 0 periods, got {delay}")
     if any(v < 0 for v in waits.values()):
         raise ValueError(f"waits must be >= 0 periods, got {waits}")
     probe_base = _unramped(base)
@@ -133,7 +146,7 @@ def race_schedule(base, shifts, profile: str = "late", settle_periods: int = 12,
         d = float(probe.duration)
         for _ in range(PLACE_TRIES):  # placed on the base's phase there, confirmed
             b = int(np.ceil((free + d * FS) / P)) * P
-            if until is not None and b + P > until:
+            if until is not None and b + (1 + delay) * P > until:
                 break  # its recording would end past the episode: the race ends here
             kw = dict(dither_hz=probe.dither_hz, duck=probe.duck, profile=profile)
             new = sch.shifted(j - jp, t0=b / FS - d, duration=d, neutral=True, **kw)
@@ -145,22 +158,22 @@ def race_schedule(base, shifts, profile: str = "late", settle_periods: int = 12,
             d *= 1.0 + PLACE_STEP
         else:
             raise ValueError(f"no feasible transition by {j - jp} samples at {b / FS:.3f} s")
-        if until is not None and b + P > until:
+        if until is not None and b + (1 + delay) * P > until:
             break
         sch = new
-        rec.append(b)
+        rec.append(b + delay * P)  # the recording starts after the delay
         durs.append(d)
     return sch, rec, durs
 
 
 def plan_race(base, duration: float, key: int, race: int, settle_periods: int,
-              gap: int | None = None):  # fmt: skip
+              gap: int | None = None, delay: int | None = None):  # fmt: skip
     """Keyed shifts enough for `duration` seconds of the drone's clock and their race:
     (schedule, shifts, recording starts, durations), only recordings that end within
     `duration` kept. gap: None, a fix per recording from the last `race` (sliding); an
     int, the hold mode (`RACE_GAP`): races of `race` fresh recordings, each after `gap`
-    periods of hover following the previous race's fix, only whole races kept. Refuses a
-    duration too short for one delineation."""
+    periods of hover following the previous race's fix, only whole races kept. delay:
+    `race_schedule`'s. Refuses a duration too short for one delineation."""
     from attacks.adaptive import keyed_shifts
 
     if gap is not None and (not isinstance(gap, int) or gap < 0):
@@ -170,7 +183,7 @@ def plan_race(base, duration: float, key: int, race: int, settle_periods: int,
     shifts = keyed_shifts(key, max(nmax, 3))
     waits = None if gap is None else {m: gap for m in range(race, len(shifts), race)}
     sch, rec, durs = race_schedule(base, shifts, settle_periods=settle_periods, waits=waits,
-                                   until=duration * FS + 1e-9)  # fmt: skip
+                                   until=duration * FS + 1e-9, delay=delay)  # fmt: skip
     n = sum(1 for b in rec if b + P <= duration * FS + 1e-9)
     if gap is not None:
         n -= n % race

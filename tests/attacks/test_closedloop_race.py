@@ -87,6 +87,11 @@ def test_race_schedule_is_feasible_and_lands_on_its_shifts():
     shifts = (0, -8, -20, -36)
     sch, rec, durs = R.race_schedule(base.ramped(1.024), shifts, settle_periods=6)
     assert rec[0] == 7 * P and all(b % P == 0 for b in rec) and len(durs) == 3
+    _, rec0, durs0 = R.race_schedule(base.ramped(1.024), shifts, settle_periods=6, delay=0)
+    # the delay moves each recording RECORD_DELAY periods past its transition's end
+    assert rec0[0] == rec[0] and all(b0 < b for b0, b in zip(rec0[1:], rec[1:]))
+    with pytest.raises(ValueError, match="recording delay"):
+        R.race_schedule(base, (0, -8), delay=-1)
     assert all(0.2 < d < 1.0 for d in durs)
     for j, b in zip(shifts, rec):
         t = np.arange(b, b + P) / FS
@@ -117,7 +122,7 @@ def test_hold_mode_plans_whole_races_after_their_gaps():
     base = SineSchedule(default_sine_amplitudes()).ramped(1.024)
     race, gap = 6, 5
     sch, shifts, rec, durs = R.plan_race(base, 20.0, key=1, race=race, settle_periods=6,
-                                         gap=gap)  # fmt: skip
+                                         gap=gap, delay=0)  # fmt: skip
     assert len(rec) % race == 0 and len(rec) >= 2 * race and rec[-1] + P <= 20.0 * FS
     assert R.fix_slots(len(rec), race, gap) == list(range(race - 1, len(rec), race))
     assert R.fix_slots(10, 6, None) == [5, 6, 7, 8, 9]
@@ -159,8 +164,8 @@ def test_flown_defense_recovers_the_speaker_at_rest(room, shipped_model):
     """Issue 12's flown defense in CI: the shipped room model hovers while it flies a keyed
     race; its first delineation (six recordings, the drone within millimetres) recovers a
     steady speaker's sound to RACE_SIGMA_TOL and its fix is within RACE_FIX_M of the truth,
-    the transitions feasible-fast. (The whole 12.3 s run, where the drone moves and the
-    delineation degrades: docs/closed-loop.md, eleventh session.)"""
+    the transitions feasible-fast. (Whole runs, three rooms: docs/closed-loop.md, twelfth
+    session.)"""
     from attacks.checkpoint import load_checkpoint
     from attacks.perturbation import basis_freqs
     from attacks.train import default_mic_array
@@ -172,7 +177,7 @@ def test_flown_defense_recovers_the_speaker_at_rest(room, shipped_model):
     at = Attack(0.02 * g.standard_normal(len(basis_freqs())), None, np.array([2.5, 2.5, 0.3]))
     loc = WindowLocalizer(room, model, tuple(meta.bbox), meta.order, attack=at,
                           defense="flown", race=6, noise=0.0)  # fmt: skip
-    res = fly_race(loc, sched, 9.6, START, settle_windows=1)
+    res = fly_race(loc, sched, 12.8, START, settle_windows=1)
     assert res.race["shifts"][:6] == [0, -16, -28, -40, -48, -56]
     assert max(res.race["transitions_s"]) < 1.0
     f = res.fixes[0]
