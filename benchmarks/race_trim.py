@@ -5,7 +5,9 @@ PYTHONPATH=. python -P benchmarks/race_trim.py --duration 28 \
     --setting 2,1,all --setting 6,1,all --setting 2,0,all --setting 2,3,all \
     --setting 2,1,tilt --setting 2,3,tilt
 
-A setting is K_phi,trim,modes (`EpisodeConfig.phase_feedback`, `phase_trim`, `trim_modes`).
+A setting is K_phi,trim,modes (`EpisodeConfig.phase_feedback`, `phase_trim`, `trim_modes`);
+--delay D sets the periods between a transition and its recording
+(`closed_loop_race.RECORD_DELAY`, default: the library's).
 Per setting: each fix's error, the rotors' spread and the within-recording part of the
 race (`closed_loop_race`'s diagnostics), and the largest yaw-mode deviation of the rotors
 from the schedule (CW against CCW, samples) over the episode. docs/closed-loop.md,
@@ -58,7 +60,12 @@ def main() -> int:
     ap.add_argument("--duration", type=float, default=28.0)
     ap.add_argument("--room", default="room")
     ap.add_argument("--start", default="2.5,2.5,1.5")
+    ap.add_argument("--delay", type=int, default=None, help="RECORD_DELAY [periods]")
     a = ap.parse_args()
+    if a.delay is not None:
+        import attacks.closed_loop_race as race
+
+        race.RECORD_DELAY = a.delay
     start = tuple(float(v) for v in a.start.split(","))
     rows = [run(s, a.duration, a.room, start) for s in (a.setting or ["2,1,all", "2,1,tilt"])]
     print("| K_phi, trim, modes | fix errors [m] | rotor spread [samples] | within-recording "
