@@ -13,10 +13,14 @@ The timeline (`race_schedule`): after `race_settle` periods of hover, shift j_l
 (`attacks.adaptive.keyed_shifts`: cumulative retreats of 8-16 samples drawn from a secret
 key) is reached by the fastest feasible momentum-neutral transition
 (`dronesim.feasibility.fast_shift`, "late" profile) that ends on a period boundary of the
-drone's clock, where recording l (one period P, 341 ms) starts; the next transition starts
-right after it. A slot is 3-4 periods (1.0-1.4 s). Fix l (l ≥ race − 1) is due at the end
-of recording l; before the first one the drone holds on its IMU (as in the modulation's
-fade-in).
+drone's clock; recording l (one period P, 341 ms) starts RECORD_DELAY periods later (the
+rotors and the clock settle); the next transition starts right after it. A slot is 5-6
+periods (1.7-2.1 s). In the hold mode (the default, `WindowLocalizer.race_gap`) a fix is due
+at the end of each race of `race` fresh recordings, and the next race's first transition
+waits `race_gap` periods of hover (the drone flies its correction meanwhile); in the
+sliding mode (`race_gap=None`) fix l (l ≥ race − 1) is due at the end of every recording l,
+from the last `race`. Before the first fix the drone holds on its IMU (as in the
+modulation's fade-in).
 
 What the drone does with recordings m = l − race + 1 .. l (all of it from what a drone
 has: its microphones, its shaft encoders, its two clocks, its own sound model):
