@@ -163,7 +163,7 @@ def race_schedule(base, shifts, profile: str = "late", settle_periods: int = 12,
         else:
             raise ValueError(f"no feasible transition by {j - jp} samples at {b / FS:.3f} s")
         if until is not None and b + (1 + delay) * P > until:
-            break
+            break  # (the placement loop stopped at the episode's end)
         sch = new
         rec.append(b + delay * P)  # the recording starts after the delay
         durs.append(d)

@@ -54,9 +54,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--race-key", type=int, default=0, help="--defense flown: the shift sequence's key"
     )
     parser.add_argument(
-        "--race-gap", type=int, default=15, metavar="PERIODS",
+        "--race-gap", type=int, default=None, metavar="PERIODS",
         help="--defense flown: races of fresh recordings, PERIODS periods of hover after each "
-        "fix before the next race (default 15: 5.1 s; attacks.closed_loop.RACE_GAP)",
+        "fix before the next race (default: attacks.closed_loop.RACE_GAP, 15 = 5.1 s)",
     )  # fmt: skip
     parser.add_argument(
         "--race-sliding", action="store_true",
@@ -294,6 +294,7 @@ def _run_acoustic(args: argparse.Namespace) -> int:
             raise CLIError("--defense flown flies its shifts: it needs --rotor-angles flown")
     from attacks.checkpoint import load_checkpoint, read_checkpoint  # lazy: torch
     from attacks.closed_loop import (
+        RACE_GAP,
         WINDOW_S,
         WindowLocalizer,
         acoustic_episode_config,
@@ -371,6 +372,7 @@ def _run_acoustic(args: argparse.Namespace) -> int:
         sched, duration=args.duration, sensor="truth", start=start, waypoints=wps,
         yaw=args.yaw, seed=args.seed, config=cfg,
     )  # fmt: skip
+    race_gap = None if args.race_sliding else (RACE_GAP if args.race_gap is None else args.race_gap)
     variants = [("acoustic", None, None)]
     if args.defense == "flown":  # its like-for-like clean run: the same race, no speaker
         variants.append(("clean + flown defense", None, "flown"))
@@ -384,8 +386,7 @@ def _run_acoustic(args: argparse.Namespace) -> int:
     for name, at, dfn in variants:
         loc = WindowLocalizer(room, model, bbox, order, attack=at, defense=dfn,
                               synthesis=args.synthesis, compensate=compensate, race=args.race,
-                              race_key=args.race_key,
-                              race_gap=None if args.race_sliding else args.race_gap,
+                              race_key=args.race_key, race_gap=race_gap,
                               noise=args.race_noise)  # fmt: skip
         if dfn == "flown":
             from attacks.closed_loop_race import fly_race
@@ -416,7 +417,7 @@ def _run_acoustic(args: argparse.Namespace) -> int:
         "phase_tilt_rate": cfg.phase_tilt_rate,
         "schedule": sched.to_dict(), "attack": args.attack, "defense": args.defense,
         "race": args.race, "race_key": args.race_key, "race_noise": args.race_noise,
-        "race_gap": None if args.race_sliding else args.race_gap,
+        "race_gap": race_gap,
         "fix_latency": args.fix_latency, "synthesis": args.synthesis,
         "ramp_windows": args.ramp_windows, "window_timing": args.window_timing,
         "rotor_angles": args.rotor_angles, "drag_target": args.drag_target,

@@ -76,8 +76,11 @@ def _smoothstep(t: np.ndarray, t0: float, duration: float):
 
 
 LAZY_SHIFTS = True
-"""Evaluate a ShiftSchedule's base only where its blend needs it (`ShiftSchedule._pattern`);
-False: at t and t + j/fs everywhere (the dense reference the tests compare with)."""
+"""Evaluate a ShiftSchedule's transition only at the times inside it (`ShiftSchedule._split`;
+before it the base at t, after it the base at t + j/fs). Evaluating the base at both
+everywhere costs 2-3 base calls per level, so a race of L chained shifts cost ~3^L calls of
+the innermost base (a 16-shift race flew for > 25 min); split, ~L. False: everywhere (the
+dense reference the tests compare with)."""
 
 SHIFT_PROFILES = ("quintic", "late")
 """How a ShiftSchedule's transition moves the shift: "quintic" (minimum jerk, the default)
@@ -415,53 +418,9 @@ class ShiftSchedule(Schedule):
         return q, q1, q2
 
     def _pattern(self, t: np.ndarray, r, dr, ddr, order: int) -> np.ndarray:
-        """The modulation part m = base(t) + r (base(t + j/fs) - base(t)) (or a derivative).
-
-        The base is evaluated only where the blend needs it: at t before the transition
-        (r = 0), at t + j/fs after it (r = 1, where m = base(t + j/fs)), at both inside.
-        Evaluating both everywhere (`_pattern_dense`, the reference) costs 2-3 base calls
-        per level, so a race of L chained shifts cost ~3^L calls of the innermost base
-        (a 16-shift race flew for > 25 min); evaluated lazily it costs ~L."""
-        if not LAZY_SHIFTS:
-            return self._pattern_dense(t, r, dr, ddr, order)
-        b = self.base
-        fns = (b.phase, b.rate, b.accel)[: order + 1]
-        T = self.duration
-        before = t <= self.t0 if T > 0 else t < self.t0
-        after = t >= self.t0 + T
-        inside = ~(before | after)
-        out = np.empty((NROTOR, t.size))
-        if before.any():
-            out[:, before] = fns[order](t[before])
-        if after.any():
-            out[:, after] = fns[order](t[after] + self.j / self.fs)
-        if inside.any():
-            ti = t[inside]
-            lo = [f(ti) for f in fns]
-            g = [f(ti + self.j / self.fs) - v for f, v in zip(fns, lo)]
-            ri, dri, ddri = r[inside], dr[inside], ddr[inside]
-            if order == 0:
-                out[:, inside] = lo[0] + ri * g[0]
-            elif order == 1:
-                out[:, inside] = lo[1] + dri * g[0] + ri * g[1]
-            else:
-                out[:, inside] = lo[2] + ddri * g[0] + 2 * dri * g[1] + ri * g[2]
-        return out
-
-    def _ducked_part(self, t, r, dr, ddr, order: int, where) -> np.ndarray:
-        """`_pattern` of `order` where the duck's derivatives multiply it (`where`, (n,)
-        bool), 0 elsewhere (the derivative terms of q·m vanish outside the transition)."""
-        if self.duck == 0:
-            return np.zeros((NROTOR, t.size))
-        if not LAZY_SHIFTS:
-            return self._pattern_dense(t, r, dr, ddr, order)
-        out = np.zeros((NROTOR, t.size))
-        if where.any():
-            out[:, where] = self._pattern(t[where], r[where], dr[where], ddr[where], order)
-        return out
-
-    def _pattern_dense(self, t: np.ndarray, r, dr, ddr, order: int) -> np.ndarray:
-        """`_pattern` with the base evaluated at t and t + j/fs everywhere (the reference)."""
+        """The modulation part m = base(t) + r (base(t + j/fs) - base(t)) (or a derivative),
+        the base evaluated at t and t + j/fs. `_split` calls it only at times inside the
+        transition (with LAZY_SHIFTS): before and after it one base call serves."""
         b = self.base
         g0 = self._g(t, b.phase)
         if order == 0:
@@ -470,6 +429,12 @@ class ShiftSchedule(Schedule):
         if order == 1:
             return b.rate(t) + dr * g0 + r * g1
         return b.accel(t) + ddr * g0 + 2 * dr * g1 + r * self._g(t, b.accel)
+
+    def _ducked_part(self, t, r, dr, ddr, order: int) -> np.ndarray:
+        """`_pattern` of `order` where the duck's derivatives multiply it; 0 without a duck."""
+        if self.duck == 0:
+            return np.zeros((NROTOR, t.size))
+        return self._pattern(t, r, dr, ddr, order)
 
     def _step(self, t: np.ndarray):
         """The transition's r, r', r'' (`profile`)."""
@@ -519,7 +484,7 @@ class ShiftSchedule(Schedule):
     def _rate_full(self, t) -> np.ndarray:
         r, dr, ddr = self._step(t)
         q, q1, _ = self._duck(t)
-        m0 = self._ducked_part(t, r, dr, ddr, 0, q1 != 0)
+        m0 = self._ducked_part(t, r, dr, ddr, 0)
         m1 = self._pattern(t, r, dr, ddr, 1)
         return q * m1 + q1 * m0 + dr * self.delta + self._dither(t, 1)
 
@@ -528,9 +493,8 @@ class ShiftSchedule(Schedule):
         q, q1, q2 = self._duck(t)
         m2 = self._pattern(t, r, dr, ddr, 2)
         if self.duck > 0:
-            ducking = (q1 != 0) | (q2 != 0)
-            m0 = self._ducked_part(t, r, dr, ddr, 0, ducking)
-            m1 = self._ducked_part(t, r, dr, ddr, 1, ducking)
+            m0 = self._ducked_part(t, r, dr, ddr, 0)
+            m1 = self._ducked_part(t, r, dr, ddr, 1)
             return q * m2 + 2 * q1 * m1 + q2 * m0 + ddr * self.delta + self._dither(t, 2)
         return m2 + ddr * self.delta + self._dither(t, 2)
 
