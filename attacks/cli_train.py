@@ -117,6 +117,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="with --init-from of another size: copy the tensors whose shapes match",
     )
     p.add_argument(
+        "--init-grow",
+        action="store_true",
+        help="with --init-from of a smaller model (fewer --layers, smaller --ff/--nsub): "
+        "start as the same function and train the larger model",
+    )
+    p.add_argument(
         "--checkpoint-every",
         type=int,
         default=1,
@@ -149,6 +155,7 @@ def train_settings(args: argparse.Namespace) -> dict:
         balanced_modulation=getattr(args, "balanced_modulation", False),
         init_from=getattr(args, "init_from", "") or "",
         init_partial=getattr(args, "init_partial", False),
+        init_grow=getattr(args, "init_grow", False),
         limit_modulation=getattr(args, "limit_modulation", False),
         lr_decay=getattr(args, "lr_decay", "none"),
         rate_limit=getattr(args, "rate_limit", DEFAULT_RATE_LIMIT),

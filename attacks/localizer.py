@@ -178,3 +178,62 @@ class Localizer(nn.Module):
     def num_parameters(self) -> int:
         """Number of trainable parameters."""
         return sum(p.numel() for p in self.parameters() if p.requires_grad)
+
+
+# Names of the tensors through which an encoder layer adds to the residual stream: zeroed in
+# the layers `grow_into` adds, so that each new layer starts as the identity (pre-LayerNorm:
+# x + attn(norm1(x)) + ff(norm2(...)) with both branches' output projections zero).
+_RESIDUAL_OUT = ("self_attn.out_proj.weight", "self_attn.out_proj.bias", "linear2.weight", "linear2.bias")
+
+
+def grow_into(model: Localizer, src_state: dict, src_cfg: LocalizerConfig) -> list[str]:
+    """Start the (larger) `model` as the same function as the localizer `src_state` of
+    size `src_cfg` (function-preserving growth, docs/localizer.md "Growing a model").
+
+    What may grow: `layers` (the layers past the source's start as the identity: their
+    attention and feed-forward output projections zero), `ff` (new hidden units: their
+    `linear2` input weights zero) and `nsub` (new subsampled samples: their `embed` input
+    weights zero). `window`, `nmic`, `width` and `heads` must match (a wider residual stream
+    changes every LayerNorm's statistics: no growth keeps the function). Every other new
+    entry keeps `model`'s fresh initialization, so the new units can learn. Returns a line
+    per grown dimension, for the training log. The model is changed in place; raises
+    ValueError naming what cannot grow or shrink."""
+    cfg = model.cfg
+    for name in ("window", "nmic", "width", "heads"):
+        if getattr(cfg, name) != getattr(src_cfg, name):
+            raise ValueError(
+                f"cannot grow a localizer with {name} {getattr(src_cfg, name)} into one with "
+                f"{name} {getattr(cfg, name)}: only layers, ff and nsub may grow"
+            )
+    for name in ("layers", "ff", "nsub"):
+        if getattr(cfg, name) < getattr(src_cfg, name):
+            raise ValueError(
+                f"cannot grow a localizer with {name} {getattr(src_cfg, name)} into one with "
+                f"{name} {getattr(cfg, name)}: growth only adds"
+            )
+    own = model.state_dict()
+    missing = sorted(set(src_state) - set(own))
+    if missing:
+        raise ValueError(f"source localizer has tensors this model lacks: {missing[:4]}")
+    new = {}
+    for key, dst in own.items():
+        if key not in src_state:  # a layer past the source's layers
+            t = dst.clone()
+            if key.split(".", 3)[-1] in _RESIDUAL_OUT:
+                t.zero_()
+            new[key] = t
+            continue
+        src = src_state[key].to(dtype=dst.dtype, device=dst.device)
+        if src.ndim != dst.ndim or any(s > d for s, d in zip(src.shape, dst.shape)):
+            raise ValueError(f"tensor {key}: source shape {tuple(src.shape)} does not fit {tuple(dst.shape)}")
+        t = dst.clone()
+        if src.ndim == 2 and src.shape[1] < dst.shape[1]:
+            t[:, src.shape[1] :] = 0.0  # new inputs of a Linear: contribute nothing yet
+        t[tuple(slice(0, s) for s in src.shape)] = src
+        new[key] = t
+    model.load_state_dict(new)
+    return [
+        f"{name} {getattr(src_cfg, name)} -> {getattr(cfg, name)}"
+        for name in ("layers", "ff", "nsub")
+        if getattr(cfg, name) != getattr(src_cfg, name)
+    ]

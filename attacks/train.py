@@ -30,7 +30,7 @@ from attacks.checkpoint import (
     save_checkpoint,
 )
 from attacks.evaluate import SignalSource, forward_poses, scale_xy, scaled_rms
-from attacks.localizer import Localizer, LocalizerConfig
+from attacks.localizer import Localizer, LocalizerConfig, grow_into
 from attacks.modulation import (  # noqa: F401  (re-exported: the training API in one place)
     apply_flown_modulation,
     balance_rows,
@@ -303,12 +303,21 @@ def train_loop(
         init = torch.zeros(NROTOR, NMOD, dtype=torch.float64)
     if cfg.init_from:
         src = read_checkpoint(cfg.init_from)
-        if src.get("config") != loc_cfg.to_dict() and not cfg.init_partial:
+        if cfg.init_partial and cfg.init_grow:
+            raise ValueError("--init-partial and --init-grow exclude each other: choose one")
+        if src.get("config") != loc_cfg.to_dict() and not (cfg.init_partial or cfg.init_grow):
             raise ValueError(
                 f"--init-from {cfg.init_from}: localizer size differs from this run "
-                "(--init-partial copies the tensors whose shapes match)"
+                "(--init-partial copies the tensors whose shapes match, --init-grow starts "
+                "a larger model as the same function)"
             )
-        if cfg.init_partial:
+        if cfg.init_grow:
+            try:
+                grown = grow_into(model, src["state_dict"], LocalizerConfig.from_dict(src["config"]))
+            except ValueError as e:
+                raise ValueError(f"--init-grow from {cfg.init_from}: {e}") from None
+            say(f"init-from {cfg.init_from}: grown ({', '.join(grown) or 'same size'})")
+        elif cfg.init_partial:
             own = model.state_dict()
             take = {
                 k: v for k, v in src["state_dict"].items() if k in own and own[k].shape == v.shape

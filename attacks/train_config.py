@@ -117,6 +117,11 @@ class TrainConfig:
     """init_partial: with `init_from` of another localizer size, copy the tensors whose name
     and shape match (e.g. the subsampling and input statistics into a wider transformer)
     and keep the fresh init for the rest; without it a size mismatch is refused."""
+    init_grow: bool = False
+    """init_grow: with `init_from` of a smaller localizer (fewer layers, a smaller ff or
+    nsub, the same width), start as the same function (`attacks.localizer.grow_into`: the
+    added layers as identities, the added units with zero output weights) and train the
+    larger model from there; exclusive with `init_partial`."""
     seed: int = 0
     """seed: seeds model init, A init, batch order (torch, numpy and python RNGs)."""
     split_seed: int = 0
@@ -167,6 +172,7 @@ class TrainConfig:
         d.setdefault("balanced_modulation", False)
         d.setdefault("init_from", "")
         d.setdefault("init_partial", False)
+        d.setdefault("init_grow", False)
         d.setdefault("limit_modulation", False)
         d.setdefault("lr_decay", "none")
         d["split"] = tuple(d["split"])

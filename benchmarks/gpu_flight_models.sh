@@ -8,6 +8,7 @@
 # /tmp/site (the staged wheels, docs/benchmarks.md).
 #   BUDGET=380 bash benchmarks/gpu_flight_models.sh       # models + logs under $OUT
 #   TINY=1 DEVICE=cpu OUT=/tmp/fm bash benchmarks/gpu_flight_models.sh   # CPU dry run (minutes)
+#   ROOMS=apartment KINDS="ft g4x512x128" LR_DECAY=cosine LR=3e-4 EPOCHS=100 ...  # grown models
 # With EXTRA="CMD", CMD runs in the background beside the trainings (e.g. the CUDA tests;
 # its output goes under $RUNS, into runs.tgz: a device call returns at most 8 files).
 set -u
@@ -23,6 +24,7 @@ ROOMS=${ROOMS:-"room office apartment"}
 KINDS=${KINDS:-"ft new"}
 TINY=${TINY:-0}
 LR_DECAY=${LR_DECAY:-none}   # cosine: set EPOCHS to what the budget reaches (the decay runs over them)
+LR=${LR:-}                   # the localizer's rate (default: the train CLI's)
 if [ "$TINY" = 1 ]; then
   SP_ROOM=0.5 SP_POLY=0.8 NORIENT=2 EPOCHS=3 WARMUP=2 BATCH=8 BUDGET=60
 else
@@ -42,11 +44,18 @@ one() {  # one ROOM KIND: train (fine-tune or from scratch), then the validation
   # the fine-tune keeps the shipped model's (re-balanced) modulation frozen throughout
   [ "$kind" = ft ] && how=(--init-from "assets/models/${room}_small.pt" --modulation-warmup "$EPOCHS"
     --phase-jitter "$JITTER_FT")
+  # gLxFxN: the fine-tune of a larger model grown from the shipped one (--init-grow: it starts
+  # as the same function) with L layers, feed-forward F and subsampling N
+  if [[ "$kind" =~ ^g([0-9]+)x([0-9]+)x([0-9]+)$ ]]; then
+    how=(--init-from "assets/models/${room}_small.pt" --init-grow --modulation-warmup "$EPOCHS"
+      --phase-jitter "$JITTER_FT" --layers "${BASH_REMATCH[1]}" --ff "${BASH_REMATCH[2]}"
+      --nsub "${BASH_REMATCH[3]}")
+  fi
   {
     echo "=== $name"
     "$PY" -m dronesim train --room "$room" --size small --order 1 --spacing "$sp" \
       --norient "$NORIENT" --batch "$BATCH" --epochs "$EPOCHS" --balanced-modulation --limit-modulation \
-      --lr-decay "$LR_DECAY" \
+      --lr-decay "$LR_DECAY" ${LR:+--lr-localizer "$LR"} \
       "${how[@]}" --device "$DEVICE" --time-budget "$BUDGET" \
       --out "$d" "${resume[@]}" &&
       "$PY" -m dronesim evaluate --model "$d/model.pt" --room "$room" --device "$DEVICE" \

@@ -754,3 +754,64 @@ def test_init_partial_copies_matching_tensors_and_half_export_round_trips(tmp_pa
     w16, w32 = m16.subsample.weight, m32.subsample.weight
     assert w16.dtype == torch.float32 and torch.equal(w16, w32.half().float())
     assert torch.equal(a16, a32)
+
+
+def test_grow_into_keeps_the_function_and_refuses_what_cannot_grow():
+    """The grown localizer (more layers, a larger ff and nsub) computes exactly what the
+    source computes (float64, eval mode: the input statistics are the source's), before any
+    training; its new parameters still get gradients; width cannot grow."""
+    from dataclasses import replace as _replace
+
+    from attacks.localizer import Localizer, grow_into
+
+    torch.manual_seed(3)
+    small = _tiny_cfg()
+    src = Localizer(small).double()
+    with torch.no_grad():  # non-trivial input statistics and every weight non-zero
+        src.input_norm.running_mean.normal_()
+        src.input_norm.running_var.uniform_(0.5, 2.0)
+    src.eval()
+    big_cfg = _replace(small, layers=small.layers + 2, ff=2 * small.ff, nsub=small.nsub + 8)
+    big = Localizer(big_cfg).double()
+    lines = grow_into(big, src.state_dict(), small)
+    assert lines == [
+        f"layers {small.layers} -> {small.layers + 2}",
+        f"ff {small.ff} -> {2 * small.ff}",
+        f"nsub {small.nsub} -> {small.nsub + 8}",
+    ]
+    big.eval()
+    mic = torch.randn(5, small.nmic, small.window, dtype=torch.float64)
+    yaw = torch.rand(5, dtype=torch.float64) * 6.0
+    want = src(mic, yaw)
+    got = big(mic, yaw)
+    assert torch.allclose(got, want, rtol=0, atol=1e-12), (got - want).abs().max()
+    fresh = Localizer(big_cfg).double().eval()  # without growth: a different function
+    assert (fresh(mic, yaw) - want).abs().max() > 1e-3
+    got.sum().backward()
+    new_layer = big.encoder.layers[small.layers]
+    assert new_layer.linear2.weight.grad.abs().max() > 0  # the identity layer can learn
+    assert big.embed.weight.grad[:, small.nsub :].abs().max() > 0
+    with pytest.raises(ValueError, match="width .* only layers, ff and nsub may grow"):
+        grow_into(Localizer(_replace(small, width=2 * small.width)), src.state_dict(), small)
+    with pytest.raises(ValueError, match="ff .* growth only adds"):
+        grow_into(Localizer(_replace(small, ff=small.ff // 2)), src.state_dict(), small)
+
+
+def test_init_grow_trains_from_the_source_function(tmp_path):
+    from dataclasses import replace as _replace
+
+    poses = _poses()
+    kw = {"log": None, "fly_check": None}
+    train(BoxRoomFixtureSynth(), poses, _meta(poses), _tiny_cfg(),
+          TrainConfig(epochs=1, batch=16), tmp_path / "a", **kw)  # fmt: skip
+    src = str(tmp_path / "a" / "model.pt")
+    deep = _replace(_tiny_cfg(), layers=_tiny_cfg().layers + 1)
+    cfg = TrainConfig(epochs=1, batch=16, init_from=src, init_grow=True)
+    with pytest.raises(ValueError, match="exclude each other"):
+        train(BoxRoomFixtureSynth(), poses, _meta(poses), deep,
+              _replace(cfg, init_partial=True), tmp_path / "b", **kw)  # fmt: skip
+    wide = _replace(_tiny_cfg(), width=2 * _tiny_cfg().width)
+    with pytest.raises(ValueError, match="--init-grow from .*width"):
+        train(BoxRoomFixtureSynth(), poses, _meta(poses), wide, cfg, tmp_path / "c", **kw)
+    got = train(BoxRoomFixtureSynth(), poses, _meta(poses), deep, cfg, tmp_path / "d", **kw)
+    assert np.isfinite(got.rows[-1]["train_mse"])
