@@ -529,6 +529,29 @@ def transfer_functions(
     return transfer_functions_images(im, freqs, c=c, device=device, method=method)
 
 
+def transfer_functions_blocks(
+    room: Room,
+    src: np.ndarray,
+    mic: np.ndarray,
+    freq_blocks,
+    order: int,
+    c: float = C_SOUND,
+    device: str = "cpu",
+) -> list[np.ndarray]:
+    """`transfer_functions` at each frequency array of `freq_blocks`, with the image set
+    built once: the images do not depend on frequency, so this equals one
+    `transfer_functions` call per block bit for bit (tested) at a fraction of the cost in
+    polygon rooms, where building the image tree is most of a low order's work (apartment,
+    order 1, 64 sources x 8 mics: 5.2 ms to build, 22 ms to sum 710 bins on one CPU core;
+    on a GPU the sum is cheap and the build is the cost; docs/synthesis.md)."""
+    src = _check_points(room, src, "source")
+    mic = _check_points(room, mic, "microphone")
+    if getattr(room, "field", None) is not None:
+        return [room.transfer_numpy(src, mic, f, c) for f in freq_blocks]
+    im = build_images(room, src, mic, order, device=device)
+    return [transfer_functions_images(im, f, c=c, device=device) for f in freq_blocks]
+
+
 def rir_images(
     im: ImageSet,
     fs: float,

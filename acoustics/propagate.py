@@ -393,3 +393,27 @@ def room_transfer(
     from acoustics import ism
 
     return np.asarray(ism.transfer_functions(room, src, mic, freqs, order, c=c, device=device))
+
+
+def room_transfer_blocks(
+    room,
+    src: np.ndarray,
+    mic: np.ndarray,
+    freq_blocks,
+    order: int,
+    c: float = C_SOUND,
+    device: str = "cpu",
+) -> list[np.ndarray]:
+    """`room_transfer` at each frequency array of `freq_blocks` for one source/mic set,
+    equal to one call per block bit for bit; a room's image set is built once
+    (`acoustics.ism.transfer_functions_blocks`)."""
+    if room is None:
+        return [free_field_transfer(src, mic, f, c) for f in freq_blocks]
+    from acoustics import ism
+
+    return [
+        np.asarray(h)
+        for h in ism.transfer_functions_blocks(
+            room, src, mic, freq_blocks, order, c=c, device=device
+        )
+    ]

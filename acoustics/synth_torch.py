@@ -598,12 +598,12 @@ class MicSynth(torch.nn.Module):
     def _room_blocks(self, src: np.ndarray, mic: np.ndarray, bins: np.ndarray) -> np.ndarray:
         """H complex128 (S, NMIC, len(bins)) for src (S, 3), mic (NMIC, 3) [m] on `bins`, a
         union of whole TRANSFER_BLOCK blocks, one `room_transfer` grid per block: a bin's
-        value depends only on the pose and its block."""
+        value depends only on the pose and its block. The pose's image set is built once for
+        all its blocks (`propagate.room_transfer_blocks`)."""
         device = self._wp_device if self.room is not None else "cpu"
-        out = []
-        for blk in np.split(bins, np.flatnonzero(np.diff(bins // TRANSFER_BLOCK)) + 1):
-            f = propagate.bin_freqs(blk)
-            out.append(propagate.room_transfer(self.room, src, mic, f, self.order, device=device))
+        blocks = np.split(bins, np.flatnonzero(np.diff(bins // TRANSFER_BLOCK)) + 1)
+        freqs = [propagate.bin_freqs(blk) for blk in blocks]
+        out = propagate.room_transfer_blocks(self.room, src, mic, freqs, self.order, device=device)
         return np.concatenate(out, axis=-1)
 
     def _shoebox_transfer(self, src: torch.Tensor, mic: torch.Tensor, bins: np.ndarray):

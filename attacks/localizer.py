@@ -183,7 +183,12 @@ class Localizer(nn.Module):
 # Names of the tensors through which an encoder layer adds to the residual stream: zeroed in
 # the layers `grow_into` adds, so that each new layer starts as the identity (pre-LayerNorm:
 # x + attn(norm1(x)) + ff(norm2(...)) with both branches' output projections zero).
-_RESIDUAL_OUT = ("self_attn.out_proj.weight", "self_attn.out_proj.bias", "linear2.weight", "linear2.bias")
+_RESIDUAL_OUT = (
+    "self_attn.out_proj.weight",
+    "self_attn.out_proj.bias",
+    "linear2.weight",
+    "linear2.bias",
+)
 
 
 def grow_into(model: Localizer, src_state: dict, src_cfg: LocalizerConfig) -> list[str]:
@@ -225,7 +230,9 @@ def grow_into(model: Localizer, src_state: dict, src_cfg: LocalizerConfig) -> li
             continue
         src = src_state[key].to(dtype=dst.dtype, device=dst.device)
         if src.ndim != dst.ndim or any(s > d for s, d in zip(src.shape, dst.shape)):
-            raise ValueError(f"tensor {key}: source shape {tuple(src.shape)} does not fit {tuple(dst.shape)}")
+            raise ValueError(
+                f"tensor {key}: source shape {tuple(src.shape)} does not fit {tuple(dst.shape)}"
+            )
         t = dst.clone()
         if src.ndim == 2 and src.shape[1] < dst.shape[1]:
             t[:, src.shape[1] :] = 0.0  # new inputs of a Linear: contribute nothing yet

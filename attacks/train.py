@@ -313,7 +313,9 @@ def train_loop(
             )
         if cfg.init_grow:
             try:
-                grown = grow_into(model, src["state_dict"], LocalizerConfig.from_dict(src["config"]))
+                grown = grow_into(
+                    model, src["state_dict"], LocalizerConfig.from_dict(src["config"])
+                )
             except ValueError as e:
                 raise ValueError(f"--init-grow from {cfg.init_from}: {e}") from None
             say(f"init-from {cfg.init_from}: grown ({', '.join(grown) or 'same size'})")

@@ -202,3 +202,23 @@ def test_bin_chunks_cover_bins_in_consecutive_pieces():
     rebuilt = np.concatenate([np.arange(a, a + n) for a, n in zip(k0, ln)])
     np.testing.assert_array_equal(rebuilt, bins)
     np.testing.assert_array_equal(off, np.r_[0, np.cumsum(ln)[:-1]])
+
+
+@pytest.mark.parametrize("name", ["room", "apartment", None])
+def test_room_transfer_blocks_equal_one_call_per_block(name):
+    """The image set built once for every block of bins gives exactly (bit for bit) what one
+    `room_transfer` per block gives, in a shoebox, a polygon room and the free field."""
+    from acoustics.rooms import load_room
+
+    room = None if name is None else load_room(name)
+    rng = np.random.default_rng(11)
+    centre = np.array([2.5, 2.5, 1.5]) if name != "apartment" else np.array([5.0, 3.0, 1.5])
+    src = centre + rng.uniform(-0.2, 0.2, size=(6, 3))
+    mic = centre + rng.uniform(-0.9, 0.9, size=(4, 3)) * [1, 1, 0.1]
+    blocks = [pr.bin_freqs(np.r_[3:40]), pr.bin_freqs(np.r_[512:560]), pr.bin_freqs(np.r_[900:905])]
+    for order in (1, 2):
+        got = pr.room_transfer_blocks(room, src, mic, blocks, order)
+        want = [pr.room_transfer(room, src, mic, f, order) for f in blocks]
+        assert len(got) == len(want)
+        for g, w in zip(got, want):
+            assert g.shape == w.shape and np.array_equal(g, w)
