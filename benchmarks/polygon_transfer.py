@@ -9,7 +9,9 @@ One pose = the drone's 64 sources and 8 microphones at a pose of the room's 0.2 
 bins are those the synthesis computes for the model's modulation (`MicSynth.bins_for`, then
 whole TRANSFER_BLOCK blocks, `canonical_bins`), one `room_transfer` grid per block as in
 `MicSynth._room_blocks`. Both paths must agree bit for bit (checked on every pose). Prints a
-markdown table: poses/s of each and the speed-up.
+markdown table: poses/s of each, the speed-up, and the whole synthesis of a window
+(`MicSynth` forward on the same poses, a fresh transfer cache: what a training epoch's window
+cache costs per pose).
 """
 
 import argparse
@@ -51,8 +53,11 @@ def main() -> None:
         f"(device {args.device}, torch {torch.__version__}, {platform.machine()}, "
         f"{torch.get_num_threads()} torch threads)\n"
     )
-    print("| room | order | blocks | poses | per block [poses/s] | per pose [poses/s] | speed-up |")
-    print("|---|---|---|---|---|---|---|")
+    print(
+        "| room | order | blocks | poses | per block [poses/s] | per pose [poses/s] | speed-up "
+        "| synthesis [windows/s] |"
+    )
+    print("|---|---|---|---|---|---|---|---|")
     for name in args.rooms:
         room = load_room(name)
         for order in (int(o) for o in args.orders.split(",")):
@@ -88,9 +93,16 @@ def main() -> None:
                 if not all(np.array_equal(x, y) for x, y in zip(a, b)):
                     raise SystemExit(f"{name} order {order}: the two paths differ")
             n = len(src) - 1
+            fresh = MicSynth(room, load_default_source_model(), order, device=args.device)
+            fresh(poses[:1].to(fresh.device), amps.to(fresh.device))  # warm-up
+            t = time.perf_counter()
+            fresh(poses[1:].to(fresh.device), amps.to(fresh.device))
+            if fresh.device.type == "cuda":
+                torch.cuda.synchronize()
+            t_syn = time.perf_counter() - t
             print(
                 f"| {name} | {order} | {len(blocks)} | {n} | {n / t_base:.1f} | {n / t_new:.1f} "
-                f"| {t_base / t_new:.2f}x |"
+                f"| {t_base / t_new:.2f}x | {n / t_syn:.1f} |"
             )
 
 
