@@ -21,7 +21,7 @@ from dronesim.errors import MAX_COORD
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from dronesim.cli import add_room_argument
 
-    add_room_argument(p, required=True)
+    add_room_argument(p, required=True, acoustics=True)
     p.add_argument("--pose", required=True, help="x,y,yaw [m, m, rad]")
     p.add_argument(
         "--schedule",

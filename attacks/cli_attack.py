@@ -40,7 +40,7 @@ _write_json_atomic = write_json_atomic
 def add_data_arguments(p) -> None:
     """Arguments that pick the model, room and test split (shared with grid and defend)."""
     p.add_argument("--model", required=True, help="trained localizer checkpoint")
-    add_room_argument(p, required=True)
+    add_room_argument(p, required=True, acoustics=True)
     p.add_argument(
         "--order", type=int, default=None, help="image-source order (default: the checkpoint's)"
     )

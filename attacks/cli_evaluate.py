@@ -31,7 +31,7 @@ from dronesim.cli import add_room_argument
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", required=True, help="checkpoint (model.pt or checkpoint.pt)")
-    add_room_argument(p, required=True, what="the model's room: ")
+    add_room_argument(p, required=True, what="the model's room: ", acoustics=True)
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--device", default="cpu", help="torch device")
     p.add_argument("--batch", type=int, default=128, help="poses per forward pass")

@@ -22,7 +22,7 @@ from dronesim.cli import add_room_argument
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    add_room_argument(p, required=True)
+    add_room_argument(p, required=True, acoustics=True)
     p.add_argument("--size", choices=SIZES, default="small", help="model size")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")

@@ -125,7 +125,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--waypoint", action="append", default=[], help="x,y,z [m] to visit (repeatable)"
     )
     parser.add_argument("--yaw", type=float, default=0.0, help="yaw [rad]")
-    add_room_argument(parser, what="fly inside this room (default: none, open space): ")
+    add_room_argument(
+        parser, what="fly inside this room (default: none, open space): ", acoustics=True
+    )
     parser.add_argument("--seed", type=int, default=0, help="seed of the sensor noise")
     parser.add_argument(
         "--dt", type=float, default=0.004, help="physics timestep [s] (0.002: finer, slower)"

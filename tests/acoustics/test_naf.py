@@ -367,3 +367,31 @@ def test_diagnosis_coherence_of_a_diffuse_field():
     assert band_coherence(a, a, f) == pytest.approx([1.0] * 5)
     fr = band_energy_fraction(0.5 * a, a, f)
     np.testing.assert_allclose(fr, 0.25)
+
+
+def test_acoustics_option_selects_the_field_everywhere(tmp_path, capsys):
+    """`--acoustics naf:F.pt` on the commands that use transfer functions is `--room
+    naf:F.pt` (the same windows), refused for a field of another room or a bad value, and
+    recorded in the job file beside the output."""
+    field = _zero_residual(_tiny(geo_order=1, kmax=P // 2))
+    path = naf.save_field(field, tmp_path / "z.pt")
+    common = ["--pose", "2.5,2.5,0.3", "--order", "1", "--window", "4096"]
+    assert main(["listen", "--room", "room", "--acoustics", f"naf:{path}", *common,
+                 "--out", str(tmp_path / "a")]) == 0  # fmt: skip
+    assert main(["listen", "--room", f"naf:{path}", *common, "--out", str(tmp_path / "b")]) == 0
+    # the ISM at order 2 (the field is the order-1 geometry with a zero residual)
+    c_args = ["--pose", "2.5,2.5,0.3", "--order", "2", "--window", "4096"]
+    assert main(["listen", "--room", "room", *c_args, "--out", str(tmp_path / "c")]) == 0
+    a, b, c = (np.load(tmp_path / d / "mics.npz")["signals"] for d in "abc")
+    assert np.array_equal(a, b) and not np.allclose(a, c)
+    job = json.loads((tmp_path / "a" / ".dronesim-job.json").read_text())["job"]
+    assert job["acoustics"] == f"naf:{path}"
+    capsys.readouterr()
+    rc = main(["listen", "--room", "office", "--acoustics", f"naf:{path}", *common,
+               "--out", str(tmp_path / "d")])  # fmt: skip
+    err = capsys.readouterr().err
+    assert rc == 2 and "fitted in room 'room', not in --room 'office'" in err
+    rc = main(
+        ["listen", "--room", "room", "--acoustics", "pra", *common, "--out", str(tmp_path / "e")]
+    )
+    assert rc == 2 and "--acoustics must be ism or naf:FIELD.pt" in capsys.readouterr().err
