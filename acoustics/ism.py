@@ -547,7 +547,7 @@ def transfer_functions_blocks(
     src = _check_points(room, src, "source")
     mic = _check_points(room, mic, "microphone")
     if getattr(room, "field", None) is not None:
-        return [room.transfer_numpy(src, mic, f, c) for f in freq_blocks]
+        return room.transfer_blocks(src, mic, freq_blocks, c)
     im = build_images(room, src, mic, order, device=device)
     return [transfer_functions_images(im, f, c=c, device=device) for f in freq_blocks]
 

@@ -409,6 +409,10 @@ class FieldRoom(Room):
         complex128 (S, M, F) (`field_transfer_numpy`)."""
         return field_transfer_numpy(self, src, mic, freqs, c)
 
+    def transfer_blocks(self, src, mic, freq_blocks, c: float) -> list[np.ndarray]:
+        """`transfer_numpy` at each of `freq_blocks` (`field_transfer_blocks`)."""
+        return field_transfer_blocks(self, src, mic, freq_blocks, c)
+
     def transfer_torch(self, src, mic, freqs, c: float) -> torch.Tensor:
         """What `acoustics.ism.transfer_functions_torch` returns for this room,
         differentiable in src and mic (`field_transfer_torch`)."""
@@ -440,6 +444,35 @@ def field_transfer_numpy(room: FieldRoom, src, mic, freqs, c: float) -> np.ndarr
     """`ism.transfer_functions` for a FieldRoom: complex128 (S, M, F)."""
     _check_c(room, c)
     return room.field.transfer_numpy(np.asarray(src), np.asarray(mic), freqs)
+
+
+def field_transfer_blocks(room: FieldRoom, src, mic, freq_blocks, c: float) -> list[np.ndarray]:
+    """`field_transfer_numpy` at each frequency array of `freq_blocks`, equal to one call
+    per block bit for bit, with the geometric part's image set built once (on a CPU
+    field; the image tree to the field's order is most of its cost). A field on a GPU
+    takes one call per block (its geometry goes through the torch shoebox path there)."""
+    _check_c(room, c)
+    field = room.field
+    if field.basis.device.type != "cpu":
+        return [field_transfer_numpy(room, src, mic, f, c) for f in freq_blocks]
+    from acoustics import ism
+
+    s = np.ascontiguousarray(np.atleast_2d(np.asarray(src, dtype=np.float64)))
+    m = np.ascontiguousarray(np.atleast_2d(np.asarray(mic, dtype=np.float64)))
+    s = ism._check_points(field.room, s, "source")
+    m = ism._check_points(field.room, m, "microphone")
+    im = ism.build_images(field.room, s, m, field.geo_order, device="cpu")
+    out = []
+    with torch.no_grad():
+        st = torch.as_tensor(s, dtype=torch.float64)
+        mt = torch.as_tensor(m, dtype=torch.float64)
+        for f in freq_blocks:
+            bins = field.bins_of(f)
+            h = ism.transfer_functions_images(im, field.freqs_of(bins), c=field.c, device="cpu")
+            hg = torch.as_tensor(h, dtype=torch.complex128)
+            hr = field.residual(st, mt, bins)
+            out.append((hg + hr.to(hg.dtype)).numpy().astype(np.complex128))
+    return out
 
 
 def field_transfer_torch(room: FieldRoom, src, mic, freqs, c: float) -> torch.Tensor:

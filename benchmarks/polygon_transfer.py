@@ -101,8 +101,8 @@ def main() -> None:
                 torch.cuda.synchronize()
             t_syn = time.perf_counter() - t
             print(
-                f"| {name} | {order} | {len(blocks)} | {n} | {n / t_base:.1f} | {n / t_new:.1f} "
-                f"| {t_base / t_new:.2f}x | {n / t_syn:.1f} |"
+                f"| {name} | {order} | {len(blocks)} | {n} | {n / t_base:.3g} | {n / t_new:.3g} "
+                f"| {t_base / t_new:.2f}x | {n / t_syn:.3g} |"
             )
 
 

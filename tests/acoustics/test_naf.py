@@ -395,3 +395,25 @@ def test_acoustics_option_selects_the_field_everywhere(tmp_path, capsys):
         ["listen", "--room", "room", "--acoustics", "pra", *common, "--out", str(tmp_path / "e")]
     )
     assert rc == 2 and "--acoustics must be ism or naf:FIELD.pt" in capsys.readouterr().err
+
+
+def test_field_room_blocks_equal_one_call_per_block(tmp_path):
+    """A FieldRoom's transfer over several blocks of bins (the geometry's image set built
+    once) equals one `room_transfer` per block bit for bit, residual included."""
+    field = _tiny(geo_order=2, kmax=P // 2, seed=3)
+    with torch.no_grad():
+        field.basis.normal_()  # a residual that matters
+    froom = load_room(f"naf:{naf.save_field(field, tmp_path / 'r.pt')}")
+    src = np.array([[1.0, 1.2, 1.5], [3.0, 2.0, 1.0]])
+    mic = np.array([[4.0, 3.5, 1.5], [2.0, 4.0, 2.2], [0.5, 0.5, 0.5]])
+    blocks = [
+        np.arange(3, 40) * FS / P,
+        np.arange(256, 300) * FS / P,
+        np.arange(2040, 2049) * FS / P,
+    ]
+    got = propagate.room_transfer_blocks(froom, src, mic, blocks, order=1)
+    want = [propagate.room_transfer(froom, src, mic, f, order=1) for f in blocks]
+    for g, w in zip(got, want):
+        assert g.shape == w.shape and np.array_equal(g, w)
+    assert np.abs(got[0] - field.geometric(torch.tensor(src), torch.tensor(mic),
+                                           field.bins_of(blocks[0])).numpy()).max() > 0  # fmt: skip
