@@ -261,7 +261,8 @@ def test_cli_fit_rir_and_field_room(tmp_path, capsys):
         ]
     )
     err = capsys.readouterr().err
-    assert rc == 2 and "differs from room" in err and len(err.strip().splitlines()) == 1
+    assert rc == 2 and "fitted in room 'room', not in --room 'office'" in err
+    assert len(err.strip().splitlines()) == 1
     rc = main(["naf", "fit", "--room", "room", "--data", "x.csv", "--out", str(out)])
     assert rc == 2 and "--data" in capsys.readouterr().err
 
