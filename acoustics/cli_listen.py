@@ -118,6 +118,9 @@ def _spectrogram(path: Path, y: np.ndarray, meta: dict) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from acoustics.rooms import resolve_acoustics
+
+    resolve_acoustics(args)  # --acoustics naf:F.pt: --room through the field
     from acoustics import mics
 
     pose = parse_pose(args.pose)

@@ -411,3 +411,31 @@ def clamp_inside(room: Room, xy, clearance: float) -> np.ndarray:
     if g.shape[0] == 0:
         raise ValueError(f"room {room.name!r} has no point {clearance} m from every wall")
     return g[int(np.argmin(np.sum((g - p0[:2]) ** 2, axis=1)))]
+
+
+def resolve_acoustics(args) -> None:
+    """`--acoustics naf:F.pt`: check that the field was fitted in --room (the same name and
+    floor; --room may be left out) and point args.room at the field (`acoustics.load_room`
+    reads "naf:F.pt" as the field's room), so every command that loads --room takes its
+    transfer functions from the field; args.acoustics stays as given, for the outputs.
+    ValueError (the CLI's one-line error) names a bad value or another room's field."""
+    acx = getattr(args, "acoustics", None)
+    if acx is None or acx == "ism":
+        return
+    if not isinstance(acx, str) or not acx.startswith("naf:") or len(acx) == 4:
+        raise ValueError(f"--acoustics must be ism or naf:FIELD.pt, got {acx!r}")
+    field = load_room(acx)
+    if getattr(args, "room", None):
+        room = load_room(args.room)
+        same = (
+            room.name == field.name
+            and np.shape(room.floor) == np.shape(field.floor)
+            and np.allclose(room.floor, field.floor)
+            and room.height == field.height
+        )
+        if not same:
+            raise ValueError(
+                f"--acoustics {acx}: the field was fitted in room {field.name!r}, not in "
+                f"--room {args.room!r}"
+            )
+    args.room = acx

@@ -166,6 +166,9 @@ def config_from_args(args, beta: float, gamma: float, bbox, **over) -> PGDConfig
 
 
 def run(args) -> int:
+    from acoustics.rooms import resolve_acoustics
+
+    resolve_acoustics(args)  # --acoustics naf:F.pt: --room through the field
     warm = None
     if getattr(args, "warm_start", None):
         warm = Path(args.warm_start)

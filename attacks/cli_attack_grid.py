@@ -307,6 +307,9 @@ def _plot(results, path, betas, gammas, locations, noise0):
 
 
 def run(args) -> int:
+    from acoustics.rooms import resolve_acoustics
+
+    resolve_acoustics(args)  # --acoustics naf:F.pt: --room through the field
     from attacks.defense import paper_defense_map
 
     start = time.monotonic()

@@ -122,6 +122,9 @@ def defend(
 
 
 def run(args) -> int:
+    from acoustics.rooms import resolve_acoustics
+
+    resolve_acoustics(args)  # --acoustics naf:F.pt: --room through the field
     adir = Path(args.attack)
     for f in ("inputs.json", "amplitudes.json", "summary.json"):
         if not (adir / f).exists():

@@ -58,6 +58,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from acoustics.rooms import resolve_acoustics
+
+    resolve_acoustics(args)  # --acoustics naf:F.pt: --room through the field
     if not (np.isfinite(args.phase_jitter) and args.phase_jitter >= 0):
         raise ValueError(f"--phase-jitter must be finite and >= 0 samples, got {args.phase_jitter}")
     room = load_room(args.room)

@@ -179,6 +179,9 @@ def localizer_settings(args: argparse.Namespace) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
+    from acoustics.rooms import resolve_acoustics
+
+    resolve_acoustics(args)  # --acoustics naf:F.pt: --room through the field
     out = Path(args.out)
     result = train_localizer(
         args.room,

@@ -103,7 +103,7 @@ def add_room_argument(
     """The --room option of every command: a built-in room name (listed in --help) or a
     room plan JSON file, loaded by `acoustics.load_room`. `what` starts the help text.
     acoustics: also `--acoustics ism|naf:F.pt`, where the room's transfer functions come
-    from (`resolve_acoustics`)."""
+    from (each such command's run starts with `acoustics.rooms.resolve_acoustics`)."""
     text = f"{what}built-in room ({', '.join(BUILTIN_ROOMS)}) or a room plan JSON file"
     parser.add_argument("--room", required=required, default=default, metavar="ROOM", help=text)
     if acoustics:
@@ -114,37 +114,6 @@ def add_room_argument(
             help="the room's transfer functions: the image-source model, or the neural "
             "acoustic field F.pt fitted in --room (docs/naf.md)",
         )
-
-
-def resolve_acoustics(args: argparse.Namespace) -> None:
-    """`--acoustics naf:F.pt`: check that the field was fitted in --room (the same name and
-    floor; --room may be left out) and point args.room at the field (`acoustics.load_room`
-    reads "naf:F.pt" as the field's room), so every command that loads --room takes its
-    transfer functions from the field; args.acoustics stays as given, for the outputs."""
-    acx = getattr(args, "acoustics", None)
-    if acx is None or acx == "ism":
-        return
-    if not isinstance(acx, str) or not acx.startswith("naf:") or len(acx) == 4:
-        raise UserError(f"--acoustics must be ism or naf:FIELD.pt, got {acx!r}")
-    import numpy as np
-
-    from acoustics.rooms import load_room
-
-    field = load_room(acx)
-    if getattr(args, "room", None):
-        room = load_room(args.room)
-        same = (
-            room.name == field.name
-            and np.shape(room.floor) == np.shape(field.floor)
-            and np.allclose(room.floor, field.floor)
-            and room.height == field.height
-        )
-        if not same:
-            raise UserError(
-                f"--acoustics {acx}: the field was fitted in room {field.name!r}, not in "
-                f"--room {args.room!r}"
-            )
-    args.room = acx
 
 
 VERBOSE_FLAG = "--verbose"
@@ -299,7 +268,6 @@ def main(argv: list[str] | None = None) -> int:
                 from dronesim.validate import check_args
 
                 check_args(p, args)
-                resolve_acoustics(args)
                 return _run_staged(name, module, args)
             except (UserError, ValueError, OSError) as exc:
                 # User errors (and files that cannot be read or written) are raised with a
