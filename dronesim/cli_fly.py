@@ -178,9 +178,10 @@ def check_flight_room(room) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from acoustics.rooms import resolve_acoustics
+    if getattr(args, "acoustics", "ism") != "ism":  # naf:F.pt: --room through the field
+        from acoustics.rooms import resolve_acoustics
 
-    resolve_acoustics(args)  # --acoustics naf:F.pt: --room through the field
+        resolve_acoustics(args)
     from dronesim.episode import EpisodeConfig, run_episode
     from dronesim.feasibility import check_analytic, check_simulated
     from dronesim.schedule import load_schedule
