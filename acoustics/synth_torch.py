@@ -490,6 +490,47 @@ class MicSynth(torch.nn.Module):
         self._cache_used = 0
         self.theta_offset: np.ndarray | None = None
 
+    def spec(self) -> dict:
+        """What rebuilds this source in another process (`from_spec`): the room, the source
+        model with the current `source_amps` / `source_phases`, the order, window, height,
+        bins and the theta offset; picklable. Refused with noise (its draws are this
+        process's generator's)."""
+        if self.noise > 0:
+            raise ValueError("a noisy MicSynth cannot be rebuilt elsewhere (its noise draws)")
+        model = RotorSourceModel(
+            offsets=np.asarray(self.model.offsets),
+            harmonics=np.asarray(self.model.harmonics),
+            amps=self.source_amps.detach().cpu().numpy().copy(),
+            phases=self.source_phases.detach().cpu().numpy().copy(),
+        )
+        return {
+            "room": self.room,
+            "source_model": model,
+            "order": self.order,
+            "window": self.window,
+            "height": self.height,
+            "energy_fraction": self.energy_fraction,
+            "bins": self.fixed_bins,
+            "theta_offset": self.theta_offset,
+        }
+
+    @classmethod
+    def from_spec(cls, spec: dict, device: str = "cpu", cache_bytes: int | None = None):
+        """The MicSynth of `spec()` on `device` (transfer path chosen for that device)."""
+        synth = cls(
+            spec["room"],
+            spec["source_model"],
+            spec["order"],
+            window=spec["window"],
+            device=device,
+            height=spec["height"],
+            energy_fraction=spec["energy_fraction"],
+            bins=spec["bins"],
+            cache_bytes=cache_bytes,
+        )
+        synth.set_theta_offset(spec["theta_offset"])
+        return synth
+
     def set_theta_offset(self, offset: np.ndarray | None) -> None:
         """Add `offset` (NROTOR, P) [rad, signed shaft angle] to the schedule's shaft angles
         of every later forward (None: none): the flown rotors' periodic deviation from the

@@ -389,7 +389,9 @@ def train_loop(
         f"({steps} steps/epoch), val {val_idx.numel()}, test {len(splits['test'])}"
         f"{step.describe()}"
     )
-    frozen_windows = FrozenWindows(synth, poses_t, dtype, window_cache_bytes())
+    frozen_windows = FrozenWindows(
+        synth, poses_t, dtype, window_cache_bytes(), fill=torch.cat([train_idx, val_idx]), log=say
+    )
     if cfg.flown_modulation and not hasattr(synth, "set_theta_offset"):
         raise ValueError("flown_modulation needs a signal source with set_theta_offset (MicSynth)")
     ripple_key = None

@@ -7,6 +7,7 @@ import numpy as np
 import torch
 
 from attacks.evaluate import SignalSource
+from dronesim.constants import P
 
 
 def split_indices(
@@ -93,13 +94,28 @@ class FrozenWindows:
     draws fresh noise each call and is never cached; neither is a grid past `max_bytes`.
     """
 
-    def __init__(self, synth, poses_t: torch.Tensor, dtype: torch.dtype, max_bytes: int):
+    def __init__(
+        self, synth, poses_t: torch.Tensor, dtype: torch.dtype, max_bytes: int,
+        fill: torch.Tensor | None = None, log=None,
+    ):  # fmt: skip
         self.synth, self.poses_t, self.dtype = synth, poses_t, dtype
         self.max_bytes = max_bytes
         self.enabled = not getattr(synth, "noise", 0.0)
         self._key: bytes | None = None
         self._store: dict[int, torch.Tensor] = {}
         self._bytes = 0
+        # Bulk mode (`attacks.window_store`): with DRONESIM_SYNTH_WORKERS >= 2 or
+        # DRONESIM_WINDOW_STORE set, the windows of the poses `fill` (the run's train and
+        # validation poses) are made at once for each A, one period per pose.
+        from attacks.window_store import store_dir, synth_workers
+
+        self.workers, self.store_dir = synth_workers(), store_dir()
+        bulk = self.workers > 1 or self.store_dir is not None
+        self.fill = fill if bulk and fill is not None else None
+        self.log = log
+        self._dense: torch.Tensor | None = None
+        self._row: torch.Tensor | None = None
+        self._window = 0
 
     def windows(self, idx: torch.Tensor, amplitudes: torch.Tensor) -> torch.Tensor:
         """(B, nmic, window) windows of poses_t[idx] for the frozen `amplitudes`."""
@@ -109,6 +125,15 @@ class FrozenWindows:
         key = a.cpu().numpy().tobytes()
         if key != self._key:
             self._key, self._store, self._bytes = key, {}, 0
+            self._dense = self._row = None
+            if self.fill is not None:
+                self._bulk_fill(a)
+        if self._dense is not None:
+            rows = self._row[idx.to(self._row.device)]
+            if bool((rows >= 0).all()):
+                w = self._dense[rows.to(self._dense.device)]
+                reps = -(-self._window // w.shape[-1])
+                return w.repeat(1, 1, reps)[..., : self._window]
         ids = idx.tolist()
         missing = [i for i in dict.fromkeys(ids) if i not in self._store]
         if missing:
@@ -125,3 +150,62 @@ class FrozenWindows:
     def clear(self) -> None:
         """Drop the stored windows (A is about to move: they would never be used again)."""
         self._key, self._store, self._bytes = None, {}, 0
+        self._dense = self._row = None
+
+    def _bulk_fill(self, a: torch.Tensor) -> None:
+        """Make the windows of every pose in `fill` for A = a at once (`window_store`):
+        loaded from the store when its key is there, else synthesized (by the worker
+        processes when there are several and the source can be rebuilt in them) and saved.
+        One period per pose when the source's windows are that period tiled (checked on
+        the first pose), else the whole window."""
+        from attacks import window_store as ws
+
+        fill = torch.unique(self.fill.to(self.poses_t.device))
+        probe = self.synth(self.poses_t[fill[:1]], a).to(self.dtype)
+        self._window = probe.shape[-1]
+        periodic = self._window >= 2 * P and all(
+            torch.equal(probe[..., k : k + P], probe[..., :P].expand_as(probe[..., k : k + P]))
+            for k in range(P, self._window - P + 1, P)
+        )
+        keep = P if periodic else self._window
+        nbytes = fill.numel() * probe.shape[1] * keep * probe.element_size()
+        if nbytes > self.max_bytes:
+            if self.log:
+                self.log(
+                    f"window store: {fill.numel()} poses need {nbytes / 2**30:.2f} GiB, over "
+                    f"DRONESIM_WINDOW_CACHE_GB; synthesizing them as the batches come"
+                )
+            return
+        poses = self.poses_t[fill].detach().cpu().numpy()
+        amps = a.detach().cpu().numpy()
+        try:
+            spec = self.synth.spec()
+        except (AttributeError, ValueError):
+            spec = None  # not rebuildable elsewhere: synthesized here, not stored
+
+        def make() -> np.ndarray:
+            if spec is not None and self.workers > 1:
+                return ws.synthesize_parallel(
+                    spec, poses, amps, self.dtype, self.workers, keep, log=self.log
+                )
+            parts = []
+            for b in torch.split(fill, ws.CHUNK * 4):
+                with torch.no_grad():
+                    y = self.synth(self.poses_t[b], a)
+                parts.append(y[..., :keep].to(self.dtype).cpu().numpy())
+            return np.concatenate(parts)
+
+        if self.log:
+            self.log(f"window store: {fill.numel()} poses, {nbytes / 2**30:.2f} GiB")
+        if spec is None:
+            arr = make()
+        else:
+            key = ws.window_key(spec, poses, amps, self.dtype)
+            arr = ws.load_or_make(self.store_dir, key, make, log=self.log)
+        if arr.shape != (fill.numel(), probe.shape[1], keep):
+            raise ValueError(f"stored windows have shape {arr.shape}, expected "
+                             f"{(fill.numel(), probe.shape[1], keep)}")  # fmt: skip
+        dense = torch.from_numpy(np.ascontiguousarray(arr)).to(self.poses_t.device)
+        row = torch.full((self.poses_t.shape[0],), -1, dtype=torch.long, device=fill.device)
+        row[fill] = torch.arange(fill.numel(), device=fill.device)
+        self._dense, self._row = dense, row

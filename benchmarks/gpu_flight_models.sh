@@ -9,6 +9,10 @@
 #   BUDGET=380 bash benchmarks/gpu_flight_models.sh       # models + logs under $OUT
 #   TINY=1 DEVICE=cpu OUT=/tmp/fm bash benchmarks/gpu_flight_models.sh   # CPU dry run (minutes)
 #   ROOMS=apartment KINDS="ft g4x512x128" LR_DECAY=cosine LR=3e-4 EPOCHS=100 ...  # grown models
+#   ROOMS=apartment SP_POLY=0.1 DRONESIM_SYNTH_WORKERS=14 DRONESIM_WINDOW_STORE=/tmp/wstore \
+#     EVAL=0 UNIFORM=400 ...   # a denser grid: its windows made once by 14 CPU processes and
+#     kept on disk for the next call's --resume (attacks/window_store.py); then the fixes at
+#     400 uniform off-grid poses (benchmarks/offgrid.py --uniform) instead of the val split
 # With EXTRA="CMD", CMD runs in the background beside the trainings (e.g. the CUDA tests;
 # its output goes under $RUNS, into runs.tgz: a device call returns at most 8 files).
 set -u
@@ -25,6 +29,8 @@ KINDS=${KINDS:-"ft new"}
 TINY=${TINY:-0}
 LR_DECAY=${LR_DECAY:-none}   # cosine: set EPOCHS to what the budget reaches (the decay runs over them)
 LR=${LR:-}                   # the localizer's rate (default: the train CLI's)
+EVAL=${EVAL:-1}              # 0: no validation-split evaluation after training
+UNIFORM=${UNIFORM:-0}        # N > 0: fix errors at N uniform poses after training
 if [ "$TINY" = 1 ]; then
   SP_ROOM=0.5 SP_POLY=0.8 NORIENT=2 EPOCHS=3 WARMUP=2 BATCH=8 BUDGET=60
 else
@@ -57,9 +63,14 @@ one() {  # one ROOM KIND: train (fine-tune or from scratch), then the validation
       --norient "$NORIENT" --batch "$BATCH" --epochs "$EPOCHS" --balanced-modulation --limit-modulation \
       --lr-decay "$LR_DECAY" ${LR:+--lr-localizer "$LR"} \
       "${how[@]}" --device "$DEVICE" --time-budget "$BUDGET" \
-      --out "$d" "${resume[@]}" &&
+      --out "$d" "${resume[@]}" || return 1
+    if [ "$EVAL" = 1 ]; then
       "$PY" -m dronesim evaluate --model "$d/model.pt" --room "$room" --device "$DEVICE" \
         --split val --out "$d/val" --force
+    fi
+    if [ "$UNIFORM" -gt 0 ] && [ -f "$d/model.pt" ]; then
+      "$PY" -P -m benchmarks.offgrid --model "$d/model.pt" --uniform "$UNIFORM"
+    fi
   } >"$RUNS/$name.log" 2>&1
   echo "$name exit $?" >>"$RUNS/$name.log"
 }

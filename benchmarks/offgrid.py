@@ -9,6 +9,9 @@ the fix error in metres per offset.
 
 Run: PYTHONPATH=. python -m benchmarks.offgrid --model assets/models/room_small.pt \
         [--room room] [--n 24] [--offsets 0,0.05,0.1,0.125] [--seed 0]
+     PYTHONPATH=. python -m benchmarks.offgrid --model M --uniform 400
+        # N positions uniform over the room (the grid's clearance), one of 16 yaws each: the
+        # same poses for every model of the room whatever its grid (seeded by --seed alone)
 """
 
 import argparse
@@ -28,6 +31,12 @@ def main() -> None:
     ap.add_argument("--n", type=int, default=24, help="positions per offset")
     ap.add_argument("--offsets", default="0,0.05,0.1,0.125", help="offsets [m], comma-separated")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--uniform",
+        type=int,
+        default=0,
+        help="N > 0: N uniform positions over the room instead of the offsets",
+    )
     a = ap.parse_args()
     loc = attacks.load_localizer(a.model, room=a.room)
     meta = loc.meta
@@ -37,6 +46,15 @@ def main() -> None:
     synth = acoustics.MicSynth(room, acoustics.load_source_model(), meta.order, window=meta.window)
     rng = np.random.default_rng(a.seed)
     print(f"{a.model}: {room.name}, grid {meta.spacing} m x {meta.norient}, order {meta.order}")
+    if a.uniform > 0:
+        poses = uniform_poses(room, a.uniform, a.seed)
+        err = fix_errors(loc, synth, poses)
+        q = np.percentile(err, [50, 90])
+        print(
+            f"{a.uniform} uniform poses (seed {a.seed}): fix error RMS {np.sqrt((err**2).mean()):.3f}"
+            f" m, median {q[0]:.3f}, 90th percentile {q[1]:.3f}, max {err.max():.3f}"
+        )
+        return
     print("| offset from the grid [m] | n | fix error RMS [m] | max [m] |")
     print("|---|---|---|---|")
     for d in (float(x) for x in a.offsets.split(",")):
@@ -48,12 +66,36 @@ def main() -> None:
             # keep the ring (0.91 m radius) and the rotors inside the room
             if float(acoustics.room_sdf(room, p[:, :2])[0]) < -1.0:
                 poses.append(p[0])
-        pt = torch.tensor(np.array(poses), dtype=torch.float64)
+        err = fix_errors(loc, synth, np.array(poses))
+        print(f"| {d:.3f} | {len(err)} | {np.sqrt((err**2).mean()):.3f} | {err.max():.3f} |")
+
+
+def uniform_poses(room, n: int, seed: int) -> np.ndarray:
+    """n poses (x, y, yaw): positions uniform over the room's floor whose ring clearance is
+    the pose grid's (MIC_RADIUS + 0.1 m from every wall), yaws k·2π/16; from `seed` alone."""
+    from dronesim.constants import MIC_RADIUS
+
+    rng = np.random.default_rng([seed, 0x0FF6])
+    lo, hi = (np.asarray(b, dtype=np.float64) for b in room.bbox)
+    out = []
+    while len(out) < n:
+        xy = rng.uniform(lo, hi, size=(4 * n, 2))
+        xy = xy[acoustics.room_sdf(room, xy) <= -(MIC_RADIUS + 0.1)]
+        out.extend(xy[: n - len(out)])
+    yaw = rng.integers(0, 16, size=n) * (2 * np.pi / 16)
+    return np.column_stack([np.array(out), yaw])
+
+
+def fix_errors(loc, synth, poses: np.ndarray, batch: int = 64) -> np.ndarray:
+    """Fix error [m] of each pose's steady-state window (the schedule's angles)."""
+    errs = []
+    for i in range(0, len(poses), batch):
+        pt = torch.tensor(poses[i : i + batch], dtype=torch.float64)
         with torch.no_grad():
             w = synth(pt, loc.amplitudes.double()).float()
             xy = np.asarray(loc.locate(w, pt[:, 2].float()))
-        err = np.linalg.norm(xy - pt[:, :2].numpy(), axis=1)
-        print(f"| {d:.3f} | {len(err)} | {np.sqrt((err**2).mean()):.3f} | {err.max():.3f} |")
+        errs.append(np.linalg.norm(xy - pt[:, :2].numpy(), axis=1))
+    return np.concatenate(errs)
 
 
 if __name__ == "__main__":

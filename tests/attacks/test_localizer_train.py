@@ -430,6 +430,18 @@ def test_frozen_epochs_reuse_windows_without_changing_the_result(tmp_path, monke
     assert strip == [{k: v for k, v in r.items() if k != "epoch_s"} for r in direct.rows]
 
 
+def test_bulk_window_store_does_not_change_the_result(tmp_path, monkeypatch):
+    """With DRONESIM_WINDOW_STORE set the frozen epochs' windows are made at once
+    (`attacks.window_store`; the fixture cannot be rebuilt in a worker, so here, unsaved):
+    the run is bit-identical to the batch-by-batch store's."""
+    lazy = _train(tmp_path / "lazy", 2, modulation_warmup=1)
+    monkeypatch.setenv("DRONESIM_WINDOW_STORE", str(tmp_path / "store"))
+    bulk = _train(tmp_path / "bulk", 2, modulation_warmup=1)
+    assert torch.equal(lazy.amplitudes, bulk.amplitudes)
+    for k, v in lazy.model.state_dict().items():
+        assert torch.equal(v, bulk.model.state_dict()[k]), k
+
+
 def test_frozen_windows_synthesize_each_pose_once_and_match_the_source():
     poses = torch.as_tensor(_poses()[:12], dtype=torch.float64)
     calls = []
