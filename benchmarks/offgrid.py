@@ -52,7 +52,8 @@ def main() -> None:
         q = np.percentile(err, [50, 90])
         print(
             f"{a.uniform} uniform poses (seed {a.seed}): fix error RMS "
-            f"{np.sqrt((err**2).mean()):.3f} m, median {q[0]:.3f}, 90th percentile {q[1]:.3f}, max {err.max():.3f}"
+            f"{np.sqrt((err**2).mean()):.3f} m, median {q[0]:.3f}, "
+            f"90th percentile {q[1]:.3f}, max {err.max():.3f}"
         )
         return
     print("| offset from the grid [m] | n | fix error RMS [m] | max [m] |")
