@@ -110,6 +110,7 @@ def run(args: argparse.Namespace) -> int:
         extra={
             "room": room.name,
             "split": args.split,
+            "limit": args.limit,
             "zero_modulation": bool(args.zero_modulation),
             "phase_jitter": float(args.phase_jitter),
             "jitter_seed": int(args.jitter_seed) if args.phase_jitter > 0 else None,

@@ -18,7 +18,11 @@ EVAL_RTOL = 1e-4
 def test_shipped_model_reproduces_recorded_error(room, tmp_path):
     model = ASSETS_DIR / "models" / f"{room}_small.pt"
     recorded = json.loads((ASSETS_DIR / "models" / f"{room}_small_eval.json").read_text())
-    assert main(["evaluate", "--model", str(model), "--room", room, "--out", str(tmp_path)]) == 0
+    # a recorded "limit": the first N poses of the test split (the 0.1 m apartment grid's
+    # 3 712 would take minutes of CI; docs/localizer.md gives the whole split's figure)
+    limit = ["--limit", str(recorded["limit"])] if recorded.get("limit") else []
+    args = ["evaluate", "--model", str(model), "--room", room, "--out", str(tmp_path), *limit]
+    assert main(args) == 0
     got = json.loads((tmp_path / "summary.json").read_text())
     assert got["n"] == recorded["n"]
     assert got["rms_mean"] == pytest.approx(recorded["rms_mean"], rel=EVAL_RTOL)
