@@ -109,16 +109,35 @@ def synthesize_parallel(
     out: list[np.ndarray] = []
     t0 = time.perf_counter()
     ctx = multiprocessing.get_context("spawn")  # CUDA and Warp are not fork-safe
-    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
-                             initargs=(spec,)) as pool:  # fmt: skip
-        step = max(1, len(tasks) // 10)
-        for k, part in enumerate(pool.map(_synthesize_chunk, tasks)):
-            out.append(part)
-            if log and ((k + 1) % step == 0 or k + 1 == len(tasks)):
-                done = min((k + 1) * CHUNK, len(poses))
-                rate = done / max(time.perf_counter() - t0, 1e-9)
-                log(f"  windows {done}/{len(poses)} ({workers} workers, {rate:.0f}/s)")
+    # one thread per worker in every numeric library (read when they load, so set in the
+    # environment the workers are spawned with); the caller's settings come back after
+    saved = {k: os.environ.get(k) for k in _THREAD_VARS}
+    os.environ.update({k: "1" for k in _THREAD_VARS})
+    try:
+        pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
+                                   initargs=(spec,))  # fmt: skip
+        with pool:
+            for k, part in enumerate(pool.map(_synthesize_chunk, tasks)):
+                out.append(part)
+                _progress(log, k, len(tasks), len(poses), workers, t0)
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
     return np.concatenate(out) if out else np.zeros((0, 0, keep), dtype=np.float32)
+
+
+_THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
+
+
+def _progress(log, k: int, ntask: int, npose: int, workers: int, t0: float) -> None:
+    step = max(1, ntask // 10)
+    if log and ((k + 1) % step == 0 or k + 1 == ntask):
+        done = min((k + 1) * CHUNK, npose)
+        rate = done / max(time.perf_counter() - t0, 1e-9)
+        log(f"  windows {done}/{npose} ({workers} workers, {rate:.0f}/s)")
 
 
 def _alive(pid: int) -> bool:
