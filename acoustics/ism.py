@@ -472,19 +472,11 @@ def transfer_functions_images(
             extra_dim=(nchunk,),
         )
         return flat.numpy().view(np.complex128).reshape(S, M, F)
+    # Arbitrary bins (a flown window's): one sincos per image and bin, split over blocks of
+    # sources on the CPU like the uniform path (each (s, m, f) written by one thread).
     out = wp.zeros((S, M, F), dtype=wp.vec2d, device=device)
-    wp.launch(
-        _k._tf_general,
-        dim=(S, M, F),
-        inputs=[
-            im.order,
-            1.0 / c,
-            wp.array(freqs, dtype=wp.float64, device=device),
-            *_common_inputs(im, device),
-        ],
-        outputs=[out],
-        device=device,
-    )
+    head = [im.order, 1.0 / c, wp.array(freqs, dtype=wp.float64, device=device)]
+    _launch_by_source(_k._tf_general, im, head, [], out, 1, device, extra_dim=(F,))
     h = out.numpy()
     return h[..., 0] + 1j * h[..., 1]
 

@@ -88,15 +88,28 @@ class PoseSynth:
         return source_signals(theta, self.model, device=self.device)
 
     def _transfer(self, bins: np.ndarray) -> np.ndarray:
+        """H (S, M, len(bins)) at this pose. Computed on the aligned blocks of bins that the
+        missing ones touch (`MicSynth`'s canonical blocks, the pose's image set built once):
+        each block is a uniform grid, which the fast paths (NUFFT, phasor recurrence) take,
+        where the scattered bins of a flown window would take one sincos per image and bin
+        (in a neural field's order-26 image sum: 0.57 s against 0.025 s per bin on one CPU
+        core, docs/naf.md). A bin's value is then a function of the pose and its block, the
+        same as `MicSynth`'s."""
         from acoustics import propagate
+        from acoustics.synth_torch import TRANSFER_BLOCK, canonical_bins
 
         miss = bins[~self._have[bins]]
         if miss.size:
-            self._H[:, :, miss] = propagate.room_transfer(
-                self.room, self.src, self.mic, propagate.bin_freqs(miss), self.order,
-                device=self.device,
+            new = canonical_bins(miss)
+            blocks = np.split(new, np.flatnonzero(np.diff(new // TRANSFER_BLOCK)) + 1)
+            H = propagate.room_transfer_blocks(
+                self.room, self.src, self.mic, [propagate.bin_freqs(b) for b in blocks],
+                self.order, device=self.device,
             )  # fmt: skip
-            self._have[miss] = True
+            for blk, h in zip(blocks, H):
+                keep = blk <= P // 2  # the last block runs past Nyquist
+                self._H[:, :, blk[keep]] = h[..., keep]
+                self._have[blk[keep]] = True
         return self._H[:, :, bins]
 
     def __call__(

@@ -80,10 +80,12 @@ def test_cpu_thread_split_is_bit_identical(name, monkeypatch):
     mic = np.c_[rng.uniform(2.2, 4.5, (3, 2)), rng.uniform(0.5, 2.5, 3)]
     im = ism.build_images(room, src, mic, 4)
     f = 23.4375 * np.arange(1, 60)
+    f_any = 2.9296875 * np.array([3, 4, 9, 17, 18, 40, 41, 77, 300])  # a flown window's bins
     out = {}
     for n in ("1", "3"):
         monkeypatch.setenv("DRONESIM_CPU_THREADS", n)
         out[n] = [ism.transfer_functions_images(im, f, method=m) for m in ("nufft", "direct")]
+        out[n].append(ism.transfer_functions_images(im, f_any))  # the general path
     for a, b in zip(out["1"], out["3"], strict=True):
         assert np.array_equal(a, b)
     monkeypatch.setenv("DRONESIM_CPU_THREADS", "zero")

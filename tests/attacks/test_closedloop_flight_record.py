@@ -91,3 +91,29 @@ def test_recorder_refuses_bad_input(setting):
     rec = FlightRecorder(room, load_schedule("none"), POSE)
     with pytest.raises(ValueError, match="shift"):
         rec(P)
+
+
+@pytest.mark.parametrize("name", ["room", "apartment"])
+def test_pose_synth_blocks_equal_the_direct_sum_and_do_not_depend_on_the_request(name):
+    """PoseSynth computes a flown window's scattered bins on whole aligned blocks (the fast
+    uniform-grid paths); each bin equals the direct image sum at that frequency alone to the
+    NUFFT's accuracy (1e-11 of max|H|, `acoustics.ism.NUFFT_TOL`; 1e-9 here), and its value
+    is the same whichever other bins were asked for first (bit for bit)."""
+    from acoustics import propagate
+    from acoustics.rooms import load_room
+    from attacks.flight_record import PoseSynth
+
+    room = load_room(name)
+    pose = (2.5, 2.5, 0.3) if name == "room" else (5.0, 3.0, 0.3)
+    bins = np.array([5, 6, 77, 300, 301, 1000, 2047, 2048])
+    one = PoseSynth(room, pose, 1)
+    h = one._transfer(bins)
+    freq = propagate.bin_freqs(bins)
+    ref = np.stack(
+        [propagate.room_transfer(room, one.src, one.mic, freq[i : i + 1], 1)[..., 0]
+         for i in range(bins.size)], axis=-1,
+    )  # fmt: skip
+    np.testing.assert_allclose(h, ref, rtol=0, atol=1e-9 * np.abs(ref).max())
+    other = PoseSynth(room, pose, 1)
+    other._transfer(np.array([3, 290, 1500]))  # other bins of the same blocks first
+    assert np.array_equal(other._transfer(bins), h)
