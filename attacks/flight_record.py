@@ -101,15 +101,15 @@ class PoseSynth:
         miss = bins[~self._have[bins]]
         if miss.size:
             new = canonical_bins(miss)
+            new = new[new <= P // 2]  # the last block runs past Nyquist (a field refuses it)
             blocks = np.split(new, np.flatnonzero(np.diff(new // TRANSFER_BLOCK)) + 1)
             H = propagate.room_transfer_blocks(
                 self.room, self.src, self.mic, [propagate.bin_freqs(b) for b in blocks],
                 self.order, device=self.device,
             )  # fmt: skip
             for blk, h in zip(blocks, H):
-                keep = blk <= P // 2  # the last block runs past Nyquist
-                self._H[:, :, blk[keep]] = h[..., keep]
-                self._have[blk[keep]] = True
+                self._H[:, :, blk] = h
+                self._have[blk] = True
         return self._H[:, :, bins]
 
     def __call__(

@@ -93,7 +93,7 @@ def test_recorder_refuses_bad_input(setting):
         rec(P)
 
 
-@pytest.mark.parametrize("name", ["room", "apartment"])
+@pytest.mark.parametrize("name", ["room", "apartment", "field"])
 def test_pose_synth_blocks_equal_the_direct_sum_and_do_not_depend_on_the_request(name):
     """PoseSynth computes a flown window's scattered bins on whole aligned blocks (the fast
     uniform-grid paths); each bin equals the direct image sum at that frequency alone to the
@@ -103,9 +103,11 @@ def test_pose_synth_blocks_equal_the_direct_sum_and_do_not_depend_on_the_request
     from acoustics.rooms import load_room
     from attacks.flight_record import PoseSynth
 
-    room = load_room(name)
-    pose = (2.5, 2.5, 0.3) if name == "room" else (5.0, 3.0, 0.3)
-    bins = np.array([5, 6, 77, 300, 301, 1000, 2047, 2048])
+    from assets import ASSETS_DIR
+
+    room = load_room(f"naf:{ASSETS_DIR / 'naf' / 'room.pt'}" if name == "field" else name)
+    pose = (5.0, 3.0, 0.3) if name == "apartment" else (2.5, 2.5, 0.3)
+    bins = np.array([5, 6, 77, 300, 301, 1000, 2047, 2048])  # to Nyquist (a field's last bin)
     one = PoseSynth(room, pose, 1)
     h = one._transfer(bins)
     freq = propagate.bin_freqs(bins)
