@@ -101,9 +101,8 @@ def test_pose_synth_blocks_equal_the_direct_sum_and_do_not_depend_on_the_request
     is the same whichever other bins were asked for first (bit for bit)."""
     from acoustics import propagate
     from acoustics.rooms import load_room
-    from attacks.flight_record import PoseSynth
-
     from assets import ASSETS_DIR
+    from attacks.flight_record import PoseSynth
 
     room = load_room(f"naf:{ASSETS_DIR / 'naf' / 'room.pt'}" if name == "field" else name)
     pose = (5.0, 3.0, 0.3) if name == "apartment" else (2.5, 2.5, 0.3)
