@@ -37,6 +37,7 @@ import numpy as np
 import torch
 
 from dronesim.constants import P
+from dronesim.outputs import process_alive
 
 STORE_VERSION = 1
 """Bumped when what a stored window means changes (the key includes it)."""
@@ -140,16 +141,6 @@ def _progress(log, k: int, ntask: int, npose: int, workers: int, t0: float) -> N
         log(f"  windows {done}/{npose} ({workers} workers, {rate:.0f}/s)")
 
 
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
 def load_or_make(
     directory: Path | None, key: str, make: Callable[[], np.ndarray],
     log: Callable[[str], None] | None = None,
@@ -176,7 +167,7 @@ def load_or_make(
                 holder = int(lock.read_text() or "0")
             except (OSError, ValueError):
                 holder = 0
-            if holder and not _alive(holder):
+            if holder and not process_alive(holder):
                 lock.unlink(missing_ok=True)  # its maker died: take over
                 continue
             if log and not waited:

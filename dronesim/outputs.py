@@ -36,7 +36,8 @@ MARKER = ".dronesim-job.json"
 """File in a results directory naming the job that wrote it."""
 
 
-def _alive(pid: int) -> bool:
+def process_alive(pid: int) -> bool:
+    """Whether process `pid` (> 0) exists on this machine."""
     if pid <= 0:
         return False
     try:
@@ -62,11 +63,11 @@ def clean_stale(out: Path) -> list[Path]:
     parent = out.parent
     if parent.is_dir():
         for p in parent.glob(f".{out.name}.tmp-*"):
-            if not _alive(_pid_suffix(p.name)):
+            if not process_alive(_pid_suffix(p.name)):
                 shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
                 removed.append(p)
         for p in parent.glob(f".{out.name}.old-*"):
-            if not _alive(_pid_suffix(p.name)):
+            if not process_alive(_pid_suffix(p.name)):
                 shutil.rmtree(p, ignore_errors=True)
                 removed.append(p)
     if out.is_dir():
@@ -88,7 +89,7 @@ def _lock(out: Path, option: str) -> Iterator[None]:
                 pid = int(lock.read_text().strip() or -1)
             except (OSError, ValueError):
                 pid = -1
-            if _alive(pid) and pid != os.getpid():
+            if process_alive(pid) and pid != os.getpid():
                 raise UserError(
                     f"{option} {out} is in use by a running job (pid {pid}; lock {lock})"
                 ) from None
