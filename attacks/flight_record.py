@@ -94,7 +94,7 @@ class PoseSynth:
         where the scattered bins of a flown window would take one sincos per image and bin
         (in a neural field's order-26 image sum: 0.57 s against 0.025 s per bin on one CPU
         core, docs/naf.md). A bin's value is then a function of the pose and its block, the
-        same as `MicSynth`'s."""
+        same as `MicSynth`'s (whose last block, unlike this one, runs past Nyquist)."""
         from acoustics import propagate
         from acoustics.synth_torch import TRANSFER_BLOCK, canonical_bins
 
