@@ -28,6 +28,11 @@ def main() -> None:
     ap.add_argument("--run", required=True, help="a `dronesim fly --sensor acoustic` directory")
     ap.add_argument("--model", required=True)
     ap.add_argument("--room", required=True)
+    ap.add_argument(
+        "--periods", action="store_true",
+        help="also: each window's three periods heard from the drone's three logged "
+        "positions (the motion within a window alone, still level and on the schedule)",
+    )  # fmt: skip
     a = ap.parse_args()
     from acoustics.rooms import load_room
     from attacks import load_localizer
@@ -60,6 +65,38 @@ def main() -> None:
         f"static at the same positions and yaws RMS {rms(e_static):.3f} m, max "
         f"{e_static.max():.3f} m; correlation {np.corrcoef(e_fly, e_static)[0, 1]:.2f}"
     )
+    if a.periods:
+        from dronesim.constants import FS, P
+
+        t_mid = np.array([f["t_mid"] for f in s["fixes"]])
+        parts = []
+        for k in (-1, 0, 1):  # the window's periods, centred on t_mid
+            t = t_mid + k * P / FS
+            xy = np.c_[
+                np.interp(t, log["t"], log["pos"][:, 0]), np.interp(t, log["t"], log["pos"][:, 1])
+            ]
+            pk = torch.tensor(np.c_[xy, np.interp(t, log["t"], np.unwrap(yaw_log))])
+            with torch.no_grad():
+                parts.append(src(pk, ck["amplitudes"].double())[..., :P])
+        w3 = torch.cat(parts, dim=-1)
+        with torch.no_grad():
+            pred3 = np.asarray(loc.locate(w3.float(), poses[:, 2].float()))[:, :2]
+        e3 = np.linalg.norm(pred3 - truth, axis=1)
+        print(
+            f"  at rest but heard from the window's three positions: RMS {rms(e3):.3f} m, max "
+            f"{e3.max():.3f} m; correlation with the flown {np.corrcoef(e_fly, e3)[0, 1]:.2f}"
+        )
+        # the same windows localized from their last period tiled (one position heard),
+        # against the position of that period
+        w1 = parts[2].repeat(1, 1, 3)
+        with torch.no_grad():
+            pred1 = np.asarray(loc.locate(w1.float(), poses[:, 2].float()))[:, :2]
+        t3 = t_mid + P / FS
+        truth3 = np.c_[
+            np.interp(t3, log["t"], log["pos"][:, 0]), np.interp(t3, log["t"], log["pos"][:, 1])
+        ]
+        e1 = np.linalg.norm(pred1 - truth3, axis=1)
+        print(f"  the last period alone, tiled: RMS {rms(e1):.3f} m, max {e1.max():.3f} m")
 
 
 if __name__ == "__main__":
