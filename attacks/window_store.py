@@ -4,8 +4,8 @@ and on disk so that a resumed run (a later call on the same machine) loads them.
 Why. While A is frozen a pose's window is a pure function of the pose (`FrozenWindows`),
 so a run synthesizes each pose once, in its first epoch. In a polygon room that first
 epoch is the run's cost: the per-pose image trees and their non-uniform FFTs run on the
-CPU (16 windows/s on one core of the 2-core VM at order 1 in `apartment`; ~70/s in one
-process beside an H100), and a 0.1 m apartment grid has 37 104 poses
+CPU (10-16 windows/s on one core of the 2-core VM at order 1 in `apartment`, the
+shipped model's A / A = 0; ~70/s in one process beside an H100), and a 0.1 m apartment grid has 37 104 poses
 (docs/localizer.md, "A denser apartment grid"). Two things cut it:
 - `DRONESIM_SYNTH_WORKERS=N` (N ≥ 2): the windows of the poses a run will use are
   synthesized up front by N spawned processes, each a single-threaded CPU `MicSynth`
