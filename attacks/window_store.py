@@ -5,8 +5,9 @@ Why. While A is frozen a pose's window is a pure function of the pose (`FrozenWi
 so a run synthesizes each pose once, in its first epoch. In a polygon room that first
 epoch is the run's cost: the per-pose image trees and their non-uniform FFTs run on the
 CPU (10-16 windows/s on one core of the 2-core VM at order 1 in `apartment`, the
-shipped model's A / A = 0; ~70/s in one process beside an H100), and a 0.1 m apartment grid has 37 104 poses
-(docs/localizer.md, "A denser apartment grid"). Two things cut it:
+shipped model's A / A = 0; ~70/s in one process beside an H100), and a 0.1 m apartment
+grid has 37 104 poses (docs/localizer.md, "Shipped model: `apartment_small.pt` of the
+fourteenth session"). Two things cut it:
 - `DRONESIM_SYNTH_WORKERS=N` (N ≥ 2): the windows of the poses a run will use are
   synthesized up front by N spawned processes, each a single-threaded CPU `MicSynth`
   rebuilt from the run's (`MicSynth.spec`: room, source model, order, bins, theta offset);
