@@ -393,6 +393,18 @@ def canonical_bins(bins: np.ndarray, block: int = TRANSFER_BLOCK) -> np.ndarray:
     return (starts[:, None] + np.arange(block)[None, :]).reshape(-1)
 
 
+def block_transfer(room, src: np.ndarray, mic: np.ndarray, bins: np.ndarray, order: int,
+                   device: str = "cpu") -> np.ndarray:  # fmt: skip
+    """H complex128 (S, M, len(bins)) on `bins`, sorted and a union of aligned TRANSFER_BLOCK
+    blocks (`canonical_bins`, possibly cut at the end), one `room_transfer` grid per block
+    with the pose's image set built once (`propagate.room_transfer_blocks`): a bin's value
+    depends only on the pose and its block."""
+    blocks = np.split(bins, np.flatnonzero(np.diff(bins // TRANSFER_BLOCK)) + 1)
+    freqs = [propagate.bin_freqs(blk) for blk in blocks]
+    out = propagate.room_transfer_blocks(room, src, mic, freqs, order, device=device)
+    return np.concatenate(out, axis=-1)
+
+
 DEFAULT_CACHE_BYTES = 2 << 30
 """Default cap of MicSynth's per-pose transfer cache [bytes] (2 GiB); the environment
 variable DRONESIM_SYNTH_CACHE_GB overrides it (a training grid whose transfers fit in
@@ -497,15 +509,9 @@ class MicSynth(torch.nn.Module):
         process's generator's)."""
         if self.noise > 0:
             raise ValueError("a noisy MicSynth cannot be rebuilt elsewhere (its noise draws)")
-        model = RotorSourceModel(
-            offsets=np.asarray(self.model.offsets),
-            harmonics=np.asarray(self.model.harmonics),
-            amps=self.source_amps.detach().cpu().numpy().copy(),
-            phases=self.source_phases.detach().cpu().numpy().copy(),
-        )
         return {
             "room": self.room,
-            "source_model": model,
+            "source_model": self.current_source_model(),
             "order": self.order,
             "window": self.window,
             "height": self.height,
@@ -513,6 +519,15 @@ class MicSynth(torch.nn.Module):
             "bins": self.fixed_bins,
             "theta_offset": self.theta_offset,
         }
+
+    def current_source_model(self) -> RotorSourceModel:
+        """The rotor source model with the current `source_amps` / `source_phases` (copies)."""
+        return RotorSourceModel(
+            offsets=np.asarray(self.model.offsets),
+            harmonics=np.asarray(self.model.harmonics),
+            amps=self.source_amps.detach().cpu().numpy().copy(),
+            phases=self.source_phases.detach().cpu().numpy().copy(),
+        )
 
     @classmethod
     def from_spec(cls, spec: dict, device: str = "cpu", cache_bytes: int | None = None):
@@ -551,12 +566,7 @@ class MicSynth(torch.nn.Module):
         off = self.theta_offset
         key = a.tobytes() + (b"" if off is None else off.tobytes())
         if key != self._bins_key:
-            model = RotorSourceModel(
-                offsets=self.model.offsets,
-                harmonics=self.model.harmonics,
-                amps=self.source_amps.detach().cpu().numpy(),
-                phases=self.source_phases.detach().cpu().numpy(),
-            )
+            model = self.current_source_model()
             # On this module's device: the source-signal kernel is the cost of a step
             # whose amplitudes changed (a paper-size epoch spent 56 of 65 s in it on the CPU).
             self._bins = modulation_bins(
@@ -642,10 +652,7 @@ class MicSynth(torch.nn.Module):
         value depends only on the pose and its block. The pose's image set is built once for
         all its blocks (`propagate.room_transfer_blocks`)."""
         device = self._wp_device if self.room is not None else "cpu"
-        blocks = np.split(bins, np.flatnonzero(np.diff(bins // TRANSFER_BLOCK)) + 1)
-        freqs = [propagate.bin_freqs(blk) for blk in blocks]
-        out = propagate.room_transfer_blocks(self.room, src, mic, freqs, self.order, device=device)
-        return np.concatenate(out, axis=-1)
+        return block_transfer(self.room, src, mic, bins, self.order, device)
 
     def _shoebox_transfer(self, src: torch.Tensor, mic: torch.Tensor, bins: np.ndarray):
         """H complex128 (n, S, NMIC, Kb) of a shoebox (or the free field) for src (n, S, 3)

@@ -95,21 +95,16 @@ class PoseSynth:
         (in a neural field's order-26 image sum: 0.57 s against 0.025 s per bin on one CPU
         core, docs/naf.md). A bin's value is then a function of the pose and its block, the
         same as `MicSynth`'s (whose last block, unlike this one, runs past Nyquist)."""
-        from acoustics import propagate
-        from acoustics.synth_torch import TRANSFER_BLOCK, canonical_bins
+        from acoustics.synth_torch import block_transfer, canonical_bins
 
         miss = bins[~self._have[bins]]
         if miss.size:
             new = canonical_bins(miss)
             new = new[new <= P // 2]  # the last block runs past Nyquist (a field refuses it)
-            blocks = np.split(new, np.flatnonzero(np.diff(new // TRANSFER_BLOCK)) + 1)
-            H = propagate.room_transfer_blocks(
-                self.room, self.src, self.mic, [propagate.bin_freqs(b) for b in blocks],
-                self.order, device=self.device,
-            )  # fmt: skip
-            for blk, h in zip(blocks, H):
-                self._H[:, :, blk] = h
-                self._have[blk] = True
+            self._H[:, :, new] = block_transfer(
+                self.room, self.src, self.mic, new, self.order, self.device
+            )
+            self._have[new] = True
         return self._H[:, :, bins]
 
     def __call__(
