@@ -68,6 +68,18 @@ SYNTH_CLEARANCE = 0.02
 """Clearance [m] of the microphone ring from the walls where the self-sound model is
 synthesized at a position estimate (`WindowLocalizer.synthesis_point`)."""
 
+FUSE_WINDOWS = 4
+"""Windows per fix (`WindowLocalizer.fuse`): fix k is the mean of windows k − 3 .. k's own
+fixes, each carried to window k's instant by the drone's displacement between them (its
+inertial dead reckoning: the perfect IMU the estimator also has, `dronesim.controller.
+AlphaBetaEstimator`). Why: one window's error is a rough function of the position it was
+heard from (docs/closed-loop.md, "Fifteenth session": consecutive windows' errors correlate
+0.50 / 0.32 / 0.21 at lags 1 / 2 / 3 on the apartment tour), so windows heard from other
+positions average it down (measured on the fourteenth session's apartment tour, offline:
+0.184 m RMS for one window, 0.158 / 0.142 / 0.131 for 2 / 3 / 4); in hover the windows are
+heard from one position and the fix is nearly the single window's. 1: each window alone
+(every figure before the fifteenth session)."""
+
 CLOCK_MARGIN_S = 0.2
 """Extra flight [s] past an acoustic episode's duration, so that its last window on the
 drone's clock (which lags real time by χ̄/Ω: 4 ms after 8 s in hover) can end."""
@@ -216,6 +228,9 @@ class WindowLocalizer:
     per recording from the last `race`."""
     noise: float = 0.0
     """noise: white microphone noise of the flown defense's recordings, × their clean std."""
+    fuse: int = FUSE_WINDOWS
+    """fuse: windows per fix in `fly_acoustic` (`FUSE_WINDOWS`; 1: each window alone). The
+    flown defense's fixes (one per race) are not fused."""
     info: list = field(default_factory=list)
     """info: per-window diagnostics (dicts) of the fixes computed."""
 
@@ -230,6 +245,8 @@ class WindowLocalizer:
             raise ValueError(f"race_gap must be None or an int >= 0, got {self.race_gap!r}")
         if not (np.isfinite(self.noise) and self.noise >= 0):
             raise ValueError(f"noise must be finite and >= 0, got {self.noise}")
+        if type(self.fuse) not in (int, np.int64) or self.fuse < 1:
+            raise ValueError(f"fuse must be an int >= 1 (windows per fix), got {self.fuse!r}")
         if self.defense in ("fast", "paper") and self.attack is None:
             raise ValueError("a defense needs an attack (--attack DIR)")
         if self.synthesis not in ("per-period", "last-period"):
@@ -521,7 +538,7 @@ def fly_acoustic(
     )  # fmt: skip
     nsub = int(round(1.0 / (cfg.dt * cfg.control_rate)))
     ep = Episode([spec], cfg)
-    fixes, runs = [], []
+    fixes, runs, heard = [], [], []  # heard: (t_mid, window fix) of the windows so far
     contact, i_wall = None, 0
     sched_angles = np.empty((NROTOR, 0))  # commanded_shaft_angles on k / FS, k < its length
 
@@ -587,11 +604,15 @@ def fly_acoustic(
                 extra = commanded_shaft_angles(sched, np.arange(m, n) / FS)
                 sched_angles = np.concatenate([sched_angles, extra], axis=1)
             ref = {"theta_ref": sched_angles[:, :n]}
-        xy, info = localizer.fix(theta, s0, poses, starts, **ref)
+        xy_w, info = localizer.fix(theta, s0, poses, starts, **ref)
         info["clock_start"] = k * WINDOW
         t_mid = _real_time(log, s0 + WINDOW / 2, on_clock)
         z = float(np.interp(t_mid, log.t, log.pos[:, 2]))
         truth = np.array([np.interp(t_mid, log.t, log.pos[:, i]) for i in range(2)])
+        heard.append((t_mid, xy_w))
+        xy = fuse_fixes(heard[-localizer.fuse :], log)
+        info.update(window_fix=xy_w.tolist(), window_error_m=float(np.linalg.norm(xy_w - truth)),
+                    fused_windows=min(len(heard), localizer.fuse))  # fmt: skip
         # The steady-state model (and the delineation) needs the drone's sound periodic:
         # how far the rotor phases moved against the schedule over the window's last period.
         sd = log.schedule_deviation_samples()
@@ -628,6 +649,22 @@ def fly_acoustic(
     return ClosedLoopResult(log, fixes, diff, wall_contact=contact)
 
 
+def fuse_fixes(heard, log) -> np.ndarray:
+    """The fix at the last of `heard` = [(t_mid [s], window fix (x, y) [m]), ...]: the mean
+    of the window fixes, each moved by the drone's displacement from its instant to the
+    last's (`FUSE_WINDOWS`). The displacement is the log's (what a perfect IMU integrates);
+    one window: its own fix exactly."""
+    t_last = heard[-1][0]
+    if len(heard) == 1:
+        return np.asarray(heard[-1][1], dtype=np.float64)
+    here = np.array([np.interp(t_last, log.t, log.pos[:, i]) for i in range(2)])
+    out = np.zeros(2)
+    for t, xy in heard:
+        then = np.array([np.interp(t, log.t, log.pos[:, i]) for i in range(2)])
+        out += np.asarray(xy, dtype=np.float64) + (here - then)
+    return out / len(heard)
+
+
 def compare(result: ClosedLoopResult, reference, bbox, target_m=None) -> dict:
     """Flown path against the same episode on the ground-truth sensor (`reference` log)."""
     a, r = result.log.pos, reference.pos
@@ -646,6 +683,7 @@ def compare(result: ClosedLoopResult, reference, bbox, target_m=None) -> dict:
         "fix_error_rms_m": float(np.sqrt(np.mean(err**2))) if err.size else None,
         "fix_error_max_m": float(err.max()) if err.size else None,
         "fix_scaled_rms": float(np.sqrt(np.mean(np.square(sc)))) if err.size else None,
+        **_window_errors(result.fixes),
         "nfix": len(result.fixes),
         "rerun_prefix_max_diff_m": result.prefix_max_diff,
         "wall_contact": result.wall_contact,
@@ -672,6 +710,16 @@ def compare(result: ClosedLoopResult, reference, bbox, target_m=None) -> dict:
     if rel:
         out["sigma_error_rel_max"] = float(max(rel))
     return out
+
+
+def _window_errors(fixes) -> dict:
+    """RMS and max of the single windows' errors where the fixes are fused (`FUSE_WINDOWS`)."""
+    w = np.array([f["window_error_m"] for f in fixes if "window_error_m" in f])
+    if not w.size:
+        return {}
+    return {"window_fix_error_rms_m": float(np.sqrt(np.mean(w**2))),
+            "window_fix_error_max_m": float(w.max()),
+            "fused_windows": int(max(f["fused_windows"] for f in fixes))}  # fmt: skip
 
 
 def fixes_vs(result: ClosedLoopResult, other: ClosedLoopResult) -> float | None:

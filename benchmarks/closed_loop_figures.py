@@ -4,7 +4,8 @@ Flies, with `dronesim fly --sensor acoustic`, a hover and a waypoint tour on the
 angles (the default) and with `--rotor-angles commanded` (the paper's assumption), and,
 given an attack directory, the mirror-target drag without and with the fast defense; then
 prints one markdown table from the runs' summary.json files (fix error RMS and max, rotor
-deviation from the schedule, deviation from the truth-sensor path). Each run's directory
+deviation from the schedule, deviation from the truth-sensor path; with fused fixes, the
+single windows' error too). Each run's directory
 (summary.json, trajectory plot) is kept under --out; a run whose summary exists is not
 flown again (delete it to re-fly); the table lists every run found under --out.
 
@@ -56,8 +57,12 @@ def row(name: str, s: dict) -> list[str]:
                 for f, g in zip(r["fixes"], s["acoustic"]["fixes"])
             ]
             vs = f"{(sum(d) / len(d)) ** 0.5:.4f}"
+        single = "-"
+        if "window_fix_error_rms_m" in r:
+            single = f"{r['window_fix_error_rms_m']:.3f} / {r['window_fix_error_max_m']:.3f}"
         rows.append(
             f"| {name} {key} | {r['fix_error_rms_m']:.3f} | {r['fix_error_max_m']:.3f} | "
+            f"{single} | "
             f"{min(dev[0]):.2f}-{max(dev[0]):.2f} / {max(dev[1]):.2f} | "
             f"{r['max_deviation_m']:.3f} | {extra} | {vs} |"
         )
@@ -84,10 +89,11 @@ def main() -> None:
     table = [
         f"model {a.model}, room {a.room}; extra fly arguments: {' '.join(a.extra) or '-'}",
         "",
-        "| run | fix error RMS [m] | max [m] | rotor deviation RMS / max [samples] | "
+        "| run | fix error RMS [m] | max [m] | single windows' RMS / max [m] | "
+        "rotor deviation RMS / max [samples] | "
         "max deviation from truth-sensor path [m] | pulled toward drag target [m] | "
         "fixes vs the clean run's, RMS [m] |",
-        "|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|",
     ]
     todo = runs(a)
     only = set(a.only.split(",")) if a.only else set(todo)

@@ -64,6 +64,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "moves within its races: docs/closed-loop.md)",
     )  # fmt: skip
     parser.add_argument(
+        "--fuse", type=int, default=None, metavar="N",
+        help="acoustic: windows per fix, each carried to the last by the drone's inertial "
+        "displacement (default: attacks.closed_loop.FUSE_WINDOWS, 4; 1: each window alone; "
+        "the flown defense's own fixes are one per race, not fused)",
+    )  # fmt: skip
+    parser.add_argument(
         "--race-noise", type=float, default=0.01,
         help="--defense flown: white microphone noise of its recordings, x their clean std",
     )  # fmt: skip
@@ -287,6 +293,8 @@ def _run_acoustic(args: argparse.Namespace) -> int:
         raise CLIError("--sensor acoustic needs --model CKPT (a localizer checkpoint)")
     if args.defense in ("paper", "fast") and not args.attack:
         raise CLIError(f"--defense {args.defense} needs --attack DIR")
+    if args.fuse is not None and args.fuse < 1:
+        raise CLIError(f"--fuse must be >= 1 window per fix, got {args.fuse}")
     if args.defense == "flown":
         if args.race < 6:
             raise CLIError(
@@ -300,6 +308,7 @@ def _run_acoustic(args: argparse.Namespace) -> int:
             raise CLIError("--defense flown flies its shifts: it needs --rotor-angles flown")
     from attacks.checkpoint import load_checkpoint, read_checkpoint  # lazy: torch
     from attacks.closed_loop import (
+        FUSE_WINDOWS,
         RACE_GAP,
         WINDOW_S,
         WindowLocalizer,
@@ -379,6 +388,7 @@ def _run_acoustic(args: argparse.Namespace) -> int:
         yaw=args.yaw, seed=args.seed, config=cfg,
     )  # fmt: skip
     race_gap = None if args.race_sliding else (RACE_GAP if args.race_gap is None else args.race_gap)
+    fuse = FUSE_WINDOWS if args.fuse is None else args.fuse
     variants = [("acoustic", None, None)]
     if args.defense == "flown":  # its like-for-like clean run: the same race, no speaker
         variants.append(("clean + flown defense", None, "flown"))
@@ -393,7 +403,7 @@ def _run_acoustic(args: argparse.Namespace) -> int:
         loc = WindowLocalizer(room, model, bbox, order, attack=at, defense=dfn,
                               synthesis=args.synthesis, compensate=compensate, race=args.race,
                               race_key=args.race_key, race_gap=race_gap,
-                              noise=args.race_noise)  # fmt: skip
+                              noise=args.race_noise, fuse=fuse)  # fmt: skip
         if dfn == "flown":
             from attacks.closed_loop_race import fly_race
 
@@ -423,7 +433,7 @@ def _run_acoustic(args: argparse.Namespace) -> int:
         "phase_tilt_rate": cfg.phase_tilt_rate,
         "schedule": sched.to_dict(), "attack": args.attack, "defense": args.defense,
         "race": args.race, "race_key": args.race_key, "race_noise": args.race_noise,
-        "race_gap": race_gap,
+        "race_gap": race_gap, "fuse": fuse,
         "fix_latency": args.fix_latency, "synthesis": args.synthesis,
         "ramp_windows": args.ramp_windows, "window_timing": args.window_timing,
         "rotor_angles": args.rotor_angles, "drag_target": args.drag_target,
@@ -453,6 +463,10 @@ def _run_acoustic(args: argparse.Namespace) -> int:
         if s["fix_error_rms_m"] is not None:
             rms, mx = s["fix_error_rms_m"], s["fix_error_max_m"]
             fixes = f"fix error RMS {rms:.4f} m (max {mx:.4f} m)"
+            if s.get("fused_windows", 1) > 1:
+                w_rms, w_max = s["window_fix_error_rms_m"], s["window_fix_error_max_m"]
+                fixes += (f" fused over {s['fused_windows']} windows; single windows "
+                          f"{w_rms:.4f} m (max {w_max:.4f} m)")  # fmt: skip
         print(
             f"{name}: position RMS vs truth-sensor path {s['position_rms_vs_reference_m']:.4f} m, "
             f"max deviation {s['max_deviation_m']:.4f} m, {fixes}, rotor phase "

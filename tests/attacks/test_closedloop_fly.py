@@ -195,6 +195,48 @@ def test_bad_input(room):
         WindowLocalizer(room, m, bbox_of(room), ORDER, defense="fast")
     with pytest.raises(ValueError, match="window"):
         fly_acoustic(WindowLocalizer(room, m, bbox_of(room), ORDER), "none", 0.5, START)
+    for bad in (0, -1, 1.5, True, "2"):
+        with pytest.raises(ValueError, match="fuse"):
+            WindowLocalizer(room, m, bbox_of(room), ORDER, fuse=bad)
+
+
+def test_fused_fixes_are_the_window_fixes_carried_by_the_flown_displacement(room):
+    """A localizer that says "0.3 m east of the start" whatever it hears drags the drone
+    west, so the windows are heard from different positions: fix k is the mean over windows
+    max(0, k - F + 1) .. k of (their fix + the logged displacement from their mid-time to
+    window k's), computed here by hand from the log; F = 1 leaves each window's own fix."""
+    fake = np.array([START[0] + 0.3, START[1]])
+    T = 5 * WINDOW / 12000
+    for fuse in (3, 1):
+        loc = WindowLocalizer(room, constant_localizer(room, fake), bbox_of(room), ORDER,
+                              fuse=fuse)  # fmt: skip
+        res = fly_acoustic(loc, "none", T, START)
+        log = res.log
+
+        def at(t, log=log):
+            return np.array([np.interp(t, log.t, log.pos[:, i]) for i in range(2)])
+
+        ts = [f["t_mid"] for f in res.fixes]
+        assert len(ts) == 5
+        for k, f in enumerate(res.fixes):
+            np.testing.assert_allclose(f["window_fix"], fake, atol=1e-5)  # float32 output
+            m = range(max(0, k - fuse + 1), k + 1)
+            want = np.mean([np.asarray(res.fixes[j]["window_fix"]) + at(ts[k]) - at(ts[j])
+                            for j in m], axis=0)  # fmt: skip
+            np.testing.assert_allclose(f["fix"], want, rtol=0, atol=1e-12)
+            assert f["fused_windows"] == len(m)
+            assert f["error_m"] == pytest.approx(np.linalg.norm(want - f["truth"]), abs=1e-12)
+            assert f["window_error_m"] == pytest.approx(
+                np.linalg.norm(np.asarray(f["window_fix"]) - f["truth"]), abs=1e-12
+            )
+        if fuse == 1:
+            assert all(f["fix"] == f["window_fix"] for f in res.fixes)
+        else:  # the drone moved west between windows: the fused fixes are west of the fake
+            assert res.fixes[-1]["fix"][0] < fake[0] - 0.01
+        c = compare(res, run_episode("none", duration=T, start=START), bbox_of(room))
+        w = np.array([f["window_error_m"] for f in res.fixes])
+        assert c["window_fix_error_rms_m"] == pytest.approx(np.sqrt(np.mean(w**2)))
+        assert c["fused_windows"] == min(fuse, 5)
 
 
 def _checkpoint(room, path):
@@ -248,6 +290,8 @@ def test_cli_acoustic_attack_defense(room, tmp_path):
     assert main(["fly", "--sensor", "acoustic", "--model", str(ck), "--duration", "2.048",
                  "--drag-target", "1,2", "--out", str(out)]) == 2  # fmt: skip  # no attack
     assert main(argv[:-4] + ["--drag-target", "1,x", "--out", str(out)]) == 2
+    assert main(argv[:-2] + ["--fuse", "0", "--out", str(out)]) == 2
+    assert s["config"]["fuse"] == 4 and s["acoustic"]["fixes"][0]["fused_windows"] == 1
 
 
 def test_encoder_window_start_follows_the_rotors_mean_drift():
