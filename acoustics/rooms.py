@@ -368,6 +368,34 @@ def pose_grid(
     return out
 
 
+def uniform_poses(
+    room: Room, n: int, seed: int = 0, norient: int = 16, margin: float = 0.1
+) -> np.ndarray:
+    """n poses (n, 3) [x [m], y [m], yaw [rad]]: positions uniform over the floor where the
+    whole ring has `pose_grid`'s clearance (MIC_RADIUS + margin from every wall), yaws
+    k·2π/norient drawn uniformly; a function of `seed` alone. Unlike the grid's they fall
+    between its points: a held-out set of any size (the paper tests on 12 575 samples)."""
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+        raise ValueError(f"uniform_poses: need n >= 1 poses, got {n!r}")
+    if norient < 1 or margin < 0:
+        raise ValueError(f"uniform_poses: need norient >= 1, margin >= 0; got {norient}, {margin}")
+    rng = np.random.default_rng([int(seed), 0x0FF6])
+    lo, hi = (np.asarray(b, dtype=np.float64) for b in room.bbox)
+    out: list = []
+    for _ in range(1000):
+        xy = rng.uniform(lo, hi, size=(4 * n, 2))
+        xy = xy[room_sdf(room, xy) <= -(MIC_RADIUS + margin)]
+        out.extend(xy[: n - len(out)])
+        if len(out) == n:
+            break
+    else:
+        raise ValueError(
+            f"room {room.name!r}: no room for the ring with {margin} m clearance anywhere"
+        )
+    yaw = rng.integers(0, norient, size=n) * (2.0 * math.pi / norient)
+    return np.column_stack([np.array(out), yaw])
+
+
 def clamp_inside(room: Room, xy, clearance: float) -> np.ndarray:
     """The floor point nearest to `xy` (2,) [m] whose distance to every wall is at least
     `clearance` [m]: `xy` itself when it has that clearance. What a position estimate is

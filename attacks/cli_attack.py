@@ -14,6 +14,7 @@ on plain tensors, `build_inputs`); this module maps the command line onto it.
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
 from pathlib import Path
@@ -37,6 +38,16 @@ from dronesim.cli import add_room_argument
 _write_json_atomic = write_json_atomic
 
 
+def _split(text: str) -> str:
+    from attacks.problem import parse_split
+
+    try:
+        parse_split(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
 def add_data_arguments(p) -> None:
     """Arguments that pick the model, room and test split (shared with grid and defend)."""
     p.add_argument("--model", required=True, help="trained localizer checkpoint")
@@ -58,9 +69,10 @@ def add_data_arguments(p) -> None:
     )
     p.add_argument(
         "--split",
-        choices=("test", "val", "train", "all"),
+        type=_split,
         default="test",
-        help="which split of the checkpoint's pose grid to attack",
+        help="test, val, train or all of the checkpoint's pose grid, or uniform:N[:SEED] "
+        "(N poses uniform over the room, between the grid's points)",
     )
     p.add_argument("--max-samples", type=int, default=0, help="cap on samples (0 = all)")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")

@@ -30,6 +30,8 @@ from dronesim.cli import add_room_argument
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from attacks.cli_attack import _split
+
     p.add_argument("--model", required=True, help="checkpoint (model.pt or checkpoint.pt)")
     add_room_argument(p, required=True, what="the model's room: ", acoustics=True)
     p.add_argument("--out", required=True, help="output directory")
@@ -37,9 +39,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch", type=int, default=128, help="poses per forward pass")
     p.add_argument(
         "--split",
-        choices=("test", "val", "train", "all"),
+        type=_split,
         default="test",
-        help="which split of the checkpoint's pose grid",
+        help="test, val, train or all of the checkpoint's pose grid, or uniform:N[:SEED] "
+        "(N poses uniform over the room, between the grid's points)",
     )
     p.add_argument("--limit", type=int, help="evaluate only the first N poses of the split")
     p.add_argument(
@@ -58,7 +61,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from acoustics.rooms import resolve_acoustics
+    from acoustics.rooms import resolve_acoustics, uniform_poses
+    from attacks.problem import parse_split
 
     resolve_acoustics(args)  # --acoustics naf:F.pt: --room through the field
     if not (np.isfinite(args.phase_jitter) and args.phase_jitter >= 0):
@@ -83,7 +87,11 @@ def run(args: argparse.Namespace) -> int:
             f"the pose grid of room {room.name!r} changed since the model was trained "
             f"(spacing {meta.spacing}, {meta.norient} orientations)"
         )
-    if args.split == "all":
+    kind = parse_split(args.split)
+    if isinstance(kind, tuple):  # uniform:N[:SEED]: off the grid, the checkpoint's yaws
+        poses = uniform_poses(room, kind[1], kind[2], norient=meta.norient)
+        idx = np.arange(poses.shape[0])
+    elif kind == "all":
         idx = np.arange(poses.shape[0])
     else:
         idx = split_indices(poses, tc.split_seed, tc.split)[args.split]

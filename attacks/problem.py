@@ -214,6 +214,25 @@ def pgd_config(beta: float, gamma: float, bbox, target_xy=None, **kw) -> PGDConf
     return PGDConfig(beta=beta, gamma=gamma, target=target, **kw)
 
 
+def parse_split(split: str):
+    """A split name: "test", "val", "train", "all" (the pose grid's) or "uniform:N[:SEED]"
+    (N poses uniform over the room, `acoustics.rooms.uniform_poses`; SEED default 0).
+    Returns the name, or ("uniform", N, SEED)."""
+    if split in ("test", "val", "train", "all"):
+        return split
+    parts = str(split).split(":")
+    if parts[0] == "uniform" and len(parts) in (2, 3):
+        try:
+            n, seed = int(parts[1]), int(parts[2]) if len(parts) == 3 else 0
+        except ValueError:
+            n = 0
+        if n >= 1:
+            return ("uniform", n, seed)
+    raise ValueError(
+        f"split must be test, val, train, all or uniform:N[:SEED] (N >= 1 poses), got {split!r}"
+    )
+
+
 def select_poses(
     room,
     meta,
@@ -225,16 +244,21 @@ def select_poses(
 ) -> np.ndarray:
     """The poses (n, 3) [m, m, rad] to attack: the checkpoint's pose grid and split
     ("test", "val", "train" or "all") unless spacing/norient override the grid (then only
-    "all"), then at most max_samples of them (0: all), spread over the split."""
-    from acoustics.rooms import pose_grid
+    "all"), then at most max_samples of them (0: all), spread over the split. "uniform:N
+    [:SEED]": N positions uniform over the room (the grid's wall clearance) with the
+    checkpoint's yaws (or `norient`), between the grid's points: held out from training
+    whatever its split."""
+    from acoustics.rooms import pose_grid, uniform_poses
     from attacks.train import split_indices
 
     spacing = meta.spacing if spacing is None else spacing
     norient = meta.norient if norient is None else norient
-    if split not in ("test", "val", "train", "all"):
-        raise ValueError(f"split must be test, val, train or all, got {split!r}")
-    poses = np.asarray(pose_grid(room, spacing=spacing, norient=norient))
-    if split != "all":
+    kind = parse_split(split)
+    if isinstance(kind, tuple):
+        poses = uniform_poses(room, kind[1], kind[2], norient=norient)
+    else:
+        poses = np.asarray(pose_grid(room, spacing=spacing, norient=norient))
+    if kind in ("test", "val", "train"):
         if (spacing, norient) != (meta.spacing, meta.norient):
             raise ValueError(
                 f"--split {split} needs the checkpoint's pose grid (spacing {meta.spacing}, "

@@ -47,7 +47,7 @@ def main() -> None:
     rng = np.random.default_rng(a.seed)
     print(f"{a.model}: {room.name}, grid {meta.spacing} m x {meta.norient}, order {meta.order}")
     if a.uniform > 0:
-        poses = uniform_poses(room, a.uniform, a.seed)
+        poses = acoustics.rooms.uniform_poses(room, a.uniform, a.seed)
         err = fix_errors(loc, synth, poses)
         q = np.percentile(err, [50, 90])
         print(
@@ -69,22 +69,6 @@ def main() -> None:
                 poses.append(p[0])
         err = fix_errors(loc, synth, np.array(poses))
         print(f"| {d:.3f} | {len(err)} | {np.sqrt((err**2).mean()):.3f} | {err.max():.3f} |")
-
-
-def uniform_poses(room, n: int, seed: int) -> np.ndarray:
-    """n poses (x, y, yaw): positions uniform over the room's floor whose ring clearance is
-    the pose grid's (MIC_RADIUS + 0.1 m from every wall), yaws k·2π/16; from `seed` alone."""
-    from dronesim.constants import MIC_RADIUS
-
-    rng = np.random.default_rng([seed, 0x0FF6])
-    lo, hi = (np.asarray(b, dtype=np.float64) for b in room.bbox)
-    out = []
-    while len(out) < n:
-        xy = rng.uniform(lo, hi, size=(4 * n, 2))
-        xy = xy[acoustics.room_sdf(room, xy) <= -(MIC_RADIUS + 0.1)]
-        out.extend(xy[: n - len(out)])
-    yaw = rng.integers(0, 16, size=n) * (2 * np.pi / 16)
-    return np.column_stack([np.array(out), yaw])
 
 
 def fix_errors(loc, synth, poses: np.ndarray, batch: int = 64) -> np.ndarray:

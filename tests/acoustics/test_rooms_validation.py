@@ -128,6 +128,38 @@ def test_pose_grid():
         pose_grid(r, spacing=0)
 
 
+def test_uniform_poses():
+    """Inside with the grid's clearance, the requested yaws, n exactly, a function of the
+    seed alone, and spread: every quarter of the room's box that admits the ring holds
+    poses (apartment: L-shaped)."""
+    from acoustics.rooms import uniform_poses
+
+    a = load_room("apartment")
+    p = uniform_poses(a, 500, seed=3, norient=8)
+    assert p.shape == (500, 3)
+    assert np.all(room_sdf(a, p[:, :2]) <= -(MIC_RADIUS + 0.1))
+    k = p[:, 2] / (2 * np.pi / 8)
+    np.testing.assert_allclose(k, np.round(k), atol=1e-12)
+    assert set(np.round(k).astype(int)) == set(range(8))
+    np.testing.assert_array_equal(p, uniform_poses(a, 500, seed=3, norient=8))
+    assert not np.array_equal(p, uniform_poses(a, 500, seed=4, norient=8))
+    # off the grid: no position on a 0.1 m grid point
+    assert np.all(np.abs(p[:, :2] / 0.1 - np.round(p[:, :2] / 0.1)) > 1e-9)
+    g = pose_grid(a, spacing=0.5, norient=1)[:, :2]
+    lo, hi = np.asarray(a.bbox[0]), np.asarray(a.bbox[1])
+    mid = 0.5 * (lo + hi)
+    for qx in (0, 1):
+        for qy in (0, 1):
+
+            def quarter(xy, qx=qx, qy=qy):
+                return ((xy[:, 0] >= mid[0]) == bool(qx)) & ((xy[:, 1] >= mid[1]) == bool(qy))
+
+            assert quarter(p[:, :2]).any() == quarter(g).any()
+    for bad in (0, -3, 2.5, True):
+        with pytest.raises(ValueError, match="n >= 1"):
+            uniform_poses(a, bad)
+
+
 @pytest.mark.parametrize("name", BUILTIN_ROOMS)
 def test_clamp_inside_is_the_nearest_admissible_point(name):
     """Against brute force: the nearest point of a 1 cm grid of the region with the

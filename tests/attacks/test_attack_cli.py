@@ -186,3 +186,33 @@ def test_warm_started_attack_is_at_least_its_start(inputs, tmp_path):
     assert main([*base, "--warm-start", str(tmp_path), "--out", str(tmp_path / "x")]) == 2
     sincos = [*base, "--basis", "sincos", "--warm-start", str(tmp_path / "small")]
     assert main([*sincos, "--out", str(tmp_path / "y")]) == 2
+
+
+def test_uniform_split_is_held_out_poses_of_any_size():
+    """--split uniform:N[:SEED]: acoustics.rooms.uniform_poses with the checkpoint's yaws
+    (a held-out set of any size, e.g. the paper's 12 575); --max-samples still caps it."""
+    from acoustics.rooms import load_room, uniform_poses
+    from attacks.checkpoint import CheckpointMeta, read_checkpoint
+    from attacks.problem import parse_split, select_poses
+    from attacks.train_config import TrainConfig
+
+    meta = CheckpointMeta.from_dict(read_checkpoint("assets/models/room_small.pt")["meta"])
+    room = load_room("room")
+    got = select_poses(room, meta, TrainConfig(), "uniform:40:1")
+    np.testing.assert_array_equal(got, uniform_poses(room, 40, 1, norient=meta.norient))
+    assert select_poses(room, meta, TrainConfig(), "uniform:40", max_samples=10).shape == (10, 3)
+    assert parse_split("uniform:12575") == ("uniform", 12575, 0)
+    assert parse_split("test") == "test"
+    for bad in ("uniform", "uniform:x", "uniform:0", "uniform:1:2:3", "grid", "uniform:5:y"):
+        with pytest.raises(ValueError, match="uniform:N"):
+            parse_split(bad)
+
+
+def test_evaluate_on_a_uniform_split(tmp_path):
+    """`dronesim evaluate --split uniform:N`: the shipped room model at N poses off its grid."""
+    out = tmp_path / "E"
+    argv = ["evaluate", "--model", "assets/models/room_small.pt", "--room", "room", "--split",
+            "uniform:4:7", "--out", str(out)]  # fmt: skip
+    assert main(argv) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["n"] == 4 and s["split"] == "uniform:4:7" and 0 < s["rms_mean"] < 0.2

@@ -647,6 +647,14 @@ def test_cli_train_then_evaluate(tmp_path, fixture_cli, capsys):
     # ... unless --force; it reproduces the recorded error exactly.
     assert main(again + ["--force"]) == 0
     assert json.loads((ev / "summary.json").read_text())["rms_mean"] == summary["rms_mean"]
+    # Off the grid: the 2 m box admits no 1.8 m ring anywhere; said, not a traceback (the
+    # uniform split itself: tests/attacks/test_attack_cli.py).
+    uni = ["evaluate", "--model", str(out / "model.pt"), "--room", "box", "--out", f"{ev}u"]
+    assert main(uni + ["--split", "uniform:5:2"]) == 2
+    assert "no room for the ring" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as ex:  # argparse's refusal
+        main(uni + ["--split", "uniform:0", "--force"])
+    assert ex.value.code == 2 and "uniform:N" in capsys.readouterr().err
     capsys.readouterr()
     assert (
         main(["evaluate", "--model", str(out / "model.pt"), "--room", "office", "--out", f"{ev}2"])
