@@ -306,6 +306,19 @@ def _plot(results, path, betas, gammas, locations, noise0):
     plt.close(fig)
 
 
+def record_samples(out: Path, args, n: int) -> None:
+    """DIR/inputs.json: what the grid's samples are (the checkpoint's grid settings
+    resolved, the split, their count), beside the job's own arguments (`.dronesim-job.json`,
+    which refuses to resume another job into DIR)."""
+    out.mkdir(parents=True, exist_ok=True)
+    _write_json_atomic(out / "inputs.json", {
+        "model": str(Path(args.model).resolve()), "room": str(args.room), "order": args.order,
+        "spacing": args.spacing, "norient": args.norient, "split": args.split,
+        "max_samples": args.max_samples, "speaker_height": args.speaker_height,
+        "n_samples": int(n),
+    })  # fmt: skip
+
+
 def run(args) -> int:
     from acoustics.rooms import resolve_acoustics
 
@@ -322,6 +335,7 @@ def run(args) -> int:
     inputs = load_inputs(args)
     check_target(args.target, inputs, args.speaker_height)
     out = Path(args.out)
+    record_samples(out, args, len(inputs.clean))
     # The paper's recovered table: the defense is applied to the attack found without it
     # (attackers that know the defense are `dronesim defend --knowing`).
     recover = paper_defense_map if args.defend else None

@@ -216,3 +216,15 @@ def test_evaluate_on_a_uniform_split(tmp_path):
     assert main(argv) == 0
     s = json.loads((out / "summary.json").read_text())
     assert s["n"] == 4 and s["split"] == "uniform:4:7" and 0 < s["rms_mean"] < 0.2
+
+
+def test_attack_grid_on_a_uniform_split_records_its_samples(tmp_path):
+    out = tmp_path / "G"
+    argv = ["attack-grid", "--model", "assets/models/room_small.pt", "--room", "room",
+            "--split", "uniform:4", "--betas", "1", "--gammas", "2", "--locations", "fixed",
+            "--iterations", "1", "--out", str(out)]  # fmt: skip
+    assert main(argv) == 0
+    rec = json.loads((out / "inputs.json").read_text())
+    assert rec["split"] == "uniform:4" and rec["n_samples"] == 4 and rec["order"] == 1
+    cell = json.loads(next((out / "cells").glob("*.json")).read_text())
+    assert cell["n_samples"] == 4
