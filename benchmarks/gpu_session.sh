@@ -5,7 +5,9 @@
 #   PART=1 bash benchmarks/gpu_session.sh  # synthesis (room order 6, apartment), PGD fp32/tf32/bf16
 #   PART=2 bash benchmarks/gpu_session.sh  # CUDA tests, trained-model precision check, CPU PGD, step
 #   PART=3 bash benchmarks/gpu_session.sh  # paper-size training alone on the GPU: epoch times
-#     (EPOCHS=80 TRAIN_BUDGET=300 by default; rerun to --resume; evaluates when finished)
+#     (EPOCHS=80 TRAIN_BUDGET=300 by default; rerun to --resume; evaluates when finished);
+#     STUDY_MODEL=CKPT adds the paper's grid on it (STUDY_SPLIT=uniform:12575: the paper's
+#     sample count, off the training grid; STUDY_BATCH, STUDY_BUDGET; rerun to resume)
 #   PART=9 bash benchmarks/gpu_session.sh  # the ninth session's call: PGD front end, tf32
 #   bash benchmarks/gpu_session.sh         # all parts in one go (no per-call limit)
 # Results: $OUT/NAME.txt per run (+ JSON), $OUT/summary-partN.md. SKIP="a b" leaves runs out.
@@ -21,6 +23,9 @@ TINY=${TINY:-0}
 SKIP=${SKIP:-}  # names of runs to leave out (e.g. SKIP=pgd when an earlier call made it)
 RUNS=${RUNS:-/tmp/runs}
 STUDY_MODEL=${STUDY_MODEL:-}  # a paper-size checkpoint: also run the paper-scale grid (part 3)
+STUDY_SPLIT=${STUDY_SPLIT:-test}  # its samples: the model's test split, or uniform:12575 (the paper's count)
+STUDY_BATCH=${STUDY_BATCH:-1024}
+STUDY_OUT=${STUDY_OUT:-study}  # its directory under $RUNS (resumable)
 if [ "$TINY" = 1 ]; then  # every piece, tiny: the CPU dry run
   N=16 PGD_BATCH=8 CHECK_IT=2 SYN_BATCH=2 SYN_NBATCH=1 SYN_ORDER=1 APT_BATCH=2 CPU_N=8
   CPU_BATCH=8 PC_ARGS=(--max-samples 4 --iterations 2 --order 1 --betas 1 --gammas 2)
@@ -119,9 +124,10 @@ if part 3; then
   # the paper's study on a paper-size model, resumable across calls (exit 75: rerun)
   if [ -n "$STUDY_MODEL" ]; then
     run study 540 "$PY" -m dronesim attack-grid --model "$STUDY_MODEL" --room room \
-      --device "$DEVICE" --defend --noise-table --precision bf16 --batch-size 1024 \
-      --time-budget "$STUDY_BUDGET" --compare-paper "${GRID_ARGS[@]}" --out "$RUNS/study"
-    cp "$RUNS/study/"{grid.md,grid.csv,paper_compare.md,status.json} "$OUT/" 2>/dev/null
+      --device "$DEVICE" --defend --noise-table --precision bf16 --batch-size "$STUDY_BATCH" \
+      --split "$STUDY_SPLIT" --time-budget "$STUDY_BUDGET" --compare-paper "${GRID_ARGS[@]}" \
+      --out "$RUNS/$STUDY_OUT"
+    cp "$RUNS/$STUDY_OUT/"{grid.md,grid.csv,paper_compare.md,status.json,inputs.json} "$OUT/" 2>/dev/null
   fi
 fi
 echo "wrote $SUMMARY"
