@@ -65,7 +65,9 @@ def position_grid(
 
 
 def _lattice_image(poses, errors):
-    """The per-position scaled RMS on the full lattice (NaN holes) and its extent."""
+    """The per-position scaled RMS on the full lattice (NaN holes) and its extent; poses
+    off any lattice (`--split uniform:N`) are binned into square cells holding ~4 positions
+    each (at least 5 cm), the per-cell RMS drawn."""
     xs, ys, grid = position_grid(poses, errors, reduce="rms")
     dx = float(np.min(np.diff(xs))) if xs.size > 1 else 1.0
     dy = float(np.min(np.diff(ys))) if ys.size > 1 else 1.0
@@ -73,10 +75,30 @@ def _lattice_image(poses, errors):
     # because missing cells stay NaN (transparent).
     xi = np.round((xs - xs[0]) / dx).astype(int)
     yi = np.round((ys - ys[0]) / dy).astype(int)
+    npos = int(np.isfinite(grid).sum())
+    if (yi[-1] + 1) * (xi[-1] + 1) > max(16 * npos, 4096):  # not a lattice: bin
+        return _binned_image(poses, errors, npos)
     full = np.full((yi[-1] + 1, xi[-1] + 1), np.nan)
     full[np.ix_(yi, xi)] = grid
     extent = (xs[0] - dx / 2, xs[-1] + dx / 2, ys[0] - dy / 2, ys[-1] + dy / 2)
     return full, extent
+
+
+def _binned_image(poses, errors, npos: int):
+    """Scaled RMS per square cell of side h (~4 positions a cell, h >= 5 cm), and extent."""
+    p = np.asarray(poses, dtype=np.float64)[:, :2]
+    lo, hi = p.min(axis=0), p.max(axis=0)
+    area = max(float(np.prod(hi - lo)), 1e-6)
+    h = max(0.05, float(np.sqrt(area / max(npos / 4.0, 1.0))))
+    n = np.maximum(np.ceil((hi - lo) / h).astype(int), 1)
+    ij = np.minimum(((p - lo) / h).astype(int), n - 1)
+    total = np.zeros((n[1], n[0]))
+    count = np.zeros((n[1], n[0]))
+    np.add.at(total, (ij[:, 1], ij[:, 0]), np.asarray(errors, dtype=np.float64) ** 2)
+    np.add.at(count, (ij[:, 1], ij[:, 0]), 1.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        img = np.sqrt(np.where(count > 0, total / count, np.nan))
+    return img, (lo[0], lo[0] + n[0] * h, lo[1], lo[1] + n[1] * h)
 
 
 def error_heatmap(

@@ -31,7 +31,7 @@ if [ "$TINY" = 1 ]; then  # every piece, tiny: the CPU dry run
   CPU_BATCH=8 PC_ARGS=(--max-samples 4 --iterations 2 --order 1 --betas 1 --gammas 2)
   TRAIN_ARGS=(--size small --spacing 0.5 --norient 2 --order 1 --epochs 2 --batch 8)
   STEP_ARGS=(--steps 1 --cpu-steps 1 --batch 4) GRID_ARGS=(--max-samples 4 --iterations 1 --order 1)
-  STUDY_BUDGET=60  # a few cells, then exit 75 (rerun resumes)
+  STUDY_BUDGET=${STUDY_BUDGET:-60}  # a few cells, then exit 75 (rerun resumes)
   LOCALIZER=small  # bf16 on a CPU without bf16 units: the paper size takes minutes a child
   T=4  # timeouts x4: the CPU is slow
 else
@@ -39,7 +39,7 @@ else
   CPU_N=64 CPU_BATCH=64 PC_ARGS=(--iterations 100)
   TRAIN_ARGS=(--size paper --spacing 0.1 --norient 16 --order 2 --epochs ${EPOCHS:-80} --lr-decay cosine)
   STEP_ARGS=(--steps 20 --cpu-steps 1) GRID_ARGS=()
-  LOCALIZER=paper STUDY_BUDGET=500
+  LOCALIZER=paper STUDY_BUDGET=${STUDY_BUDGET:-500}
   T=1
 fi
 mkdir -p "$OUT" "$RUNS"
