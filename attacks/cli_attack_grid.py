@@ -84,19 +84,24 @@ def add_arguments(p) -> None:
 
 
 def warm_start_for(cell: tuple, out: Path, targeted: bool = False) -> Path | None:
-    """The finished cell to start `cell`'s PGD from: same speaker mode, a budget inside this
-    one (β' ≤ β, γ' ≤ γ, not this cell), the same noise or none, the strongest such attack
+    """The finished cell to start `cell`'s PGD from: a budget inside this one (β' ≤ β,
+    γ' ≤ γ, not this cell), the same noise or none, the same speaker mode, or for an
+    optimized cell also a fixed one (budget equal included: the fixed speaker's solution,
+    at its location, is a feasible start of the location search); the strongest such attack
     (largest attacked RMS; smallest target RMS when targeted). Its solution is feasible
     here, so starting from it keeps the grid monotone in the budget (a random start at a
-    large budget can stall below what a smaller budget reached). None: a random start."""
+    large budget can stall below what a smaller budget reached) and the optimized speaker
+    at least as strong as the fixed one of its budget (measured without: 0.406 against
+    0.433 at β = 1, γ = 2 on 12 575 samples, docs/benchmarks.md). None: a random start."""
     loc, beta, gamma, noise = cell
     best, best_score = None, -math.inf
     for path in sorted((Path(out) / "cells").glob("*.json")):
         r = json.loads(path.read_text())
         c_loc, c_b, c_g, c_s = r["cell"]
-        if c_loc != loc or c_b > beta or c_g > gamma or c_s not in (noise, 0.0):
+        across = loc == "optimized" and c_loc == "fixed"
+        if (c_loc != loc and not across) or c_b > beta or c_g > gamma or c_s not in (noise, 0.0):
             continue
-        if (c_b, c_g, c_s) == (beta, gamma, noise):
+        if (c_b, c_g, c_s) == (beta, gamma, noise) and not across:
             continue
         score = -r["target_rms"] if targeted else r["attacked_rms"]
         run = Path(out) / "runs" / r["key"]

@@ -170,6 +170,13 @@ def test_warm_start_picks_the_strongest_cell_inside_the_budget(tmp_path):
     assert warm_start_for(("fixed", 0.5, 0.5, 0.1), tmp_path) == tmp_path / "runs" / cell_key(
         "fixed", 0.5, 0.5, 0.0
     )
+    # An optimized cell may start from a fixed one, of its own budget too (feasible there);
+    # a fixed cell never from an optimized one (its speaker moved).
+    got = warm_start_for(("optimized", 0.5, 0.5, 0.0), tmp_path)
+    assert got == tmp_path / "runs" / cell_key("optimized", 0.1, 0.5, 0.0)  # 0.95: strongest
+    got = warm_start_for(("optimized", 0.1, 0.5, 0.0), tmp_path)
+    assert got == tmp_path / "runs" / cell_key("fixed", 0.1, 0.5, 0.0)  # same budget, fixed
+    assert warm_start_for(("optimized", 0.1, 0.25, 0.0), tmp_path) is None
 
 
 def test_warm_started_attack_is_at_least_its_start(inputs, tmp_path):
