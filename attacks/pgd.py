@@ -149,9 +149,22 @@ def rms_error(pred: torch.Tensor, ref: torch.Tensor) -> float:
 
 
 def _noise(shape, sigma_abs: float, gen: torch.Generator, dtype, device):
+    """White noise of std sigma_abs, drawn from `gen` (a CPU generator: float64 there, the
+    reference) or, when `gen` lives on a CUDA device, there in `dtype` (a study's 12 575
+    windows take 0.4 G normal draws per iteration, seconds on the host: the noise cells of
+    the fifteenth session's study did not finish in 119 s)."""
     if sigma_abs == 0:
         return None
+    if gen.device.type != "cpu":
+        return sigma_abs * torch.randn(shape, generator=gen, dtype=dtype, device=gen.device)
     return (sigma_abs * torch.randn(shape, generator=gen, dtype=torch.float64)).to(dtype).to(device)
+
+
+def _generator(seed: int, device) -> torch.Generator:
+    """The noise generator: on the CUDA device the work runs on, else the CPU's."""
+    dev = torch.device(device)
+    gen = torch.Generator(device=dev) if dev.type == "cuda" else torch.Generator()
+    return gen.manual_seed(seed)
 
 
 def perturbations(
@@ -342,7 +355,7 @@ def universal_pgd(
     history = []
     it = 0
     for it in range(1, cfg.iterations + 1):
-        noise_gen = torch.Generator().manual_seed(cfg.seed + 7919 * it)
+        noise_gen = _generator(cfg.seed + 7919 * it, device)
         for p in params + [xy]:
             p.grad = None
         total = 0.0
@@ -441,7 +454,7 @@ def evaluate(
     values (scaled units) and per-sample errors ‖pred − truth‖ (N,) for heatmaps.
     """
     N, M, n = clean.shape
-    gen = torch.Generator().manual_seed(seed + 104729)
+    gen = _generator(seed + 104729, device)
     preds = {"clean": [], "attacked": [], "defended": []}
     for lo in range(0, N, batch_size):
         idx = torch.arange(lo, min(lo + batch_size, N))

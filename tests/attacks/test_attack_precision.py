@@ -203,3 +203,19 @@ def test_data_parallel_pgd_runs_the_localizer_at_the_precision():
             budget_scale(clean), cfg, SPEAKER, n_total=N_PGD, offset=0, sdf=box_sdf,
         )  # fmt: skip
         assert seen and all(s == expect for s in seen), prec
+
+
+def test_noise_is_drawn_on_the_cpu_unless_the_work_is_on_cuda():
+    """attacks.pgd._noise: the CPU reference draws float64 on the host; on CUDA the draw is
+    made there (std and seeding checked; the numbers differ from the CPU's)."""
+    from attacks.pgd import _generator, _noise
+
+    a = _noise((4, 8, 512), 0.5, _generator(3, "cpu"), torch.float32, "cpu")
+    b = _noise((4, 8, 512), 0.5, torch.Generator().manual_seed(3), torch.float32, "cpu")
+    assert torch.equal(a, b) and a.dtype == torch.float32
+    assert abs(float(a.std()) - 0.5) < 0.02
+    assert _noise((2, 2), 0.0, _generator(3, "cpu"), torch.float32, "cpu") is None
+    if torch.cuda.is_available():
+        c = _noise((4, 8, 512), 0.5, _generator(3, "cuda"), torch.float32, "cuda")
+        d = _noise((4, 8, 512), 0.5, _generator(3, "cuda"), torch.float32, "cuda")
+        assert c.is_cuda and torch.equal(c, d) and abs(float(c.std()) - 0.5) < 0.02
