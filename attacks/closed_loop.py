@@ -231,6 +231,11 @@ class WindowLocalizer:
     fuse: int = FUSE_WINDOWS
     """fuse: windows per fix in `fly_acoustic` (`FUSE_WINDOWS`; 1: each window alone). The
     flown defense's fixes (one per race) are not fused."""
+    fuse_velocity_noise: float = 0.0
+    """fuse_velocity_noise: σ_v [m/s] per axis of the velocity error with which the drone
+    integrates its displacement for the fusion (0: the perfect IMU): each fix draws one
+    δv ~ N(0, σ_v²) (seeded by the episode's seed and the window), and window m of its
+    span is moved by δv (t_k − t_m) off the true displacement."""
     info: list = field(default_factory=list)
     """info: per-window diagnostics (dicts) of the fixes computed."""
 
@@ -247,6 +252,10 @@ class WindowLocalizer:
             raise ValueError(f"noise must be finite and >= 0, got {self.noise}")
         if type(self.fuse) not in (int, np.int64) or self.fuse < 1:
             raise ValueError(f"fuse must be an int >= 1 (windows per fix), got {self.fuse!r}")
+        if not (np.isfinite(self.fuse_velocity_noise) and self.fuse_velocity_noise >= 0):
+            raise ValueError(
+                f"fuse_velocity_noise must be finite and >= 0 m/s, got {self.fuse_velocity_noise}"
+            )
         if self.defense in ("fast", "paper") and self.attack is None:
             raise ValueError("a defense needs an attack (--attack DIR)")
         if self.synthesis not in ("per-period", "last-period"):
@@ -610,7 +619,11 @@ def fly_acoustic(
         z = float(np.interp(t_mid, log.t, log.pos[:, 2]))
         truth = np.array([np.interp(t_mid, log.t, log.pos[:, i]) for i in range(2)])
         heard.append((t_mid, xy_w))
-        xy = fuse_fixes(heard[-localizer.fuse :], log)
+        dv = None
+        if localizer.fuse_velocity_noise > 0:
+            rng = np.random.default_rng([seed, k, 0xF05E])
+            dv = localizer.fuse_velocity_noise * rng.standard_normal(2)
+        xy = fuse_fixes(heard[-localizer.fuse :], log, dv)
         info.update(window_fix=xy_w.tolist(), window_error_m=float(np.linalg.norm(xy_w - truth)),
                     fused_windows=min(len(heard), localizer.fuse))  # fmt: skip
         # The steady-state model (and the delineation) needs the drone's sound periodic:
@@ -649,11 +662,12 @@ def fly_acoustic(
     return ClosedLoopResult(log, fixes, diff, wall_contact=contact)
 
 
-def fuse_fixes(heard, log) -> np.ndarray:
+def fuse_fixes(heard, log, dv=None) -> np.ndarray:
     """The fix at the last of `heard` = [(t_mid [s], window fix (x, y) [m]), ...]: the mean
     of the window fixes, each moved by the drone's displacement from its instant to the
-    last's (`FUSE_WINDOWS`). The displacement is the log's (what a perfect IMU integrates);
-    one window: its own fix exactly."""
+    last's (`FUSE_WINDOWS`). The displacement is the log's (what a perfect IMU integrates),
+    off by dv (t_last − t) when a velocity error dv [m/s] (2,) is given; one window: its own
+    fix exactly."""
     t_last = heard[-1][0]
     if len(heard) == 1:
         return np.asarray(heard[-1][1], dtype=np.float64)
@@ -662,6 +676,8 @@ def fuse_fixes(heard, log) -> np.ndarray:
     for t, xy in heard:
         then = np.array([np.interp(t, log.t, log.pos[:, i]) for i in range(2)])
         out += np.asarray(xy, dtype=np.float64) + (here - then)
+        if dv is not None:
+            out += np.asarray(dv, dtype=np.float64) * (t_last - t)
     return out / len(heard)
 
 

@@ -70,6 +70,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "the flown defense's own fixes are one per race, not fused)",
     )  # fmt: skip
     parser.add_argument(
+        "--fuse-velocity-noise", type=float, default=0.0, metavar="M_S",
+        help="acoustic: σ [m/s] of the velocity error with which the drone integrates its "
+        "displacement for --fuse (default 0: a perfect IMU)",
+    )  # fmt: skip
+    parser.add_argument(
         "--race-noise", type=float, default=0.01,
         help="--defense flown: white microphone noise of its recordings, x their clean std",
     )  # fmt: skip
@@ -295,6 +300,10 @@ def _run_acoustic(args: argparse.Namespace) -> int:
         raise CLIError(f"--defense {args.defense} needs --attack DIR")
     if args.fuse is not None and args.fuse < 1:
         raise CLIError(f"--fuse must be >= 1 window per fix, got {args.fuse}")
+    if not (np.isfinite(args.fuse_velocity_noise) and args.fuse_velocity_noise >= 0):
+        raise CLIError(
+            f"--fuse-velocity-noise must be finite and >= 0, got {args.fuse_velocity_noise}"
+        )
     if args.defense == "flown":
         if args.race < 6:
             raise CLIError(
@@ -403,7 +412,8 @@ def _run_acoustic(args: argparse.Namespace) -> int:
         loc = WindowLocalizer(room, model, bbox, order, attack=at, defense=dfn,
                               synthesis=args.synthesis, compensate=compensate, race=args.race,
                               race_key=args.race_key, race_gap=race_gap,
-                              noise=args.race_noise, fuse=fuse)  # fmt: skip
+                              noise=args.race_noise, fuse=fuse,
+                              fuse_velocity_noise=args.fuse_velocity_noise)  # fmt: skip
         if dfn == "flown":
             from attacks.closed_loop_race import fly_race
 
@@ -433,7 +443,7 @@ def _run_acoustic(args: argparse.Namespace) -> int:
         "phase_tilt_rate": cfg.phase_tilt_rate,
         "schedule": sched.to_dict(), "attack": args.attack, "defense": args.defense,
         "race": args.race, "race_key": args.race_key, "race_noise": args.race_noise,
-        "race_gap": race_gap, "fuse": fuse,
+        "race_gap": race_gap, "fuse": fuse, "fuse_velocity_noise": args.fuse_velocity_noise,
         "fix_latency": args.fix_latency, "synthesis": args.synthesis,
         "ramp_windows": args.ramp_windows, "window_timing": args.window_timing,
         "rotor_angles": args.rotor_angles, "drag_target": args.drag_target,

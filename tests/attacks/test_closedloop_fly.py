@@ -198,6 +198,9 @@ def test_bad_input(room):
     for bad in (0, -1, 1.5, True, "2"):
         with pytest.raises(ValueError, match="fuse"):
             WindowLocalizer(room, m, bbox_of(room), ORDER, fuse=bad)
+    for bad in (-0.1, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="fuse_velocity_noise"):
+            WindowLocalizer(room, m, bbox_of(room), ORDER, fuse_velocity_noise=bad)
 
 
 def test_fused_fixes_are_the_window_fixes_carried_by_the_flown_displacement(room):
@@ -207,9 +210,9 @@ def test_fused_fixes_are_the_window_fixes_carried_by_the_flown_displacement(room
     window k's), computed here by hand from the log; F = 1 leaves each window's own fix."""
     fake = np.array([START[0] + 0.3, START[1]])
     T = 5 * WINDOW / 12000
-    for fuse in (3, 1):
+    for fuse, sv in ((3, 0.0), (1, 0.0), (3, 0.05)):
         loc = WindowLocalizer(room, constant_localizer(room, fake), bbox_of(room), ORDER,
-                              fuse=fuse)  # fmt: skip
+                              fuse=fuse, fuse_velocity_noise=sv)  # fmt: skip
         res = fly_acoustic(loc, "none", T, START)
         log = res.log
 
@@ -221,8 +224,10 @@ def test_fused_fixes_are_the_window_fixes_carried_by_the_flown_displacement(room
         for k, f in enumerate(res.fixes):
             np.testing.assert_allclose(f["window_fix"], fake, atol=1e-5)  # float32 output
             m = range(max(0, k - fuse + 1), k + 1)
+            # with a velocity error: one draw per fix, window j moved by dv (t_k - t_j)
+            dv = sv * np.random.default_rng([0, f["window"], 0xF05E]).standard_normal(2)
             want = np.mean([np.asarray(res.fixes[j]["window_fix"]) + at(ts[k]) - at(ts[j])
-                            for j in m], axis=0)  # fmt: skip
+                            + dv * (ts[k] - ts[j]) for j in m], axis=0)  # fmt: skip
             np.testing.assert_allclose(f["fix"], want, rtol=0, atol=1e-12)
             assert f["fused_windows"] == len(m)
             assert f["error_m"] == pytest.approx(np.linalg.norm(want - f["truth"]), abs=1e-12)
@@ -231,7 +236,7 @@ def test_fused_fixes_are_the_window_fixes_carried_by_the_flown_displacement(room
             )
         if fuse == 1:
             assert all(f["fix"] == f["window_fix"] for f in res.fixes)
-        else:  # the drone moved west between windows: the fused fixes are west of the fake
+        elif sv == 0:  # the drone moved west between windows: the fused fixes are west of it
             assert res.fixes[-1]["fix"][0] < fake[0] - 0.01
         c = compare(res, run_episode("none", duration=T, start=START), bbox_of(room))
         w = np.array([f["window_error_m"] for f in res.fixes])
