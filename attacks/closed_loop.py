@@ -231,6 +231,11 @@ class WindowLocalizer:
     fuse: int = FUSE_WINDOWS
     """fuse: windows per fix in `fly_acoustic` (`FUSE_WINDOWS`; 1: each window alone). The
     flown defense's fixes (one per race) are not fused."""
+    period_fixes: bool = False
+    """period_fixes: localize each of a window's three periods alone (tiled to a window: no
+    seam between periods heard from different poses) and average the three fixes, each
+    carried to the middle period's pose by the drone's displacement (docs/closed-loop.md,
+    "Fifteenth session": the living-bay apartment tour). False: the window as heard."""
     fuse_velocity_noise: float = 0.0
     """fuse_velocity_noise: σ_v [m/s] per axis of the velocity error with which the drone
     integrates its displacement for the fusion (0: the perfect IMU): each fix draws one
@@ -314,6 +319,20 @@ class WindowLocalizer:
         sig = [self._sigma(poses[p], starts[p]) for p in self._periods()]
         return clean, np.tile(np.concatenate(sig, axis=-1), WINDOW // (P * len(sig)))
 
+    def _locate_window(self, x: np.ndarray, yaw: float, poses) -> tuple[np.ndarray, list]:
+        """`_locate` of the window x (8, WINDOW), or with `period_fixes` the mean of its
+        periods' fixes, each tiled, moved by poses[1] − poses[p] (the periods' mean poses)."""
+        if not self.period_fixes:
+            return self._locate(x, yaw)
+        reps = WINDOW // P
+        fixes = []
+        for p in range(reps):
+            xy_p, _ = self._locate(np.tile(x[:, p * P : (p + 1) * P], reps), yaw)
+            fixes.append(xy_p + (np.asarray(poses[1][:2]) - np.asarray(poses[p][:2])))
+        xy = np.mean(fixes, axis=0)
+        xmin, ymin, xmax, ymax = self.bbox
+        return xy, [(xy[0] - xmin) / (xmax - xmin), (xy[1] - ymin) / (ymax - ymin)]
+
     def _locate(self, x: np.ndarray, yaw: float) -> tuple[np.ndarray, list]:
         with torch.no_grad():
             u = self.model(torch.as_tensor(x[None], dtype=torch.float32), torch.tensor([yaw]))
@@ -375,7 +394,7 @@ class WindowLocalizer:
             x = clean + sig[:, :1]
             info.update(latency_cycles=float(P))
         yaw = float(np.mean(poses[:, 2]))
-        xy, u = self._locate(x, yaw)
+        xy, u = self._locate_window(x, yaw, poses)
         if self.compensate:
             at = self.synthesis_point(xy)
             est = np.array([[at[0], at[1], poses[p, 2]] for p in range(3)])
@@ -385,7 +404,7 @@ class WindowLocalizer:
                 fix_uncompensated=xy.tolist(),
                 compensation_rel=float(np.linalg.norm(comp) / np.linalg.norm(x)),
             )
-            xy, u = self._locate(x - comp, yaw)
+            xy, u = self._locate_window(x - comp, yaw, poses)
         info.update(fix=xy.tolist(), scaled=u)
         self.info.append(info)
         return xy, info

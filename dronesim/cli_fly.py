@@ -70,6 +70,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "the flown defense's own fixes are one per race, not fused)",
     )  # fmt: skip
     parser.add_argument(
+        "--period-fixes", action="store_true",
+        help="acoustic: localize each of a window's three periods alone (tiled) and average "
+        "them, carried by the drone's displacement (no seam between periods heard from "
+        "different poses)",
+    )  # fmt: skip
+    parser.add_argument(
         "--fuse-velocity-noise", type=float, default=0.0, metavar="M_S",
         help="acoustic: σ [m/s] of the velocity error with which the drone integrates its "
         "displacement for --fuse (default 0: a perfect IMU)",
@@ -413,7 +419,8 @@ def _run_acoustic(args: argparse.Namespace) -> int:
                               synthesis=args.synthesis, compensate=compensate, race=args.race,
                               race_key=args.race_key, race_gap=race_gap,
                               noise=args.race_noise, fuse=fuse,
-                              fuse_velocity_noise=args.fuse_velocity_noise)  # fmt: skip
+                              fuse_velocity_noise=args.fuse_velocity_noise,
+                              period_fixes=args.period_fixes)  # fmt: skip
         if dfn == "flown":
             from attacks.closed_loop_race import fly_race
 
@@ -444,6 +451,7 @@ def _run_acoustic(args: argparse.Namespace) -> int:
         "schedule": sched.to_dict(), "attack": args.attack, "defense": args.defense,
         "race": args.race, "race_key": args.race_key, "race_noise": args.race_noise,
         "race_gap": race_gap, "fuse": fuse, "fuse_velocity_noise": args.fuse_velocity_noise,
+        "period_fixes": args.period_fixes,
         "fix_latency": args.fix_latency, "synthesis": args.synthesis,
         "ramp_windows": args.ramp_windows, "window_timing": args.window_timing,
         "rotor_angles": args.rotor_angles, "drag_target": args.drag_target,

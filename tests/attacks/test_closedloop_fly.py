@@ -434,3 +434,31 @@ def test_rotor_compensation_refuses_windows_without_the_schedule(room):
         loc.fix(theta, 0, poses)
     with pytest.raises(ValueError, match="theta_ref of shape"):
         loc.fix(theta, 0, poses, theta_ref=theta[:, :WINDOW])
+
+
+def test_period_fixes_localize_each_period_tiled_and_carry_them(room):
+    """`period_fixes`: the mean of the three periods' fixes, each period tiled to a window,
+    each moved by the middle period's pose minus its own (by hand from `window_signals`
+    and `_locate`); a window heard from one pose on a periodic schedule is its own tiling,
+    so there the fix is the plain window's."""
+    from dronesim.constants import FS
+    from dronesim.schedule import SineSchedule, commanded_shaft_angles
+
+    torch.manual_seed(1)
+    model = Localizer(LocalizerConfig.small()).eval()
+    A = np.random.default_rng(2).normal(size=(4, 10))
+    sch = SineSchedule(0.3 * A / np.linalg.norm(A, axis=1, keepdims=True))
+    theta = commanded_shaft_angles(sch, np.arange(2 * WINDOW) / FS)
+    plain = WindowLocalizer(room, model, bbox_of(room), ORDER)
+    per = WindowLocalizer(room, model, bbox_of(room), ORDER, period_fixes=True)
+    still = np.array([[2.5, 2.5, 0.2]] * 3)
+    a, _ = plain.fix(theta, WINDOW, still)
+    b, _ = per.fix(theta, WINDOW, still)
+    np.testing.assert_allclose(b, a, atol=1e-6)  # float32 network, the same input
+    moving = still + np.array([[0.0, 0.0, 0.0], [0.04, 0.01, 0.0], [0.2, 0.1, 0.0]])
+    got, _ = per.fix(theta, WINDOW, moving)
+    x, _ = per.window_signals(theta, WINDOW, moving)
+    want = np.mean([per._locate(np.tile(x[:, p * P : (p + 1) * P], 3), 0.2)[0]
+                    + moving[1, :2] - moving[p, :2] for p in range(3)], axis=0)  # fmt: skip
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+    assert not np.allclose(got, plain.fix(theta, WINDOW, moving)[0], atol=1e-6)
