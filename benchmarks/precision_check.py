@@ -11,7 +11,9 @@ their relative difference from fp32 (goal: within 1 %), and the PGD seconds per 
 --reference-batch-size B adds a second fp32 grid whose PGD batches hold B samples instead of
 --batch-size: the same arithmetic summed in another order (float32 rounding alone). Its
 difference from fp32 is PGD's own floor: how far the found attack moves when nothing but the
-last bits of the gradient change; a precision cannot be held to less.
+last bits of the gradient change; a precision cannot be held to less. --reference-seeds
+S,... adds fp32 grids started from other random seeds: how far the found attack moves
+between two runs of the method itself.
 
 Each precision's grid is DIR/<precision>/ (resumable like any attack grid); DIR/check.json
 holds the table's rows.
@@ -39,10 +41,14 @@ def main(argv=None) -> int:
     ap.add_argument("--locations", default="fixed,optimized")
     ap.add_argument("--max-samples", default="0")
     ap.add_argument("--iterations", default="100")
+    ap.add_argument("--patience", default="5", help="PGD early stop (attack-grid's default 5)")
     ap.add_argument("--order", default=None)
     ap.add_argument("--batch-size", default="64")
     ap.add_argument("--reference-batch-size", default=None,
                     help="also fp32 at this PGD batch size (the rounding-only floor)")  # fmt: skip
+    ap.add_argument("--reference-seeds", default="",
+                    help="also fp32 at these PGD seeds, comma-separated (the spread of the "
+                    "method itself over random starts)")  # fmt: skip
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
     out = Path(args.out)
@@ -55,14 +61,23 @@ def main(argv=None) -> int:
         if args.reference_batch_size == args.batch_size:
             ap.error("--reference-batch-size must differ from --batch-size")
         runs[f"fp32-b{args.reference_batch_size}"] = ("fp32", args.reference_batch_size)
+    seeds = {}  # label -> PGD seed (default 0)
+    for sd in [v for v in args.reference_seeds.split(",") if v.strip()]:
+        if int(sd) == 0:
+            ap.error("--reference-seeds: seed 0 is the reference itself")
+        runs[f"fp32-s{int(sd)}"] = ("fp32", args.batch_size)
+        seeds[f"fp32-s{int(sd)}"] = int(sd)
     precs = list(runs)
     base = [
         "attack-grid", "--model", args.model, "--room", args.room, "--device", args.device,
         "--betas", args.betas, "--gammas", args.gammas, "--locations", args.locations,
         "--max-samples", args.max_samples, "--iterations", args.iterations, "--defend",
+        "--patience", args.patience,
     ] + (["--order", args.order] if args.order else [])  # fmt: skip
     for p, (prec, batch) in runs.items():
-        rc = dronesim(base + ["--batch-size", batch, "--precision", prec, "--out", str(out / p)])
+        seed = ["--seed", str(seeds[p])] if p in seeds else []
+        rc = dronesim(base + ["--batch-size", batch, "--precision", prec, *seed,
+                              "--out", str(out / p)])  # fmt: skip
         if rc != 0:
             print(f"precision_check: attack-grid --precision {p} exited {rc}", file=sys.stderr)
             return rc
