@@ -20,22 +20,26 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 
 
 def refuse(fixes, nwin: int, sigma_v: float, rng) -> np.ndarray:
     """Fused fix errors [m] (K,) of a run's fixes (dicts with window_fix, truth, t_mid) over
-    `nwin` windows, each span's displacement off by a velocity error ~ N(0, sigma_v²) per axis."""
-    w = np.array([f.get("window_fix", f["fix"]) for f in fixes], dtype=np.float64)
+    `nwin` windows (`attacks.closed_loop.fuse_fixes`, the fixes' true positions standing in
+    for the log), each span's displacement off by a velocity error ~ N(0, sigma_v²) per axis."""
+    from attacks.closed_loop import fuse_fixes
+
+    w = [np.asarray(f.get("window_fix", f["fix"]), dtype=np.float64) for f in fixes]
     x = np.array([f["truth"] for f in fixes], dtype=np.float64)
     t = np.array([f["t_mid"] for f in fixes], dtype=np.float64)
+    log = SimpleNamespace(t=t, pos=x)  # interpolated at its own instants: the truths
+    heard = list(zip(t, w))
     err = np.empty(len(fixes))
     for k in range(len(fixes)):
-        m = np.arange(max(0, k - nwin + 1), k + 1)
         dv = sigma_v * rng.standard_normal(2)
-        moved = w[m] + (x[k] - x[m]) + dv[None, :] * (t[k] - t[m])[:, None]
-        err[k] = np.linalg.norm(moved.mean(axis=0) - x[k])
+        err[k] = np.linalg.norm(fuse_fixes(heard[max(0, k - nwin + 1) : k + 1], log, dv) - x[k])
     return err
 
 
