@@ -72,6 +72,11 @@ class PoseDataset:
     The drone's schedule is the sine basis with `amplitudes` (4, NMOD) [rad] (zeros: no
     modulation). dtype float32 (throughput) or float64. `cpu_threads` splits the transfer
     kernel's batch over that many CPU cores (Warp runs one CPU launch on one core).
+    transfer: how a shoebox room's transfer bins are computed: "direct" (the image sum per
+    bin, `propagate.ShoeboxTransfer`), "grid" (the gridded image sum, `acoustics.grid_ism`:
+    images × W taps and one FFT per pair, within ~1e-6 of max|H| on CUDA, ~1e-11 on the
+    CPU), or "auto" (grid where the bins fit its grid and the work count says it pays,
+    `grid_ism.pays`: e.g. `room` at order 6 on the drone's bins, not at order 1).
     """
 
     def __init__(
@@ -88,7 +93,10 @@ class PoseDataset:
         dtype: torch.dtype = torch.float32,
         cache_dir: str | Path | None = None,
         cpu_threads: int = 1,
+        transfer: str = "auto",
     ):
+        if transfer not in ("auto", "direct", "grid"):
+            raise ValueError(f"transfer must be 'auto', 'direct' or 'grid', got {transfer!r}")
         if split not in SPLITS:
             raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
         if output not in ("signals", "transfer"):
@@ -143,6 +151,25 @@ class PoseDataset:
             )
             self._runs = self._shoebox.runs(self.bins)
             self._origin = torch.tensor(self._shoebox.origin, **tdev)
+        self._grid = None
+        if transfer != "direct":
+            from acoustics import grid_ism
+
+            fits = room is not None and grid_ism.supports(room, self.bins)
+            if transfer == "grid" and not fits:
+                raise ValueError(
+                    "transfer='grid' needs a shoebox room and bins whose grid fits "
+                    f"{grid_ism._k.GRID_MAX} points (largest bin {int(self.bins.max())})"
+                )
+            if fits:
+                gt = grid_ism.GridTransfer(room, config.order)
+                mr = grid_ism.grid_size(int(self.bins.max()))
+                w = gt.width_on(self.device)
+                if transfer == "grid" or grid_ism.pays(gt.nimage, self.bins.size, w, mr):
+                    self._grid = gt
+        self.transfer_method = "grid" if self._grid is not None else (
+            "direct" if self._shoebox is not None else "ism"
+        )  # fmt: skip
         self._gen = torch.Generator(device=self.device).manual_seed(config.seed)
 
     def __len__(self) -> int:
@@ -186,6 +213,9 @@ class PoseDataset:
         B = poses.shape[0]
         src = st.source_positions_torch(poses, self._offsets, self.config.height)
         mic = st.mic_positions_torch(poses, self.config.height)
+        if self._grid is not None:
+            H = self._grid(src, mic, self.bins).to(self._complex())
+            return H.real.contiguous(), H.imag.contiguous()
         if self._shoebox is None:
             H = [
                 propagate.room_transfer(

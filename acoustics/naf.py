@@ -232,24 +232,43 @@ class NeuralAcousticField(torch.nn.Module):
         return np.asarray(bins, dtype=np.float64) * (self.fs / self.period)
 
     def geometric(self, src: torch.Tensor, mic: torch.Tensor, bins) -> torch.Tensor:
-        """ISM(geo_order) complex (S, M, K), differentiable in src and mic (float64 in →
-        complex128)."""
-        from acoustics import ism
+        """ISM(geo_order) complex (..., S, M, K) for src (..., S, 3), mic (..., M, 3) (no
+        leading axis or one batch axis), differentiable in src and mic (float64 in →
+        complex128). On CUDA a shoebox room takes the gridded image sum (`acoustics.grid_ism`,
+        within ~1e-6 of max|H| of the direct sum); elsewhere the ISM (on the CPU its NUFFT
+        path, ~1e-11, is faster than the gridded kernel there: docs/benchmarks.md)."""
+        from acoustics import grid_ism, ism
 
-        return ism.transfer_functions_torch(
-            self.room, src, mic, self.freqs_of(bins), self.geo_order, c=self.c
-        )
+        bins = np.asarray(bins, dtype=np.int64)
+        if src.device.type == "cuda" and grid_ism.supports(self.room, bins, self.period):
+            return grid_ism.transfer_bins_torch(
+                self.room, src, mic, bins, self.geo_order, c=self.c, fs=self.fs, period=self.period
+            )
+        freqs = self.freqs_of(bins)
+        if src.ndim == 3:
+            return torch.stack(
+                [
+                    ism.transfer_functions_torch(self.room, s, m, freqs, self.geo_order, c=self.c)
+                    for s, m in zip(src, mic, strict=True)
+                ]
+            )
+        return ism.transfer_functions_torch(self.room, src, mic, freqs, self.geo_order, c=self.c)
 
     def forward(self, src: torch.Tensor, mic: torch.Tensor, bins=None) -> torch.Tensor:
         """Transfer functions complex (S, M, K) [1/m] for src (S, 3), mic (M, 3) [m] at
-        bins (K,) (default 0..kmax). complex128 when src is float64 and the field is
-        (`.double()`), else complex64 for the residual added to the complex128 ISM part
-        (the result is complex128 either way)."""
+        bins (K,) (default 0..kmax); with a batch axis, src (B, S, 3) and mic (B, M, 3) give
+        (B, S, M, K). complex128 when src is float64 and the field is (`.double()`), else
+        complex64 for the residual added to the ISM part (complex128 for float64 positions,
+        complex64 for float32 ones)."""
         bins = np.arange(self.kmax + 1) if bins is None else np.asarray(bins, dtype=np.int64)
         src = torch.as_tensor(src)
         mic = torch.as_tensor(mic, dtype=src.dtype, device=src.device)
-        if src.ndim != 2 or src.shape[1] != 3 or mic.ndim != 2 or mic.shape[1] != 3:
-            raise ValueError(f"src and mic must be (n, 3), got {src.shape} and {mic.shape}")
+        batch = src.ndim == 3 and mic.ndim == 3 and src.shape[0] == mic.shape[0]
+        if not (src.ndim == mic.ndim == 2 or batch) or src.shape[-1] != 3 or mic.shape[-1] != 3:
+            raise ValueError(
+                f"src and mic must be (n, 3), or (B, n, 3) with one batch size, got "
+                f"{tuple(src.shape)} and {tuple(mic.shape)}"
+            )
         hg = self.geometric(src, mic, bins)
         hr = self.residual(src, mic, bins)
         return hg + hr.to(hg.dtype)
@@ -448,9 +467,9 @@ def field_transfer_numpy(room: FieldRoom, src, mic, freqs, c: float) -> np.ndarr
 
 def field_transfer_blocks(room: FieldRoom, src, mic, freq_blocks, c: float) -> list[np.ndarray]:
     """`field_transfer_numpy` at each frequency array of `freq_blocks`, equal to one call
-    per block bit for bit, with the geometric part's image set built once (on a CPU
-    field; the image tree to the field's order is most of its cost). A field on a GPU
-    takes one call per block (its geometry goes through the torch shoebox path there)."""
+    per block bit for bit, with the geometric part's image set built once (a CPU field in
+    field: the image tree to the field's order is most of its cost). A field on a GPU takes
+    one call per block (its geometry is the gridded image sum there, `acoustics.grid_ism`)."""
     _check_c(room, c)
     field = room.field
     if field.basis.device.type != "cpu":

@@ -64,19 +64,25 @@ class _ImageSum(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad):
         d, g, k = ctx.saved_tensors
-        P, I = d.shape
-        F = k.shape[0]
-        step = max(1, CHUNK_TERMS // max(I * F, 1))
-        gd = torch.empty_like(d)
-        for lo in range(0, P, step):
-            dd = d[lo : lo + step]
-            amp = g / (4.0 * math.pi * dd)
-            ph = torch.polar(amp[..., None], -dd[..., None] * k)  # a·e^{-ikd}
-            deriv = ph * torch.complex(
-                -1.0 / dd[..., None].expand_as(ph.real), -k.expand_as(ph.real)
-            )
-            gd[lo : lo + step] = (grad[lo : lo + step, None, :].conj() * deriv).real.sum(dim=-1)
-        return gd, None, None
+        return image_sum_grad(d, g, k, grad), None, None
+
+
+def image_sum_grad(d: torch.Tensor, g: torch.Tensor, k: torch.Tensor, grad: torch.Tensor):
+    """∂L/∂d (P, I) of H (P, F) = Σ_i g_i e^{-i k_f d_pi}/(4π d_pi) for the upstream gradient
+    `grad` (P, F) (torch's convention for complex outputs; see the module docstring),
+    recomputing the phasors chunk by chunk. Also the backward of the gridded sum
+    (`acoustics.grid_ism.transfer_bins_torch`)."""
+    P, I = d.shape
+    F = k.shape[0]
+    step = max(1, CHUNK_TERMS // max(I * F, 1))
+    gd = torch.empty_like(d)
+    for lo in range(0, P, step):
+        dd = d[lo : lo + step]
+        amp = g / (4.0 * math.pi * dd)
+        ph = torch.polar(amp[..., None], -dd[..., None] * k)  # a·e^{-ikd}
+        deriv = ph * torch.complex(-1.0 / dd[..., None].expand_as(ph.real), -k.expand_as(ph.real))
+        gd[lo : lo + step] = (grad[lo : lo + step, None, :].conj() * deriv).real.sum(dim=-1)
+    return gd
 
 
 def transfer_torch(

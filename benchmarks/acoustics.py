@@ -183,7 +183,7 @@ def main(argv=None) -> int:
     S = NROTOR * model.offsets.shape[0]
     threads = args.threads if args.device == "cpu" else 1
 
-    def ds(amplitudes, bins=None, batch=args.batch):
+    def ds(amplitudes, bins=None, batch=args.batch, transfer="direct"):
         cfg = DatasetConfig(order=args.order, batch_size=batch, fractions=(1.0, 0.0, 0.0))
         return PoseDataset(
             room,
@@ -195,7 +195,19 @@ def main(argv=None) -> int:
             bins=bins,
             device=args.device,
             cpu_threads=threads,
+            transfer=transfer,
         )
+
+    def transfer_stage(d) -> float:
+        """Samples/s of the transfer stage alone (poses -> H on the bins)."""
+        pt = torch.tensor(poses[: args.batch], dtype=torch.float32, device=args.device)
+        d._transfer_parts(pt)
+        _sync(args.device)
+        t0 = time.perf_counter()
+        for _ in range(args.nbatch):
+            d._transfer_parts(pt)
+        _sync(args.device)
+        return args.batch * args.nbatch / (time.perf_counter() - t0)
 
     d_mod = ds(amps)
     rows = []
@@ -211,20 +223,16 @@ def main(argv=None) -> int:
     nimg = d_mod._shoebox.nimage
     ops = op_count(S, NMIC, nimg, d_mod.bins)
     # The transfer stage alone (poses -> H on the bins), to show where the time goes.
-    pt = torch.tensor(poses[: args.batch], dtype=torch.float32, device=args.device)
-    d_mod._transfer_parts(pt)
-    _sync(args.device)
-    t0 = time.perf_counter()
-    for _ in range(args.nbatch):
-        d_mod._transfer_parts(pt)
-    _sync(args.device)
-    rows.append(
-        (
-            "  of which the transfer stage alone",
-            d_mod.bins.size,
-            args.batch * args.nbatch / (time.perf_counter() - t0),
-        )
-    )
+    rows.append(("  of which the transfer stage alone", d_mod.bins.size, transfer_stage(d_mod)))
+    from acoustics import grid_ism
+
+    if grid_ism.supports(room, d_mod.bins):
+        d_grid = ds(amps, transfer="grid")
+        w = d_grid._grid.width_on(args.device)
+        name = f"ours, gridded image sum (images x {w} taps + one FFT per pair), modulated"
+        rows.append((name, d_grid.bins.size, time_dataset(d_grid, args.nbatch, args.device)))
+        rows.append(("  of which the transfer stage alone", d_grid.bins.size,
+                     transfer_stage(d_grid)))  # fmt: skip
     d_fused = ds(amps)
     d_fused._shoebox.table = False
     rows.append(

@@ -16,7 +16,9 @@ published, an oracle bound on any magnitude-only model), plus the direct-path ar
 `noise-floor` measures how much two pyroomacoustics hybrid runs of the same pairs differ
 (its tail is a random Poisson sequence per run): no field can match held-out hybrid RIRs
 closer than that. `throughput` times transfer functions of one sample (64 sources × 8 mics
-of the drone at a pose, the bins MicSynth uses at |A| = 0.05 rad) for the field and ISM.
+of the drone at a pose, the bins MicSynth uses at |A| = 0.05 rad) for the field (batched
+calls of --chunk samples; on CUDA its geometry is the gridded image sum, acoustics.grid_ism),
+its parts, the direct image sum it replaces there, and the ISM.
 """
 
 import argparse
@@ -218,20 +220,46 @@ def throughput(args) -> None:
             torch.cuda.synchronize()
         return args.reps * args.batch / (time.perf_counter() - t)
 
-    def field_all():
+    field32 = naf.load_field(args.field, device=str(dev))  # float32 weights
+    src32, mic32 = src.float(), mic.float()
+    chunk = max(1, args.chunk)
+
+    def batched(f, s, m):
+        def run():
+            with torch.no_grad():
+                for lo in range(0, args.batch, chunk):
+                    f(s[lo : lo + chunk], m[lo : lo + chunk], bins)
+
+        return run
+
+    def direct_sum():  # the previous geometric path: every image at every bin
+        from acoustics import shoebox_torch
+
         with torch.no_grad():
             for b in range(args.batch):
-                field.geometric(src[b], mic[b], bins)
-            field.residual(src, mic, bins)
+                shoebox_torch.transfer_torch(room, src[b], mic[b], freqs, field.geo_order, C_SOUND)
 
-    def residual_only():
-        with torch.no_grad():
-            field.residual(src, mic, bins)
+    def timed_direct() -> float:  # few samples: it is ~1000x slower
+        nb, args.batch = args.batch, max(1, min(args.batch, args.direct_batch))
+        try:
+            return timed(direct_sum)
+        finally:
+            args.batch = nb
 
-    print(f"| field (ISM order {field.geo_order} + residual) | {timed(field_all):.3g} |")
-    print(f"| its residual alone (batched) | {timed(residual_only):.3g} |")
+    g = field.geo_order
+    rows = [
+        (f"field (ISM order {g} gridded + residual), batched, float64", batched(field, src, mic)),
+        (f"field, batched, float32 positions and weights", batched(field32, src32, mic32)),
+        (f"its geometric part alone (gridded, float64)", batched(field.geometric, src, mic)),
+        ("its residual alone (batched, float64)", batched(field.residual, src, mic)),
+    ]
+    for name, fn in rows:
+        print(f"| {name} | {timed(fn):.4g} |")
+    if room.is_rectangle and not args.no_direct:
+        name = f"geometric part by the direct sum (order {g}, every image x bin: the previous path)"
+        print(f"| {name} | {timed_direct():.4g} |")
     s_np, m_np = src.cpu().numpy(), mic.cpu().numpy()
-    orders = sorted({1, field.geo_order, *[int(o) for o in args.ism_orders.split(",") if o]})
+    orders = sorted({1, *[int(o) for o in args.ism_orders.split(",") if o]})
     for o in orders:
 
         def ism_all(o=o):
@@ -239,7 +267,7 @@ def throughput(args) -> None:
                 ism.transfer_functions(room, s_np[b], m_np[b], freqs, o, device=wdev)
 
         print(
-            f"| project ISM order {o} (acoustics.ism.transfer_functions) | {timed(ism_all):.3g} |"
+            f"| project ISM order {o} (acoustics.ism.transfer_functions) | {timed(ism_all):.4g} |"
         )
 
 
@@ -540,6 +568,9 @@ def main(argv=None) -> int:
     p.add_argument("--reps", type=int, default=3)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--ism-orders", default="", help="more ISM orders to time, e.g. 6,34")
+    p.add_argument("--chunk", type=int, default=64, help="samples per field call")
+    p.add_argument("--no-direct", action="store_true", help="skip the direct-sum row (slow)")
+    p.add_argument("--direct-batch", type=int, default=4, help="samples of the direct-sum row")
     p = sub.add_parser("diagnose")
     p.add_argument("--room", default="room")
     p.add_argument("--pairs", default="8,8", help="sources,mics")

@@ -1,0 +1,170 @@
+"""Warp kernels of the gridded image sum (`acoustics.grid_ism`): spread every image of a
+shoebox lattice onto one period's grid with the exponential-of-semicircle kernel.
+
+For one (source, mic) pair each image i adds a_i·φ(n − x_i) at the grid points n within
+W/2 of its delay x_i (grid units, folded modulo the grid length Mr), with
+a_i = g_i/(4π d_i) and φ(u) = exp(β(sqrt(1 − (2u/W)²) − 1)). `acoustics.grid_ism` takes
+the rFFT of the grid and divides by φ's Fourier transform.
+
+Two kernels, the same arithmetic: `_grid_rows` (any device, one thread per pair writing its
+own row, all in float64: the CPU path and the reference of the other), and `_grid_shared`
+(CUDA only, one block of `BLOCK` threads per pair: geometry and delays in float64, weights
+in float32; the images are split over the block's threads, which add into the pair's grid
+in shared memory with shared atomics, then copy it out as float32).
+"""
+
+import warp as wp
+
+BLOCK = 256
+"""Threads per pair (one CUDA block) of `_grid_shared`."""
+
+GRID_MAX = 8192
+"""Largest grid (points per period) `_grid_shared` holds in shared memory (32 KiB)."""
+
+
+@wp.func
+def _axis(n: int, length: wp.float64, x: wp.float64) -> wp.float64:
+    """Image coordinate along one axis: n·L + x (n even) or (n+1)·L − x (n odd)."""
+    if n % 2 != 0:
+        return wp.float64(n + 1) * length - x
+    return wp.float64(n) * length + x
+
+
+@wp.kernel(enable_backward=False)
+def _grid_rows(
+    nimg: wp.array(dtype=int),
+    gains: wp.array(dtype=wp.float64),
+    box: wp.array(dtype=wp.float64),
+    src: wp.array(dtype=wp.float64),
+    mic: wp.array(dtype=wp.float64),
+    S: int,
+    M: int,
+    mr: int,
+    width: int,
+    beta: wp.float64,
+    scale: wp.float64,
+    p0: int,
+    out: wp.array(dtype=wp.float64),
+):
+    """out[p·mr + n] = Σ_i a_i φ(n − x_i) for pair p = p0 + tid = (b·S + s)·M + m (zeroed
+    by the caller).
+
+    nimg (3I,) image indices, gains (I,), box (Lx, Ly, Lz) [m]; src (3BS,), mic (3BM,) in
+    box coordinates [m]; scale = grid points per metre of path (fs·mr/(c·period))."""
+    p = wp.tid() + p0
+    m = p % M
+    s = (p // M) % S
+    b = p // (S * M)
+    sb = 3 * (b * S + s)
+    mb = 3 * (b * M + m)
+    row = p * mr
+    half = wp.float64(width) * wp.float64(0.5)
+    two_w = wp.float64(2.0) / wp.float64(width)
+    four_pi = wp.float64(12.566370614359172)
+    fmr = wp.float64(mr)
+    one = wp.float64(1.0)
+    for i in range(gains.shape[0]):
+        dx = _axis(nimg[3 * i], box[0], src[sb]) - mic[mb]
+        dy = _axis(nimg[3 * i + 1], box[1], src[sb + 1]) - mic[mb + 1]
+        dz = _axis(nimg[3 * i + 2], box[2], src[sb + 2]) - mic[mb + 2]
+        d = wp.sqrt(dx * dx + dy * dy + dz * dz)
+        a = gains[i] / (four_pi * d)
+        x = d * scale
+        x = x - fmr * wp.floor(x / fmr)
+        n0 = int(wp.floor(x - half)) + 1
+        fr = x - wp.float64(n0)
+        for j in range(width):
+            u = (wp.float64(j) - fr) * two_w
+            q = one - u * u
+            if q > wp.float64(0.0):
+                w = wp.exp(beta * (wp.sqrt(q) - one))
+                n = n0 + j
+                if n < 0:
+                    n += mr
+                elif n >= mr:
+                    n -= mr
+                out[row + n] = out[row + n] + a * w
+
+
+_SHARED_SNIPPET = f"""
+#if defined(__CUDA_ARCH__)
+    __shared__ float grid[{GRID_MAX}];
+    const int t = tid % {BLOCK};
+    const long long p = tid / {BLOCK};
+    const int m = (int)(p % M);
+    const int s = (int)((p / M) % S);
+    const long long b = p / ((long long)S * M);
+    for (int n = t; n < mr; n += {BLOCK}) grid[n] = 0.0f;
+    __syncthreads();
+    const double sx = src[3 * (b * S + s)], sy = src[3 * (b * S + s) + 1], sz = src[3 * (b * S + s) + 2];
+    const double mx = mic[3 * (b * M + m)], my = mic[3 * (b * M + m) + 1], mz = mic[3 * (b * M + m) + 2];
+    const double lx = box[0], ly = box[1], lz = box[2];
+    const double half = 0.5 * width, fmr = (double)mr;
+    const float two_w = 2.0f / (float)width;
+    const int nimage = gains.shape[0];
+    for (int i = t; i < nimage; i += {BLOCK}) {{
+        const int nx = nimg[3 * i], ny = nimg[3 * i + 1], nz = nimg[3 * i + 2];
+        const double ix = (nx % 2 != 0) ? (nx + 1) * lx - sx : nx * lx + sx;
+        const double iy = (ny % 2 != 0) ? (ny + 1) * ly - sy : ny * ly + sy;
+        const double iz = (nz % 2 != 0) ? (nz + 1) * lz - sz : nz * lz + sz;
+        const double dx = ix - mx, dy = iy - my, dz = iz - mz;
+        const double d = sqrt(dx * dx + dy * dy + dz * dz);
+        const float a = (float)(gains[i] / (12.566370614359172 * d));
+        double x = d * scale;
+        x -= fmr * floor(x / fmr);
+        const int n0 = (int)floor(x - half) + 1;
+        const float fr = (float)(x - (double)n0);
+        for (int j = 0; j < width; ++j) {{
+            const float u = ((float)j - fr) * two_w;
+            const float q = 1.0f - u * u;
+            if (q > 0.0f) {{
+                const float w = __expf(beta * (sqrtf(q) - 1.0f));
+                int n = n0 + j;
+                if (n < 0) n += mr; else if (n >= mr) n -= mr;
+                atomicAdd(&grid[n], a * w);
+            }}
+        }}
+    }}
+    __syncthreads();
+    for (int n = t; n < mr; n += {BLOCK}) out[p * mr + n] = grid[n];
+#endif
+"""
+
+
+@wp.func_native(_SHARED_SNIPPET)
+def _spread_shared(
+    nimg: wp.array(dtype=int),
+    gains: wp.array(dtype=wp.float64),
+    box: wp.array(dtype=wp.float64),
+    src: wp.array(dtype=wp.float64),
+    mic: wp.array(dtype=wp.float64),
+    S: int,
+    M: int,
+    mr: int,
+    width: int,
+    beta: wp.float32,
+    scale: wp.float64,
+    out: wp.array(dtype=wp.float32),
+    tid: int,
+): ...
+
+
+@wp.kernel(enable_backward=False, module="unique")
+def _grid_shared(
+    nimg: wp.array(dtype=int),
+    gains: wp.array(dtype=wp.float64),
+    box: wp.array(dtype=wp.float64),
+    src: wp.array(dtype=wp.float64),
+    mic: wp.array(dtype=wp.float64),
+    S: int,
+    M: int,
+    mr: int,
+    width: int,
+    beta: wp.float32,
+    scale: wp.float64,
+    out: wp.array(dtype=wp.float32),
+):
+    """`_grid_rows` on CUDA with one block per pair (launch with dim = pairs·BLOCK and
+    block_dim = BLOCK; mr ≤ GRID_MAX); out float32 (pairs·mr,), fully written. The snippet
+    is empty in a CPU build (`acoustics.grid_ism` launches it on CUDA only)."""
+    _spread_shared(nimg, gains, box, src, mic, S, M, mr, width, beta, scale, out, wp.tid())

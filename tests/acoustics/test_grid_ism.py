@@ -1,0 +1,184 @@
+"""The gridded image sum (acoustics.grid_ism) against the direct sum (acoustics.shoebox_torch):
+values, gradients, grid sizes, the dataset's use of it, and the CUDA kernel against the CPU
+one. Tolerances: the CPU path (W = 11, float64) is ~3e-11 of max|H| (module docstring's
+table: 2.0e-11 at σ = 2.8), so 1e-9 leaves a margin of 30x; CUDA (W = 7, float32 grid)
+3.7e-7 from the kernel plus float32 rounding: 5e-6."""
+
+import numpy as np
+import pytest
+import torch
+
+from acoustics import grid_ism, shoebox_torch
+from acoustics.dataset import DatasetConfig, PoseDataset
+from acoustics.rooms import Room, load_room
+from acoustics.sources import load_default_source_model
+from dronesim.constants import C_SOUND, FS, P
+
+ROOM = load_room("room")
+
+
+def _points(room, n, rng, margin=0.3):
+    lo, hi = room.bbox
+    return np.c_[
+        rng.uniform(lo[0] + margin, hi[0] - margin, n),
+        rng.uniform(lo[1] + margin, hi[1] - margin, n),
+        rng.uniform(margin, room.height - margin, n),
+    ]
+
+
+def _direct(room, src, mic, bins, order):
+    return shoebox_torch.transfer_torch(room, src, mic, bins * FS / P, order, C_SOUND)
+
+
+@pytest.mark.parametrize("order", [0, 1, 5, 11])
+@pytest.mark.parametrize("bins", [np.arange(0, 710), np.array([3, 17, 18, 19, 400, 1200])])
+def test_matches_direct_sum(order, bins):
+    rng = np.random.default_rng(order)
+    src = torch.tensor(_points(ROOM, 3, rng))
+    mic = torch.tensor(_points(ROOM, 4, rng))
+    got = grid_ism.transfer_bins_torch(ROOM, src, mic, bins, order)
+    want = _direct(ROOM, src, mic, bins, order)
+    assert got.dtype == torch.complex128 and got.shape == want.shape
+    err = (got - want).abs().max() / want.abs().max()
+    assert err < 1e-9, float(err)
+
+
+def test_batch_axis_equals_one_call_per_sample():
+    rng = np.random.default_rng(7)
+    src = torch.tensor(_points(ROOM, 6, rng)).reshape(2, 3, 3)
+    mic = torch.tensor(_points(ROOM, 4, rng)).reshape(2, 2, 3)
+    bins = np.arange(5, 300)
+    got = grid_ism.transfer_bins_torch(ROOM, src, mic, bins, 4)
+    for b in range(2):
+        one = grid_ism.transfer_bins_torch(ROOM, src[b], mic[b], bins, 4)
+        assert torch.equal(got[b], one)
+
+
+def test_another_shoebox_off_the_origin():
+    box = Room("box", np.array([[1.0, -2.0], [4.2, -2.0], [4.2, 3.5], [1.0, 3.5]]), 2.6,
+               absorption_walls=0.05, absorption_floor=0.3, absorption_ceiling=0.6)  # fmt: skip
+    assert grid_ism.supports(box, np.arange(700))
+    assert not grid_ism.supports(load_room("office"), np.arange(700))  # an L-shaped floor
+    rng = np.random.default_rng(3)
+    src, mic = torch.tensor(_points(box, 2, rng)), torch.tensor(_points(box, 2, rng))
+    bins = np.arange(10, 700, 7)
+    got = grid_ism.transfer_bins_torch(box, src, mic, bins, 9)
+    want = _direct(box, src, mic, bins, 9)
+    assert (got - want).abs().max() / want.abs().max() < 1e-9
+
+
+def test_gradient_is_the_direct_sums_and_matches_finite_differences():
+    rng = np.random.default_rng(11)
+    src0 = torch.tensor(_points(ROOM, 2, rng))
+    mic0 = torch.tensor(_points(ROOM, 3, rng))
+    bins = np.array([4, 30, 250, 700])
+    w = torch.randn(2, 3, bins.size, dtype=torch.complex128, generator=torch.Generator().manual_seed(0))
+
+    def loss(fn, s, m):
+        return (fn(s, m) * w).real.sum()
+
+    grads = []
+    for fn in (
+        lambda s, m: grid_ism.transfer_bins_torch(ROOM, s, m, bins, 3),
+        lambda s, m: _direct(ROOM, s, m, bins, 3),
+    ):
+        s, m = src0.clone().requires_grad_(), mic0.clone().requires_grad_()
+        loss(fn, s, m).backward()
+        grads.append((s.grad, m.grad))
+    torch.testing.assert_close(grads[0][0], grads[1][0], rtol=1e-10, atol=0)
+    torch.testing.assert_close(grads[0][1], grads[1][1], rtol=1e-10, atol=0)
+    # float64 gradcheck of the gridded forward against its own finite differences
+    s = src0[:1].clone().requires_grad_()
+    m = mic0[:2]
+    assert torch.autograd.gradcheck(
+        lambda s_: torch.view_as_real(grid_ism.transfer_bins_torch(ROOM, s_, m, bins, 2)),
+        (s,), eps=1e-6, atol=1e-8, rtol=1e-6,
+    )  # fmt: skip
+
+
+def test_grid_size_keeps_the_oversampling_and_refuses_bins_past_nyquist():
+    for kmax in (1, 20, 300, 726, 1400):
+        mr = grid_ism.grid_size(kmax)
+        assert mr >= 2 * grid_ism.SIGMA_MIN * kmax and mr >= 64
+        assert mr / 2 < max(64, 2 * grid_ism.SIGMA_MIN * kmax)  # the smallest such grid
+    assert grid_ism.grid_size(726) == P
+    with pytest.raises(ValueError, match="bins must lie in"):
+        grid_ism.grid_size(P // 2 + 1)
+    assert not grid_ism.supports(ROOM, np.arange(P // 2 + 1))  # grid > the CUDA kernel's
+    assert not grid_ism.supports(load_room("apartment"), np.arange(100))  # a polygon
+    with pytest.raises(ValueError, match="width"):
+        grid_ism.GridTransfer(ROOM, 2, width=1)
+    with pytest.raises(ValueError, match="batch sizes differ"):
+        grid_ism.GridTransfer(ROOM, 1)(torch.zeros(2, 1, 3), torch.zeros(1, 1, 3), [1])
+
+
+def test_kernel_transform_matches_a_dense_quadrature():
+    w, beta = 7, grid_ism.BETA_PER_WIDTH * 7
+    u = np.linspace(-w / 2, w / 2, 200001)
+    phi = np.exp(beta * (np.sqrt(np.clip(1 - (2 * u / w) ** 2, 0, None)) - 1))
+    for xi in (0.0, 0.05, 0.17):
+        dense = np.trapezoid(phi * np.cos(2 * np.pi * xi * u), u)
+        assert abs(grid_ism.kernel_hat(np.array([xi]), w, beta)[0] - dense) < 1e-7 * abs(dense)
+
+
+def _dataset(transfer, order=4, device="cpu", dtype=torch.float64):
+    poses = np.array([[2.0, 2.5, 0.3], [3.5, 2.0, -1.0], [2.8, 3.1, 2.0]])
+    cfg = DatasetConfig(order=order, batch_size=3, fractions=(1.0, 0.0, 0.0), shuffle=False)
+    amps = np.random.default_rng(0).uniform(-0.05, 0.05, (4, 10))
+    return PoseDataset(ROOM, load_default_source_model(), "train", cfg, poses=poses,
+                       amplitudes=amps, device=device, dtype=dtype, transfer=transfer)  # fmt: skip
+
+
+def test_dataset_grid_equals_direct():
+    g, d = _dataset("grid"), _dataset("direct")
+    assert g.transfer_method == "grid" and d.transfer_method == "direct"
+    (_, yg), (_, yd) = next(iter(g)), next(iter(d))
+    assert (yg - yd).abs().max() < 1e-9 * yd.abs().max()
+    assert _dataset("auto", order=1).transfer_method == "direct"  # 7 images: the FFT costs more
+    assert _dataset("auto", order=6).transfer_method == "grid"
+    with pytest.raises(ValueError, match="transfer must be"):
+        _dataset("fast")
+    apt = load_room("apartment")
+    with pytest.raises(ValueError, match="shoebox"):
+        PoseDataset(apt, load_default_source_model(), "train",
+                    DatasetConfig(order=1, batch_size=1), poses=np.array([[5.0, 3.0, 0.0]]),
+                    transfer="grid")  # fmt: skip
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_shared_memory_kernel_matches_the_cpu():
+    rng = np.random.default_rng(5)
+    src = torch.tensor(_points(ROOM, 64, rng)).reshape(2, 32, 3)
+    mic = torch.tensor(_points(ROOM, 16, rng)).reshape(2, 8, 3)
+    for order, bins in ((6, np.arange(0, 710)), (26, np.arange(0, 710)), (3, np.arange(2, 90))):
+        gt = grid_ism.GridTransfer(ROOM, order)
+        cpu = gt(src, mic, bins)
+        gpu = gt(src.cuda(), mic.cuda(), bins)
+        assert gpu.dtype == torch.complex64
+        err = (gpu.cpu().to(torch.complex128) - cpu).abs().max() / cpu.abs().max()
+        assert err < 5e-6, (order, float(err))
+    # differentiable on CUDA: the exact gradient, on the device
+    s = src[0, :2].cuda().requires_grad_()
+    h = grid_ism.transfer_bins_torch(ROOM, s, mic[0].cuda(), np.arange(3, 200), 4)
+    h.abs().sum().backward()
+    s_cpu = src[0, :2].clone().requires_grad_()
+    _direct(ROOM, s_cpu, mic[0], np.arange(3, 200), 4).abs().sum().backward()
+    torch.testing.assert_close(s.grad.cpu(), s_cpu.grad, rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_shipped_field_on_cuda_matches_the_cpu():
+    from acoustics import naf
+
+    rng = np.random.default_rng(9)
+    src = torch.tensor(_points(ROOM, 16, rng, margin=0.8))
+    mic = torch.tensor(_points(ROOM, 8, rng, margin=0.8))
+    bins = np.arange(0, 710)
+    cpu = naf.load_field("assets/naf/room.pt").double()
+    gpu = naf.load_field("assets/naf/room.pt", device="cuda").double()
+    with torch.no_grad():
+        want = cpu(src, mic, bins)  # the ISM's NUFFT path
+        got = gpu(src.cuda(), mic.cuda(), bins).cpu()
+        batched = gpu(src.cuda()[None], mic.cuda()[None], bins)[0].cpu()
+    assert (got - want).abs().max() / want.abs().max() < 5e-6
+    assert torch.equal(batched, got)
