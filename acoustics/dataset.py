@@ -76,7 +76,8 @@ class PoseDataset:
     bin, `propagate.ShoeboxTransfer`), "grid" (the gridded image sum, `acoustics.grid_ism`:
     images × W taps and one FFT per pair, within ~1e-6 of max|H| on CUDA, ~1e-11 on the
     CPU), or "auto" (grid where the bins fit its grid and the work count says it pays,
-    `grid_ism.pays`: e.g. `room` at order 6 on the drone's bins, not at order 1).
+    `grid_ism.pays`: e.g. `room` at order 6 on the drone's bins, not at order 1; never for
+    float64 work on CUDA, whose grid is float32).
     """
 
     def __init__(
@@ -161,6 +162,9 @@ class PoseDataset:
                     "transfer='grid' needs a shoebox room and bins whose grid fits "
                     f"{grid_ism._k.GRID_MAX} points (largest bin {int(self.bins.max())})"
                 )
+            # float64 work keeps float64 accuracy: on CUDA the grid is float32 (~1e-6)
+            fits = fits and not (self.device.type == "cuda" and dtype == torch.float64
+                                 and transfer == "auto")  # fmt: skip
             if fits:
                 gt = grid_ism.GridTransfer(room, config.order)
                 mr = grid_ism.grid_size(int(self.bins.max()))

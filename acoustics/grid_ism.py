@@ -53,6 +53,9 @@ differences and the exact gradient agree)."""
 BETA_PER_WIDTH = 2.4
 """The kernel's shape β = BETA_PER_WIDTH·W (the measured optimum at σ ≈ 2.8)."""
 
+GRID_MAX = _k.GRID_MAX
+"""Largest grid the CUDA kernel holds (points per period)."""
+
 SIGMA_MIN = 2.8
 """Smallest oversampling Mr/(2·kmax) `grid_size` accepts."""
 
@@ -179,7 +182,9 @@ class GridTransfer:
             launch_blocks(pairs, wdev, block)
         return out.reshape(pairs, mr)
 
-    def __call__(self, src: torch.Tensor, mic: torch.Tensor, bins) -> torch.Tensor:
+    def __call__(self, src: torch.Tensor, mic: torch.Tensor, bins, mr: int | None = None):
+        """mr: the grid size (default `grid_size` of the largest bin); a fixed mr makes a
+        bin's value independent of the other bins asked for."""
         bins = np.asarray(bins, dtype=np.int64).reshape(-1)
         if bins.size == 0:
             raise ValueError("bins must be non-empty")
@@ -189,7 +194,12 @@ class GridTransfer:
             raise ValueError(f"src and mic batch sizes differ: {src.shape[0]} vs {mic.shape[0]}")
         if bins.min() < 0:
             raise ValueError("bins must be >= 0")
-        mr = grid_size(int(bins.max()), self.period)
+        need = grid_size(int(bins.max()), self.period)
+        if mr is None:
+            mr = need
+        elif int(mr) < need:
+            raise ValueError(f"a grid of {mr} points is too coarse for bin {int(bins.max())}")
+        mr = int(mr)
         B, S, M = src.shape[0], src.shape[1], mic.shape[1]
         cuda = src.device.type == "cuda"
         cdt = torch.complex64 if cuda else torch.complex128

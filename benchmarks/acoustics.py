@@ -159,6 +159,10 @@ def main(argv=None) -> int:
         "--dense-batch", type=int, default=0, help="batch for the every-bin row (0: --batch)"
     )
     ap.add_argument("--no-pra", action="store_true", help="skip the pyroomacoustics row")
+    ap.add_argument(
+        "--few-rows", action="store_true",
+        help="only the modulated rows (direct and gridded): for high orders",
+    )  # fmt: skip
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None, help="write the results as JSON")
     ap.add_argument(
@@ -233,26 +237,29 @@ def main(argv=None) -> int:
         rows.append((name, d_grid.bins.size, time_dataset(d_grid, args.nbatch, args.device)))
         rows.append(("  of which the transfer stage alone", d_grid.bins.size,
                      transfer_stage(d_grid)))  # fmt: skip
-    d_fused = ds(amps)
-    d_fused._shoebox.table = False
-    rows.append(
-        (
-            "ours, fused kernel (no per-image table)",
-            d_fused.bins.size,
-            time_dataset(d_fused, args.nbatch, args.device),
+    if not args.few_rows:
+        d_fused = ds(amps)
+        d_fused._shoebox.table = False
+        rows.append(
+            (
+                "ours, fused kernel (no per-image table)",
+                d_fused.bins.size,
+                time_dataset(d_fused, args.nbatch, args.device),
+            )
         )
-    )
-    d0 = ds(np.zeros((NROTOR, NMOD)))
-    rows.append(
-        (
-            "ours, selected bins, unmodulated",
-            d0.bins.size,
-            time_dataset(d0, args.nbatch, args.device),
+        d0 = ds(np.zeros((NROTOR, NMOD)))
+        rows.append(
+            (
+                "ours, selected bins, unmodulated",
+                d0.bins.size,
+                time_dataset(d0, args.nbatch, args.device),
+            )
         )
-    )
-    dense_b = args.dense_batch or args.batch
-    dd = ds(amps, bins=np.arange(P // 2 + 1), batch=dense_b)
-    rows.append(("ours, every bin (no structure)", P // 2 + 1, time_dataset(dd, 1, args.device)))
+        dense_b = args.dense_batch or args.batch
+        dd = ds(amps, bins=np.arange(P // 2 + 1), batch=dense_b)
+        rows.append(
+            ("ours, every bin (no structure)", P // 2 + 1, time_dataset(dd, 1, args.device))
+        )
     if not args.no_pra:
         sec = pra_baseline(room, model, poses[0], amps, args.order)
         rows.append(("pyroomacoustics RIRs + FFT convolution", "-", 1.0 / sec))
@@ -261,9 +268,9 @@ def main(argv=None) -> int:
     print(
         f"order {args.order}: {nimg} image sources; {S} sources x {NMIC} mics; batch {args.batch}"
     )
-    print(f"{'method':48s} {'bins':>6s} {'samples/s':>12s}")
+    print(f"{'method':76s} {'bins':>6s} {'samples/s':>12s}")
     for name, kb, sps in rows:
-        print(f"{name:48s} {str(kb):>6s} {sps:12.2f}")
+        print(f"{name:76s} {str(kb):>6s} {sps:12.2f}")
     per = ops["flops_total"]
     print(
         f"per sample (modulated): {ops['flops_transfer'] / 1e9:.3f} GFLOP transfer "
@@ -301,9 +308,9 @@ def _polygon_report(args, rows, room_src, model_src, ds, S) -> int:
     dev = torch.cuda.get_device_name() if args.device.startswith("cuda") else f"CPU x{args.threads}"
     print(f"device: {dev}; room: {room_src} (polygon); model: {model_src}")
     print(f"order {args.order}; {S} sources x {NMIC} mics; batch {args.batch}")
-    print(f"{'method':48s} {'bins':>6s} {'samples/s':>12s}")
+    print(f"{'method':76s} {'bins':>6s} {'samples/s':>12s}")
     for name, kb, sps in rows:
-        print(f"{name:48s} {str(kb):>6s} {sps:12.2f}")
+        print(f"{name:76s} {str(kb):>6s} {sps:12.2f}")
     if args.out:
         with open(args.out, "w") as f:
             json.dump(

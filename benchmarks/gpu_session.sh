@@ -9,6 +9,8 @@
 #     STUDY_MODEL=CKPT adds the paper's grid on it (STUDY_SPLIT=uniform:12575: the paper's
 #     sample count, off the training grid; STUDY_BATCH, STUDY_BUDGET; rerun to resume)
 #   PART=9 bash benchmarks/gpu_session.sh  # the ninth session's call: PGD front end, tf32
+#   PART=16 bash benchmarks/gpu_session.sh # the gridded image sum: CUDA tests, the field's
+#     throughput (64 x 8 x 710 bins, ISM order 26 + residual), synthesis room order 6 and 26
 #   bash benchmarks/gpu_session.sh         # all parts in one go (no per-call limit)
 # Results: $OUT/NAME.txt per run (+ JSON), $OUT/summary-partN.md. SKIP="a b" leaves runs out.
 # Dry run of every piece on the CPU with tiny sizes (minutes):
@@ -80,6 +82,20 @@ if part 9; then
     --localizer "$LOCALIZER" --out "$OUT/pgd_warp.json"
   run synth_room 40 "$PY" -P benchmarks/acoustics.py --device "$DEVICE" --batch "$SYN_BATCH" \
     --nbatch 2 --order "$SYN_ORDER" --no-pra --out "$OUT/synth_room.json"
+fi
+if part 16; then
+  # the gridded image sum (acoustics.grid_ism): its CUDA tests beside the older ones, the
+  # neural field's throughput against the direct sum it replaces, synthesis with both
+  run tests 150 "$PY" -m pytest -q -p no:cacheprovider tests/acoustics/test_grid_ism.py \
+    tests/acoustics/test_synth_cuda.py tests/acoustics/test_shoebox_torch.py \
+    tests/attacks/test_defend_cuda.py tests/attacks/test_localizer_train.py -k "cuda or CUDA"
+  run naf_throughput 150 "$PY" -P -m benchmarks.naf throughput --field assets/naf/room.pt \
+    --device "$DEVICE" --batch "${NAF_BATCH:-2048}" --chunk "${NAF_CHUNK:-128}" --reps 2 \
+    --direct-batch 2 --ism-orders 6
+  run synth_room 90 "$PY" -P benchmarks/acoustics.py --device "$DEVICE" --batch "$SYN_BATCH" \
+    --nbatch "$SYN_NBATCH" --order "$SYN_ORDER" --no-pra --out "$OUT/synth_room.json"
+  run synth_room26 90 "$PY" -P benchmarks/acoustics.py --device "$DEVICE" --batch "$SYN_BATCH" \
+    --nbatch 2 --order 26 --no-pra --few-rows --out "$OUT/synth_room26.json"
 fi
 if part 1; then
   # dataset synthesis: room (shoebox kernel) at order 6, apartment (polygon: CPU image trees)

@@ -260,7 +260,8 @@ def throughput(args) -> None:
         print(f"| {name} | {timed_direct():.4g} |")
     s_np, m_np = src.cpu().numpy(), mic.cpu().numpy()
     orders = sorted({1, *[int(o) for o in args.ism_orders.split(",") if o]})
-    for o in orders:
+    nb, args.batch = args.batch, max(1, min(args.batch, args.ism_batch))
+    for o in orders:  # one sample per call, few samples
 
         def ism_all(o=o):
             for b in range(args.batch):
@@ -269,6 +270,7 @@ def throughput(args) -> None:
         print(
             f"| project ISM order {o} (acoustics.ism.transfer_functions) | {timed(ism_all):.4g} |"
         )
+    args.batch = nb
 
 
 BANDS = ((50.0, 150.0), (150.0, 300.0), (300.0, 600.0), (600.0, 1200.0), (1200.0, 2000.0))
@@ -571,6 +573,7 @@ def main(argv=None) -> int:
     p.add_argument("--chunk", type=int, default=64, help="samples per field call")
     p.add_argument("--no-direct", action="store_true", help="skip the direct-sum row (slow)")
     p.add_argument("--direct-batch", type=int, default=4, help="samples of the direct-sum row")
+    p.add_argument("--ism-batch", type=int, default=16, help="samples of the ISM rows")
     p = sub.add_parser("diagnose")
     p.add_argument("--room", default="room")
     p.add_argument("--pairs", default="8,8", help="sources,mics")

@@ -181,4 +181,13 @@ def test_shipped_field_on_cuda_matches_the_cpu():
         got = gpu(src.cuda(), mic.cuda(), bins).cpu()
         batched = gpu(src.cuda()[None], mic.cuda()[None], bins)[0].cpu()
     assert (got - want).abs().max() / want.abs().max() < 5e-6
-    assert torch.equal(batched, got)
+    assert (batched - got).abs().max() <= 1e-12 * got.abs().max()
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_float32_dataset_takes_the_grid_and_matches_the_cpu():
+    gpu = _dataset("auto", order=6, device="cuda", dtype=torch.float32)
+    assert gpu.transfer_method == "grid"
+    assert _dataset("auto", order=6, device="cuda").transfer_method == "direct"  # float64
+    (_, yg), (_, yc) = next(iter(gpu)), next(iter(_dataset("direct", order=6)))
+    assert (yg.cpu().double() - yc).abs().max() < 2e-5 * yc.abs().max()
