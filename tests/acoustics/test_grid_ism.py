@@ -181,7 +181,8 @@ def test_shipped_field_on_cuda_matches_the_cpu():
         got = gpu(src.cuda(), mic.cuda(), bins).cpu()
         batched = gpu(src.cuda()[None], mic.cuda()[None], bins)[0].cpu()
     assert (got - want).abs().max() / want.abs().max() < 5e-6
-    assert (batched - got).abs().max() <= 1e-12 * got.abs().max()
+    # float32 shared atomics add in a varying order: ~1e-7 of max|H| between calls
+    assert (batched - got).abs().max() <= 5e-6 * got.abs().max()
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
