@@ -97,6 +97,8 @@ class GridTransfer:
     `__call__(src (B, S, 3), mic (B, M, 3), bins)` -> complex (B, S, M, K) for tensors in
     room coordinates [m] on any device (CUDA: the shared-memory kernel, complex64, W =
     CUDA_WIDTH; CPU: the row kernel, complex128, W = CPU_WIDTH; `width` overrides both).
+    kernel (CUDA): "tables" (`_grid_tables`, per-axis distance tables, orders ≤ 64) or
+    "plain" (`_grid_shared`, the geometry per image as on the CPU).
     Not differentiable (see `transfer_bins_torch`).
     """
 
@@ -108,7 +110,11 @@ class GridTransfer:
         period: int = P,
         c: float = C_SOUND,
         width: int | None = None,
+        kernel: str = "tables",
     ):
+        if kernel not in ("tables", "plain"):
+            raise ValueError(f"kernel must be 'tables' or 'plain', got {kernel!r}")
+        self.kernel = kernel
         if width is not None and (not isinstance(width, int) or not 2 <= width <= 16):
             raise ValueError(f"width must be an integer in [2, 16], got {width!r}")
         self.lattice = shoebox_lattice(room, order)
@@ -124,10 +130,14 @@ class GridTransfer:
     def _arrays(self, wdev: str) -> tuple:
         if wdev not in self._tables:
             lat = self.lattice
+            n = lat.index + self.order  # 0..2·order per axis
+            packed = (n[:, 0] | (n[:, 1] << 8) | (n[:, 2] << 16)).astype(np.int32)
             self._tables[wdev] = (
                 wp.array(lat.index.astype(np.int32).ravel(), dtype=int, device=wdev),
                 wp.array(lat.gains.astype(np.float64), dtype=wp.float64, device=wdev),
                 wp.array(lat.size.astype(np.float64), dtype=wp.float64, device=wdev),
+                wp.array(packed, dtype=int, device=wdev),
+                wp.array((lat.gains / (4 * np.pi)).astype(np.float32), dtype=wp.float32, device=wdev),
             )
         return self._tables[wdev]
 
@@ -153,19 +163,25 @@ class GridTransfer:
         s = (src.detach().to(torch.float64) - origin).contiguous().reshape(-1)
         m = (mic.detach().to(torch.float64) - origin).contiguous().reshape(-1)
         wdev = _wp_device(src)
-        nimg, gains, box = self._arrays(wdev)
+        nimg, gains, box, packed, gain4pi = self._arrays(wdev)
         scale = self.fs * mr / (self.c * self.period)
         pairs = B * S * M
         width = self.width_on(src.device)
-        args = [nimg, gains, box, wp.from_torch(s), wp.from_torch(m), S, M, mr, width]
-        args += [float(BETA_PER_WIDTH * width), float(scale)]
+        beta = float(BETA_PER_WIDTH * width)
+        ws, wm = wp.from_torch(s), wp.from_torch(m)
+        args = [nimg, gains, box, ws, wm, S, M, mr, width, beta, float(scale)]
         if src.device.type == "cuda":
             if mr > _k.GRID_MAX:
                 raise ValueError(f"a grid of {mr} points exceeds the kernel's {_k.GRID_MAX}")
             out = torch.empty(pairs * mr, dtype=torch.float32, device=src.device)
+            kernel = _k._grid_shared
+            if self.kernel == "tables" and self.order <= _k.AXIS_MAX:
+                kernel = _k._grid_tables
+                args = [packed, gain4pi, box, ws, wm, S, M, self.order, mr, width, beta]
+                args += [float(scale)]
             with wp.ScopedStream(wp.stream_from_torch(src.device)):
                 wp.launch(
-                    _k._grid_shared,
+                    kernel,
                     dim=pairs * _k.BLOCK,
                     block_dim=_k.BLOCK,
                     inputs=args,

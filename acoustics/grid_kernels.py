@@ -168,3 +168,94 @@ def _grid_shared(
     block_dim = BLOCK; mr ≤ GRID_MAX); out float32 (pairs·mr,), fully written. The snippet
     is empty in a CPU build (`acoustics.grid_ism` launches it on CUDA only)."""
     _spread_shared(nimg, gains, box, src, mic, S, M, mr, width, beta, scale, out, wp.tid())
+
+
+AXIS_MAX = 64
+"""Largest order `_grid_tables` takes (its per-axis tables hold 2·AXIS_MAX + 1 entries)."""
+
+_TABLES_SNIPPET = f"""
+#if defined(__CUDA_ARCH__)
+    __shared__ float grid[{GRID_MAX}];
+    __shared__ double ax[3][{2 * AXIS_MAX + 1}];
+    const int t = tid % {BLOCK};
+    const long long p = tid / {BLOCK};
+    const int m = (int)(p % M);
+    const int s = (int)((p / M) % S);
+    const long long b = p / ((long long)S * M);
+    for (int n = t; n < mr; n += {BLOCK}) grid[n] = 0.0f;
+    const int na = 2 * order + 1;
+    for (int k = t; k < 3 * na; k += {BLOCK}) {{
+        const int axis = k / na, n = k % na - order;
+        const double L = box[axis], x = src[3 * (b * S + s) + axis];
+        const double c = (n % 2 != 0) ? (n + 1) * L - x : n * L + x;
+        const double d = c - mic[3 * (b * M + m) + axis];
+        ax[axis][k % na] = d * d;
+    }}
+    __syncthreads();
+    const double half = 0.5 * width, fmr = (double)mr, inv_fmr = 1.0 / fmr;
+    const float two_w = 2.0f / (float)width;
+    const int nimage = packed.shape[0];
+    for (int i = t; i < nimage; i += {BLOCK}) {{
+        const int q3 = packed[i];
+        const double d = sqrt(ax[0][q3 & 255] + ax[1][(q3 >> 8) & 255] + ax[2][(q3 >> 16) & 255]);
+        const float a = __fdividef(gain4pi[i], (float)d);
+        double x = d * scale;
+        x -= fmr * floor(x * inv_fmr);
+        const int n0 = (int)floor(x - half) + 1;
+        const float fr = (float)(x - (double)n0);
+        for (int j = 0; j < width; ++j) {{
+            const float u = ((float)j - fr) * two_w;
+            const float q = 1.0f - u * u;
+            if (q > 0.0f) {{
+                int n = n0 + j;
+                if (n < 0) n += mr; else if (n >= mr) n -= mr;
+                atomicAdd(&grid[n], a * __expf(beta * (sqrtf(q) - 1.0f)));
+            }}
+        }}
+    }}
+    __syncthreads();
+    for (int n = t; n < mr; n += {BLOCK}) out[p * mr + n] = grid[n];
+#endif
+"""
+
+
+@wp.func_native(_TABLES_SNIPPET)
+def _spread_tables(
+    packed: wp.array(dtype=int),
+    gain4pi: wp.array(dtype=wp.float32),
+    box: wp.array(dtype=wp.float64),
+    src: wp.array(dtype=wp.float64),
+    mic: wp.array(dtype=wp.float64),
+    S: int,
+    M: int,
+    order: int,
+    mr: int,
+    width: int,
+    beta: wp.float32,
+    scale: wp.float64,
+    out: wp.array(dtype=wp.float32),
+    tid: int,
+): ...
+
+
+@wp.kernel(enable_backward=False, module="unique")
+def _grid_tables(
+    packed: wp.array(dtype=int),
+    gain4pi: wp.array(dtype=wp.float32),
+    box: wp.array(dtype=wp.float64),
+    src: wp.array(dtype=wp.float64),
+    mic: wp.array(dtype=wp.float64),
+    S: int,
+    M: int,
+    order: int,
+    mr: int,
+    width: int,
+    beta: wp.float32,
+    scale: wp.float64,
+    out: wp.array(dtype=wp.float32),
+):
+    """`_grid_shared` with the pair's squared per-axis distances tabulated in shared memory
+    first (d² = X²[nx] + Y²[ny] + Z²[nz]: two adds per image), the image indices packed
+    into one int ((nx + order) | (ny + order) << 8 | (nz + order) << 16), gains as float32
+    g/(4π), and no float64 division in the loop; order ≤ AXIS_MAX."""
+    _spread_tables(packed, gain4pi, box, src, mic, S, M, order, mr, width, beta, scale, out, wp.tid())
