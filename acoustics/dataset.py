@@ -156,7 +156,7 @@ class PoseDataset:
         if transfer != "direct":
             from acoustics import grid_ism
 
-            fits = room is not None and grid_ism.supports(room, self.bins)
+            fits = room is not None and grid_ism.supports(room, self.bins, order=config.order)
             if transfer == "grid" and not fits:
                 raise ValueError(
                     "transfer='grid' needs a shoebox room and bins whose grid fits "

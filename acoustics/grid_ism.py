@@ -96,9 +96,8 @@ class GridTransfer:
 
     `__call__(src (B, S, 3), mic (B, M, 3), bins)` -> complex (B, S, M, K) for tensors in
     room coordinates [m] on any device (CUDA: the shared-memory kernel, complex64, W =
-    CUDA_WIDTH; CPU: the row kernel, complex128, W = CPU_WIDTH; `width` overrides both).
-    kernel (CUDA): "tables" (`_grid_tables`, per-axis distance tables, orders ≤ 64) or
-    "plain" (`_grid_shared`, the geometry per image as on the CPU).
+    CUDA_WIDTH, orders ≤ AXIS_MAX; CPU: the row kernel, complex128, W = CPU_WIDTH; `width`
+    overrides both).
     Not differentiable (see `transfer_bins_torch`).
     """
 
@@ -110,11 +109,7 @@ class GridTransfer:
         period: int = P,
         c: float = C_SOUND,
         width: int | None = None,
-        kernel: str = "tables",
     ):
-        if kernel not in ("tables", "plain"):
-            raise ValueError(f"kernel must be 'tables' or 'plain', got {kernel!r}")
-        self.kernel = kernel
         if width is not None and (not isinstance(width, int) or not 2 <= width <= 16):
             raise ValueError(f"width must be an integer in [2, 16], got {width!r}")
         self.lattice = shoebox_lattice(room, order)
@@ -173,15 +168,13 @@ class GridTransfer:
         if src.device.type == "cuda":
             if mr > _k.GRID_MAX:
                 raise ValueError(f"a grid of {mr} points exceeds the kernel's {_k.GRID_MAX}")
+            if self.order > _k.AXIS_MAX:
+                raise ValueError(f"order {self.order} exceeds the CUDA kernel's {_k.AXIS_MAX}")
             out = torch.empty(pairs * mr, dtype=torch.float32, device=src.device)
-            kernel = _k._grid_shared
-            if self.kernel == "tables" and self.order <= _k.AXIS_MAX:
-                kernel = _k._grid_tables
-                args = [packed, gain4pi, box, ws, wm, S, M, self.order, mr, width, beta]
-                args += [float(scale)]
+            args = [packed, gain4pi, box, ws, wm, S, M, self.order, mr, width, beta, float(scale)]
             with wp.ScopedStream(wp.stream_from_torch(src.device)):
                 wp.launch(
-                    kernel,
+                    _k._grid_tables,
                     dim=pairs * _k.BLOCK,
                     block_dim=_k.BLOCK,
                     inputs=args,
@@ -296,12 +289,13 @@ def pays(nimage: int, nbins: int, width: int, mr: int) -> bool:
     return 8.0 * nimage * nbins > 2.0 * (20.0 * nimage * width + 5.0 * mr * np.log2(mr))
 
 
-def supports(room, bins, period: int = P) -> bool:
-    """True when the gridded path applies: a shoebox room and bins whose grid fits the CUDA kernel's shared memory."""
+def supports(room, bins, period: int = P, order: int = 0) -> bool:
+    """True when the gridded path applies: a shoebox room, bins whose grid fits the CUDA
+    kernel's shared memory, and an order within its axis tables (≤ AXIS_MAX)."""
     from acoustics.shoebox import is_shoebox
 
     bins = np.asarray(bins).reshape(-1)
-    if bins.size == 0 or room is None or not is_shoebox(room):
+    if bins.size == 0 or room is None or not is_shoebox(room) or int(order) > _k.AXIS_MAX:
         return False
     return grid_size(int(bins.max()), period) <= _k.GRID_MAX
 

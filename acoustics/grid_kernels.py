@@ -7,19 +7,22 @@ a_i = g_i/(4π d_i) and φ(u) = exp(β(sqrt(1 − (2u/W)²) − 1)). `acoustics.
 the rFFT of the grid and divides by φ's Fourier transform.
 
 Two kernels, the same arithmetic: `_grid_rows` (any device, one thread per pair writing its
-own row, all in float64: the CPU path and the reference of the other), and `_grid_shared`
-(CUDA only, one block of `BLOCK` threads per pair: geometry and delays in float64, weights
-in float32; the images are split over the block's threads, which add into the pair's grid
-in shared memory with shared atomics, then copy it out as float32).
+own row, all in float64: the CPU path and the reference of the other), and `_grid_tables`
+(CUDA only, one block of `BLOCK` threads per pair: the pair's squared per-axis distances
+tabulated in shared memory first, delays in float64, weights in float32; the images are
+split over the block's threads, which add into the pair's grid in shared memory with shared
+atomics, then copy it out as float32). A CUDA twin computing each image's geometry as
+`_grid_rows` does was measured 5 % slower on an H200 (docs/benchmarks.md, sixteenth
+session) and removed.
 """
 
 import warp as wp
 
 BLOCK = 256
-"""Threads per pair (one CUDA block) of `_grid_shared`."""
+"""Threads per pair (one CUDA block) of `_grid_tables`."""
 
 GRID_MAX = 8192
-"""Largest grid (points per period) `_grid_shared` holds in shared memory (32 KiB)."""
+"""Largest grid (points per period) `_grid_tables` holds in shared memory (32 KiB)."""
 
 
 @wp.func
@@ -84,90 +87,6 @@ def _grid_rows(
                 elif n >= mr:
                     n -= mr
                 out[row + n] = out[row + n] + a * w
-
-
-_SHARED_SNIPPET = f"""
-#if defined(__CUDA_ARCH__)
-    __shared__ float grid[{GRID_MAX}];
-    const int t = tid % {BLOCK};
-    const long long p = tid / {BLOCK};
-    const int m = (int)(p % M);
-    const int s = (int)((p / M) % S);
-    const long long b = p / ((long long)S * M);
-    for (int n = t; n < mr; n += {BLOCK}) grid[n] = 0.0f;
-    __syncthreads();
-    const double sx = src[3 * (b * S + s)], sy = src[3 * (b * S + s) + 1], sz = src[3 * (b * S + s) + 2];
-    const double mx = mic[3 * (b * M + m)], my = mic[3 * (b * M + m) + 1], mz = mic[3 * (b * M + m) + 2];
-    const double lx = box[0], ly = box[1], lz = box[2];
-    const double half = 0.5 * width, fmr = (double)mr;
-    const float two_w = 2.0f / (float)width;
-    const int nimage = gains.shape[0];
-    for (int i = t; i < nimage; i += {BLOCK}) {{
-        const int nx = nimg[3 * i], ny = nimg[3 * i + 1], nz = nimg[3 * i + 2];
-        const double ix = (nx % 2 != 0) ? (nx + 1) * lx - sx : nx * lx + sx;
-        const double iy = (ny % 2 != 0) ? (ny + 1) * ly - sy : ny * ly + sy;
-        const double iz = (nz % 2 != 0) ? (nz + 1) * lz - sz : nz * lz + sz;
-        const double dx = ix - mx, dy = iy - my, dz = iz - mz;
-        const double d = sqrt(dx * dx + dy * dy + dz * dz);
-        const float a = (float)(gains[i] / (12.566370614359172 * d));
-        double x = d * scale;
-        x -= fmr * floor(x / fmr);
-        const int n0 = (int)floor(x - half) + 1;
-        const float fr = (float)(x - (double)n0);
-        for (int j = 0; j < width; ++j) {{
-            const float u = ((float)j - fr) * two_w;
-            const float q = 1.0f - u * u;
-            if (q > 0.0f) {{
-                const float w = __expf(beta * (sqrtf(q) - 1.0f));
-                int n = n0 + j;
-                if (n < 0) n += mr; else if (n >= mr) n -= mr;
-                atomicAdd(&grid[n], a * w);
-            }}
-        }}
-    }}
-    __syncthreads();
-    for (int n = t; n < mr; n += {BLOCK}) out[p * mr + n] = grid[n];
-#endif
-"""
-
-
-@wp.func_native(_SHARED_SNIPPET)
-def _spread_shared(
-    nimg: wp.array(dtype=int),
-    gains: wp.array(dtype=wp.float64),
-    box: wp.array(dtype=wp.float64),
-    src: wp.array(dtype=wp.float64),
-    mic: wp.array(dtype=wp.float64),
-    S: int,
-    M: int,
-    mr: int,
-    width: int,
-    beta: wp.float32,
-    scale: wp.float64,
-    out: wp.array(dtype=wp.float32),
-    tid: int,
-): ...
-
-
-@wp.kernel(enable_backward=False, module="unique")
-def _grid_shared(
-    nimg: wp.array(dtype=int),
-    gains: wp.array(dtype=wp.float64),
-    box: wp.array(dtype=wp.float64),
-    src: wp.array(dtype=wp.float64),
-    mic: wp.array(dtype=wp.float64),
-    S: int,
-    M: int,
-    mr: int,
-    width: int,
-    beta: wp.float32,
-    scale: wp.float64,
-    out: wp.array(dtype=wp.float32),
-):
-    """`_grid_rows` on CUDA with one block per pair (launch with dim = pairs·BLOCK and
-    block_dim = BLOCK; mr ≤ GRID_MAX); out float32 (pairs·mr,), fully written. The snippet
-    is empty in a CPU build (`acoustics.grid_ism` launches it on CUDA only)."""
-    _spread_shared(nimg, gains, box, src, mic, S, M, mr, width, beta, scale, out, wp.tid())
 
 
 AXIS_MAX = 64
@@ -254,8 +173,11 @@ def _grid_tables(
     scale: wp.float64,
     out: wp.array(dtype=wp.float32),
 ):
-    """`_grid_shared` with the pair's squared per-axis distances tabulated in shared memory
-    first (d² = X²[nx] + Y²[ny] + Z²[nz]: two adds per image), the image indices packed
-    into one int ((nx + order) | (ny + order) << 8 | (nz + order) << 16), gains as float32
-    g/(4π), and no float64 division in the loop; order ≤ AXIS_MAX."""
+    """`_grid_rows` on CUDA with one block per pair (launch with dim = pairs·BLOCK and
+    block_dim = BLOCK; mr ≤ GRID_MAX; order ≤ AXIS_MAX); out float32 (pairs·mr,), fully
+    written. The pair's squared per-axis distances are tabulated in shared memory first
+    (d² = X²[nx] + Y²[ny] + Z²[nz]: two adds per image), the image indices packed into one
+    int ((nx + order) | (ny + order) << 8 | (nz + order) << 16), gains float32 g/(4π), no
+    float64 division in the loop. The snippet is empty in a CPU build
+    (`acoustics.grid_ism` launches it on CUDA only)."""
     _spread_tables(packed, gain4pi, box, src, mic, S, M, order, mr, width, beta, scale, out, wp.tid())

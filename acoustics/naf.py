@@ -240,7 +240,9 @@ class NeuralAcousticField(torch.nn.Module):
         from acoustics import grid_ism, ism
 
         bins = np.asarray(bins, dtype=np.int64)
-        if src.device.type == "cuda" and grid_ism.supports(self.room, bins, self.period):
+        if src.device.type == "cuda" and grid_ism.supports(
+            self.room, bins, self.period, self.geo_order
+        ):
             return grid_ism.transfer_bins_torch(
                 self.room, src, mic, bins, self.geo_order, c=self.c, fs=self.fs, period=self.period
             )

@@ -237,10 +237,6 @@ def main(argv=None) -> int:
         rows.append((name, d_grid.bins.size, time_dataset(d_grid, args.nbatch, args.device)))
         rows.append(("  of which the transfer stage alone", d_grid.bins.size,
                      transfer_stage(d_grid)))  # fmt: skip
-        if args.device.startswith("cuda"):  # the other CUDA kernel
-            d_grid._grid.kernel = "plain"
-            rows.append(("  the same, plain kernel (no per-axis tables)", d_grid.bins.size,
-                         time_dataset(d_grid, args.nbatch, args.device)))  # fmt: skip
     if not args.few_rows:
         d_fused = ds(amps)
         d_fused._shoebox.table = False

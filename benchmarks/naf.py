@@ -255,14 +255,6 @@ def throughput(args) -> None:
     ]
     for name, fn in rows:
         print(f"| {name} | {timed(fn):.4g} |")
-    if dev.type == "cuda" and room.is_rectangle:  # the other CUDA kernel, same call
-        from acoustics import grid_ism
-
-        gt = grid_ism.grid_transfer(room, g, field.fs, field.period, field.c)
-        kernel, gt.kernel = gt.kernel, "plain"
-        name = "its geometric part alone, plain kernel (geometry per image, no tables)"
-        print(f"| {name} | {timed(batched(field.geometric, src, mic)):.4g} |")
-        gt.kernel = kernel
     if room.is_rectangle and not args.no_direct:
         name = f"geometric part by the direct sum (order {g}, every image x bin: the previous path)"
         print(f"| {name} | {timed_direct():.4g} |")

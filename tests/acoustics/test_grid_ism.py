@@ -108,8 +108,7 @@ def test_grid_size_keeps_the_oversampling_and_refuses_bins_past_nyquist():
     assert not grid_ism.supports(load_room("apartment"), np.arange(100))  # a polygon
     with pytest.raises(ValueError, match="width"):
         grid_ism.GridTransfer(ROOM, 2, width=1)
-    with pytest.raises(ValueError, match="kernel must be"):
-        grid_ism.GridTransfer(ROOM, 2, kernel="fast")
+    assert not grid_ism.supports(ROOM, np.arange(100), order=65)  # past the axis tables
     with pytest.raises(ValueError, match="batch sizes differ"):
         grid_ism.GridTransfer(ROOM, 1)(torch.zeros(2, 1, 3), torch.zeros(1, 1, 3), [1])
 
@@ -153,13 +152,12 @@ def test_cuda_shared_memory_kernel_matches_the_cpu():
     src = torch.tensor(_points(ROOM, 64, rng)).reshape(2, 32, 3)
     mic = torch.tensor(_points(ROOM, 16, rng)).reshape(2, 8, 3)
     for order, bins in ((6, np.arange(0, 710)), (26, np.arange(0, 710)), (3, np.arange(2, 90))):
-        for kernel in ("tables", "plain"):
-            gt = grid_ism.GridTransfer(ROOM, order, kernel=kernel)
-            cpu = gt(src, mic, bins)
-            gpu = gt(src.cuda(), mic.cuda(), bins)
-            assert gpu.dtype == torch.complex64
-            err = (gpu.cpu().to(torch.complex128) - cpu).abs().max() / cpu.abs().max()
-            assert err < 5e-6, (order, kernel, float(err))
+        gt = grid_ism.GridTransfer(ROOM, order)
+        cpu = gt(src, mic, bins)
+        gpu = gt(src.cuda(), mic.cuda(), bins)
+        assert gpu.dtype == torch.complex64
+        err = (gpu.cpu().to(torch.complex128) - cpu).abs().max() / cpu.abs().max()
+        assert err < 5e-6, (order, float(err))
     # differentiable on CUDA: the exact gradient, on the device
     s = src[0, :2].cuda().requires_grad_()
     h = grid_ism.transfer_bins_torch(ROOM, s, mic[0].cuda(), np.arange(3, 200), 4)
