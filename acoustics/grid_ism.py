@@ -132,7 +132,9 @@ class GridTransfer:
                 wp.array(lat.gains.astype(np.float64), dtype=wp.float64, device=wdev),
                 wp.array(lat.size.astype(np.float64), dtype=wp.float64, device=wdev),
                 wp.array(packed, dtype=int, device=wdev),
-                wp.array((lat.gains / (4 * np.pi)).astype(np.float32), dtype=wp.float32, device=wdev),
+                wp.array(
+                    (lat.gains / (4 * np.pi)).astype(np.float32), dtype=wp.float32, device=wdev
+                ),
             )
         return self._tables[wdev]
 
@@ -198,7 +200,9 @@ class GridTransfer:
         if bins.size == 0:
             raise ValueError("bins must be non-empty")
         if src.ndim != 3 or src.shape[-1] != 3 or mic.ndim != 3 or mic.shape[-1] != 3:
-            raise ValueError(f"src must be (B, S, 3) and mic (B, M, 3), got {src.shape}, {mic.shape}")
+            raise ValueError(
+                f"src must be (B, S, 3) and mic (B, M, 3), got {src.shape}, {mic.shape}"
+            )
         if src.shape[0] != mic.shape[0]:
             raise ValueError(f"src and mic batch sizes differ: {src.shape[0]} vs {mic.shape[0]}")
         if bins.min() < 0:
@@ -298,4 +302,3 @@ def supports(room, bins, period: int = P, order: int = 0) -> bool:
     if bins.size == 0 or room is None or not is_shoebox(room) or int(order) > _k.AXIS_MAX:
         return False
     return grid_size(int(bins.max()), period) <= _k.GRID_MAX
-

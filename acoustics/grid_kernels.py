@@ -180,4 +180,6 @@ def _grid_tables(
     int ((nx + order) | (ny + order) << 8 | (nz + order) << 16), gains float32 g/(4π), no
     float64 division in the loop. The snippet is empty in a CPU build
     (`acoustics.grid_ism` launches it on CUDA only)."""
-    _spread_tables(packed, gain4pi, box, src, mic, S, M, order, mr, width, beta, scale, out, wp.tid())
+    _spread_tables(
+        packed, gain4pi, box, src, mic, S, M, order, mr, width, beta, scale, out, wp.tid()
+    )

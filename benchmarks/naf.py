@@ -249,8 +249,8 @@ def throughput(args) -> None:
     g = field.geo_order
     rows = [
         (f"field (ISM order {g} gridded + residual), batched, float64", batched(field, src, mic)),
-        (f"field, batched, float32 positions and weights", batched(field32, src32, mic32)),
-        (f"its geometric part alone (gridded, float64)", batched(field.geometric, src, mic)),
+        ("field, batched, float32 positions and weights", batched(field32, src32, mic32)),
+        ("its geometric part alone (gridded, float64)", batched(field.geometric, src, mic)),
         ("its residual alone (batched, float64)", batched(field.residual, src, mic)),
     ]
     for name, fn in rows:

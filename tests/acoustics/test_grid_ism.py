@@ -72,7 +72,9 @@ def test_gradient_is_the_direct_sums_and_matches_finite_differences():
     src0 = torch.tensor(_points(ROOM, 2, rng))
     mic0 = torch.tensor(_points(ROOM, 3, rng))
     bins = np.array([4, 30, 250, 700])
-    w = torch.randn(2, 3, bins.size, dtype=torch.complex128, generator=torch.Generator().manual_seed(0))
+    w = torch.randn(
+        2, 3, bins.size, dtype=torch.complex128, generator=torch.Generator().manual_seed(0)
+    )
 
     def loss(fn, s, m):
         return (fn(s, m) * w).real.sum()
