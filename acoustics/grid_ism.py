@@ -112,6 +112,7 @@ class GridTransfer:
     ):
         if width is not None and (not isinstance(width, int) or not 2 <= width <= 16):
             raise ValueError(f"width must be an integer in [2, 16], got {width!r}")
+        self.room = room
         self.lattice = shoebox_lattice(room, order)
         self.order, self.fs, self.period, self.c = int(order), float(fs), int(period), float(c)
         self.width = width
@@ -123,19 +124,26 @@ class GridTransfer:
         return self.lattice.nimage
 
     def _arrays(self, wdev: str) -> tuple:
+        """The lattice as the device's kernel reads it: (packed indices, float32 g/(4π),
+        box) for `_grid_tables` on CUDA, (indices, gains, box) for `_grid_rows`."""
         if wdev not in self._tables:
             lat = self.lattice
-            n = lat.index + self.order  # 0..2·order per axis
-            packed = (n[:, 0] | (n[:, 1] << 8) | (n[:, 2] << 16)).astype(np.int32)
-            self._tables[wdev] = (
-                wp.array(lat.index.astype(np.int32).ravel(), dtype=int, device=wdev),
-                wp.array(lat.gains.astype(np.float64), dtype=wp.float64, device=wdev),
-                wp.array(lat.size.astype(np.float64), dtype=wp.float64, device=wdev),
-                wp.array(packed, dtype=int, device=wdev),
-                wp.array(
-                    (lat.gains / (4 * np.pi)).astype(np.float32), dtype=wp.float32, device=wdev
-                ),
-            )
+            box = wp.array(lat.size.astype(np.float64), dtype=wp.float64, device=wdev)
+            if wdev.startswith("cuda"):
+                n = lat.index + self.order  # 0..2·order per axis
+                packed = (n[:, 0] | (n[:, 1] << 8) | (n[:, 2] << 16)).astype(np.int32)
+                g = (lat.gains / (4 * np.pi)).astype(np.float32)
+                self._tables[wdev] = (
+                    wp.array(packed, dtype=int, device=wdev),
+                    wp.array(g, dtype=wp.float32, device=wdev),
+                    box,
+                )
+            else:
+                self._tables[wdev] = (
+                    wp.array(lat.index.astype(np.int32).ravel(), dtype=int, device=wdev),
+                    wp.array(lat.gains.astype(np.float64), dtype=wp.float64, device=wdev),
+                    box,
+                )
         return self._tables[wdev]
 
     def width_on(self, device) -> int:
@@ -160,20 +168,19 @@ class GridTransfer:
         s = (src.detach().to(torch.float64) - origin).contiguous().reshape(-1)
         m = (mic.detach().to(torch.float64) - origin).contiguous().reshape(-1)
         wdev = _wp_device(src)
-        nimg, gains, box, packed, gain4pi = self._arrays(wdev)
+        images, gains, box = self._arrays(wdev)
         scale = self.fs * mr / (self.c * self.period)
         pairs = B * S * M
         width = self.width_on(src.device)
         beta = float(BETA_PER_WIDTH * width)
         ws, wm = wp.from_torch(s), wp.from_torch(m)
-        args = [nimg, gains, box, ws, wm, S, M, mr, width, beta, float(scale)]
         if src.device.type == "cuda":
             if mr > _k.GRID_MAX:
                 raise ValueError(f"a grid of {mr} points exceeds the kernel's {_k.GRID_MAX}")
             if self.order > _k.AXIS_MAX:
                 raise ValueError(f"order {self.order} exceeds the CUDA kernel's {_k.AXIS_MAX}")
             out = torch.empty(pairs * mr, dtype=torch.float32, device=src.device)
-            args = [packed, gain4pi, box, ws, wm, S, M, self.order, mr, width, beta, float(scale)]
+            args = [images, gains, box, ws, wm, S, M, self.order, mr, width, beta, float(scale)]
             with wp.ScopedStream(wp.stream_from_torch(src.device)):
                 wp.launch(
                     _k._grid_tables,
@@ -186,6 +193,7 @@ class GridTransfer:
         else:
             out = torch.zeros(pairs * mr, dtype=torch.float64)
             wout = wp.from_torch(out)
+            args = [images, gains, box, ws, wm, S, M, mr, width, beta, float(scale)]
 
             def block(a, b):  # pairs [a, b): disjoint rows, so the threads never collide
                 wp.launch(_k._grid_rows, dim=b - a, inputs=[*args, a], outputs=[wout], device=wdev)
@@ -193,9 +201,7 @@ class GridTransfer:
             launch_blocks(pairs, wdev, block)
         return out.reshape(pairs, mr)
 
-    def __call__(self, src: torch.Tensor, mic: torch.Tensor, bins, mr: int | None = None):
-        """mr: the grid size (default `grid_size` of the largest bin); a fixed mr makes a
-        bin's value independent of the other bins asked for."""
+    def __call__(self, src: torch.Tensor, mic: torch.Tensor, bins) -> torch.Tensor:
         bins = np.asarray(bins, dtype=np.int64).reshape(-1)
         if bins.size == 0:
             raise ValueError("bins must be non-empty")
@@ -207,12 +213,7 @@ class GridTransfer:
             raise ValueError(f"src and mic batch sizes differ: {src.shape[0]} vs {mic.shape[0]}")
         if bins.min() < 0:
             raise ValueError("bins must be >= 0")
-        need = grid_size(int(bins.max()), self.period)
-        if mr is None:
-            mr = need
-        elif int(mr) < need:
-            raise ValueError(f"a grid of {mr} points is too coarse for bin {int(bins.max())}")
-        mr = int(mr)
+        mr = grid_size(int(bins.max()), self.period)
         B, S, M = src.shape[0], src.shape[1], mic.shape[1]
         cuda = src.device.type == "cuda"
         cdt = torch.complex64 if cuda else torch.complex128
@@ -235,10 +236,8 @@ def grid_transfer(room, order: int, fs: float = FS, period: int = P, c: float = 
     """A cached `GridTransfer` for (room, order, fs, period, c)."""
     key = (id(room), int(order), float(fs), int(period), float(c))
     gt = _CACHE.get(key)
-    if gt is None or gt._room_ref is not room:
-        gt = GridTransfer(room, order, fs, period, c)
-        gt._room_ref = room
-        _CACHE[key] = gt
+    if gt is None or gt.room is not room:  # (an id reused by a new room)
+        gt = _CACHE[key] = GridTransfer(room, order, fs, period, c)
     return gt
 
 

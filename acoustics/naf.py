@@ -469,8 +469,8 @@ def field_transfer_numpy(room: FieldRoom, src, mic, freqs, c: float) -> np.ndarr
 
 def field_transfer_blocks(room: FieldRoom, src, mic, freq_blocks, c: float) -> list[np.ndarray]:
     """`field_transfer_numpy` at each frequency array of `freq_blocks`, equal to one call
-    per block bit for bit, with the geometric part's image set built once (a CPU field in
-    field: the image tree to the field's order is most of its cost). A field on a GPU takes
+    per block bit for bit, with the geometric part's image set built once (on a CPU field;
+    the image tree to the field's order is most of its cost). A field on a GPU takes
     one call per block (its geometry is the gridded image sum there, `acoustics.grid_ism`)."""
     _check_c(room, c)
     field = room.field
