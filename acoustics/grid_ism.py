@@ -46,6 +46,14 @@ init_warp()
 CUDA_WIDTH = 7
 """Kernel taps per image on CUDA (float32 weights and grid: ~1e-6 is the floor there)."""
 
+CUDA_KERNELS = ("fixed", "tables")
+"""The CUDA spreading kernels (`acoustics.grid_kernels`): "fixed" accumulates in int32
+fixed point (single-instruction shared atomics, bit-for-bit deterministic), "tables" in
+float32 (compare-and-swap atomics; the sum depends on the threads' order at ~1e-7)."""
+
+CUDA_KERNEL = "fixed"
+"""The default of `GridTransfer(kernel=...)`."""
+
 CPU_WIDTH = 11
 """Kernel taps per image on the CPU (float64 throughout: 2e-11 at σ = 2.8, so finite
 differences and the exact gradient agree)."""
@@ -56,11 +64,37 @@ BETA_PER_WIDTH = 2.4
 GRID_MAX = _k.GRID_MAX
 """Largest grid the CUDA kernel holds (points per period)."""
 
+AXIS_MAX = _k.AXIS_MAX
+"""Largest order the CUDA kernel takes."""
+
 SIGMA_MIN = 2.8
 """Smallest oversampling Mr/(2·kmax) `grid_size` accepts."""
 
 CHUNK_BYTES = 1 << 28
 """Grid memory per launch (pairs × Mr × 4 B on CUDA, 8 B on the CPU)."""
+
+
+def check_grid_points(mr: int, kmax: int, period: int = P) -> int:
+    """`mr` as a grid for bins up to `kmax`: period·2^j, at least 64, and oversampling
+    Mr ≥ 2·SIGMA_MIN·kmax (a fixed grid makes a bin's value independent of the other bins
+    asked for with it: `acoustics.synth_torch.MicSynth`); ValueError otherwise."""
+    mr = int(mr)
+    if kmax < 0 or kmax > period // 2:
+        raise ValueError(f"bins must lie in [0, {period // 2}], got a largest bin of {kmax}")
+    ratio = mr / period
+    if mr < 64 or not np.isclose(np.log2(ratio), np.round(np.log2(ratio))):
+        raise ValueError(f"a grid must be period·2^j points (≥ 64), got {mr} for period {period}")
+    if mr < 2.0 * SIGMA_MIN * kmax:
+        raise ValueError(
+            f"a grid of {mr} points is too coarse for bin {kmax} (needs ≥ "
+            f"{2.0 * SIGMA_MIN * kmax:.0f}: oversampling {SIGMA_MIN})"
+        )
+    return mr
+
+
+def max_bin(mr: int) -> int:
+    """The largest bin a grid of `mr` points serves at oversampling SIGMA_MIN."""
+    return int(np.floor(mr / (2.0 * SIGMA_MIN)))
 
 
 def grid_size(kmax: int, period: int = P) -> int:
@@ -96,8 +130,8 @@ class GridTransfer:
 
     `__call__(src (B, S, 3), mic (B, M, 3), bins)` -> complex (B, S, M, K) for tensors in
     room coordinates [m] on any device (CUDA: the shared-memory kernel, complex64, W =
-    CUDA_WIDTH, orders ≤ AXIS_MAX; CPU: the row kernel, complex128, W = CPU_WIDTH; `width`
-    overrides both).
+    CUDA_WIDTH, orders ≤ AXIS_MAX, `kernel` one of CUDA_KERNELS; CPU: the row kernel,
+    complex128, W = CPU_WIDTH; `width` overrides both).
     Not differentiable (see `transfer_bins_torch`).
     """
 
@@ -109,9 +143,13 @@ class GridTransfer:
         period: int = P,
         c: float = C_SOUND,
         width: int | None = None,
+        kernel: str = CUDA_KERNEL,
     ):
         if width is not None and (not isinstance(width, int) or not 2 <= width <= 16):
             raise ValueError(f"width must be an integer in [2, 16], got {width!r}")
+        if kernel not in CUDA_KERNELS:
+            raise ValueError(f"kernel must be one of {CUDA_KERNELS}, got {kernel!r}")
+        self.kernel = kernel
         self.room = room
         self.lattice = shoebox_lattice(room, order)
         self.order, self.fs, self.period, self.c = int(order), float(fs), int(period), float(c)
@@ -181,9 +219,10 @@ class GridTransfer:
                 raise ValueError(f"order {self.order} exceeds the CUDA kernel's {_k.AXIS_MAX}")
             out = torch.empty(pairs * mr, dtype=torch.float32, device=src.device)
             args = [images, gains, box, ws, wm, S, M, self.order, mr, width, beta, float(scale)]
+            kern = _k._grid_fixed if self.kernel == "fixed" else _k._grid_tables
             with wp.ScopedStream(wp.stream_from_torch(src.device)):
                 wp.launch(
-                    _k._grid_tables,
+                    kern,
                     dim=pairs * _k.BLOCK,
                     block_dim=_k.BLOCK,
                     inputs=args,
@@ -201,7 +240,11 @@ class GridTransfer:
             launch_blocks(pairs, wdev, block)
         return out.reshape(pairs, mr)
 
-    def __call__(self, src: torch.Tensor, mic: torch.Tensor, bins) -> torch.Tensor:
+    def __call__(
+        self, src: torch.Tensor, mic: torch.Tensor, bins, grid_points: int | None = None
+    ) -> torch.Tensor:
+        """H on `bins`; `grid_points` fixes the grid (default `grid_size` of the largest
+        bin: then a bin's value depends, at the ~1e-6 level, on the largest bin asked)."""
         bins = np.asarray(bins, dtype=np.int64).reshape(-1)
         if bins.size == 0:
             raise ValueError("bins must be non-empty")
@@ -213,7 +256,10 @@ class GridTransfer:
             raise ValueError(f"src and mic batch sizes differ: {src.shape[0]} vs {mic.shape[0]}")
         if bins.min() < 0:
             raise ValueError("bins must be >= 0")
-        mr = grid_size(int(bins.max()), self.period)
+        if grid_points is None:
+            mr = grid_size(int(bins.max()), self.period)
+        else:
+            mr = check_grid_points(grid_points, int(bins.max()), self.period)
         B, S, M = src.shape[0], src.shape[1], mic.shape[1]
         cuda = src.device.type == "cuda"
         cdt = torch.complex64 if cuda else torch.complex128
@@ -243,13 +289,13 @@ def grid_transfer(room, order: int, fs: float = FS, period: int = P, c: float = 
 
 def transfer_bins_torch(
     room, src: torch.Tensor, mic: torch.Tensor, bins, order: int,
-    c: float = C_SOUND, fs: float = FS, period: int = P,
+    c: float = C_SOUND, fs: float = FS, period: int = P, grid_points: int | None = None,
 ) -> torch.Tensor:  # fmt: skip
     """H (..., S, M, K) on `bins` of the period for src (..., S, 3), mic (..., M, 3) of a
     shoebox room, gridded (no leading axis or one batch axis shared by src and mic);
     complex128 for float64 inputs (complex64 otherwise). Differentiable in src and mic:
     the backward pass is the exact gradient of the direct image sum (the gridded value
-    agrees with it to ~1e-6 of max|H|)."""
+    agrees with it to ~1e-6 of max|H|). `grid_points`: as `GridTransfer.__call__`."""
     from acoustics import shoebox_torch
 
     bins = np.asarray(bins, dtype=np.int64).reshape(-1)
@@ -263,7 +309,7 @@ def transfer_bins_torch(
         @staticmethod
         def forward(ctx, s_t, m_t):
             ctx.save_for_backward(s_t, m_t)
-            return gt(s_t, m_t, bins).to(cdt)
+            return gt(s_t, m_t, bins, grid_points).to(cdt)
 
         @staticmethod
         def backward(ctx, grad):
@@ -292,12 +338,16 @@ def pays(nimage: int, nbins: int, width: int, mr: int) -> bool:
     return 8.0 * nimage * nbins > 2.0 * (20.0 * nimage * width + 5.0 * mr * np.log2(mr))
 
 
-def supports(room, bins, period: int = P, order: int = 0) -> bool:
-    """True when the gridded path applies: a shoebox room, bins whose grid fits the CUDA
-    kernel's shared memory, and an order within its axis tables (≤ AXIS_MAX)."""
+def supports(room, bins, period: int = P, order: int = 0, grid_points: int | None = None) -> bool:
+    """True when the gridded path applies: a shoebox room, bins whose grid (`grid_points`,
+    default `grid_size`) fits the CUDA kernel's shared memory, and an order within its axis
+    tables (≤ AXIS_MAX)."""
     from acoustics.shoebox import is_shoebox
 
     bins = np.asarray(bins).reshape(-1)
     if bins.size == 0 or room is None or not is_shoebox(room) or int(order) > _k.AXIS_MAX:
         return False
-    return grid_size(int(bins.max()), period) <= _k.GRID_MAX
+    kmax = int(bins.max())
+    if grid_points is not None:
+        return int(grid_points) <= _k.GRID_MAX and kmax <= max_bin(grid_points)
+    return grid_size(kmax, period) <= _k.GRID_MAX

@@ -92,16 +92,55 @@ def _grid_rows(
 AXIS_MAX = 64
 """Largest order `_grid_tables` takes (its per-axis tables hold 2·AXIS_MAX + 1 entries)."""
 
-_TABLES_SNIPPET = f"""
+
+def _snippet(fixed: bool) -> str:
+    """The CUDA body of `_grid_tables` (float32 shared atomics) or `_grid_fixed` (int32
+    fixed-point shared atomics: a pass over the images first bounds every cell by
+    Σ|a_i|, which sets the quantum Σ|a_i|/2^30)."""
+    grid_t = "int" if fixed else "float"
+    bound = (
+        f"""
+    float asum = 0.0f;
+    for (int i = t; i < nimage; i += {BLOCK}) {{
+        const int q3 = packed[i];
+        const double d = sqrt(ax[0][q3 & 255] + ax[1][(q3 >> 8) & 255] + ax[2][(q3 >> 16) & 255]);
+        asum += fabsf(__fdividef(gain4pi[i], (float)d));
+    }}
+    for (int o = 16; o > 0; o >>= 1) asum += __shfl_down_sync(0xffffffffu, asum, o);
+    if ((t & 31) == 0) part[t >> 5] = asum;
+    __syncthreads();
+    if (t == 0) {{
+        float total = 0.0f;
+        for (int k = 0; k < {BLOCK // 32}; ++k) total += part[k];
+        part[0] = total > 0.0f ? 1073741824.0f / total : 0.0f;
+    }}
+    __syncthreads();
+    const float qs = part[0];"""
+        if fixed
+        else ""
+    )
+    add = (
+        "atomicAdd(&grid[n], __float2int_rn(a * qs * __expf(beta * (sqrtf(q) - 1.0f))));"
+        if fixed
+        else "atomicAdd(&grid[n], a * __expf(beta * (sqrtf(q) - 1.0f)));"
+    )
+    store = (
+        "const float inv = qs > 0.0f ? 1.0f / qs : 0.0f;\n"
+        f"    for (int n = t; n < mr; n += {BLOCK}) out[p * mr + n] = (float)grid[n] * inv;"
+        if fixed
+        else f"for (int n = t; n < mr; n += {BLOCK}) out[p * mr + n] = grid[n];"
+    )
+    return f"""
 #if defined(__CUDA_ARCH__)
-    __shared__ float grid[{GRID_MAX}];
+    __shared__ {grid_t} grid[{GRID_MAX}];
     __shared__ double ax[3][{2 * AXIS_MAX + 1}];
+    __shared__ float part[{BLOCK // 32}];
     const int t = tid % {BLOCK};
     const long long p = tid / {BLOCK};
     const int m = (int)(p % M);
     const int s = (int)((p / M) % S);
     const long long b = p / ((long long)S * M);
-    for (int n = t; n < mr; n += {BLOCK}) grid[n] = 0.0f;
+    for (int n = t; n < mr; n += {BLOCK}) grid[n] = 0;
     const int na = 2 * order + 1;
     for (int k = t; k < 3 * na; k += {BLOCK}) {{
         const int axis = k / na, n = k % na - order;
@@ -110,10 +149,10 @@ _TABLES_SNIPPET = f"""
         const double d = c - mic[3 * (b * M + m) + axis];
         ax[axis][k % na] = d * d;
     }}
-    __syncthreads();
+    const int nimage = packed.shape[0];
+    __syncthreads();{bound}
     const double half = 0.5 * width, fmr = (double)mr, inv_fmr = 1.0 / fmr;
     const float two_w = 2.0f / (float)width;
-    const int nimage = packed.shape[0];
     for (int i = t; i < nimage; i += {BLOCK}) {{
         const int q3 = packed[i];
         const double d = sqrt(ax[0][q3 & 255] + ax[1][(q3 >> 8) & 255] + ax[2][(q3 >> 16) & 255]);
@@ -128,14 +167,18 @@ _TABLES_SNIPPET = f"""
             if (q > 0.0f) {{
                 int n = n0 + j;
                 if (n < 0) n += mr; else if (n >= mr) n -= mr;
-                atomicAdd(&grid[n], a * __expf(beta * (sqrtf(q) - 1.0f)));
+                {add}
             }}
         }}
     }}
     __syncthreads();
-    for (int n = t; n < mr; n += {BLOCK}) out[p * mr + n] = grid[n];
+    {store}
 #endif
 """
+
+
+_TABLES_SNIPPET = _snippet(fixed=False)
+_FIXED_SNIPPET = _snippet(fixed=True)
 
 
 @wp.func_native(_TABLES_SNIPPET)
@@ -181,5 +224,53 @@ def _grid_tables(
     float64 division in the loop. The snippet is empty in a CPU build
     (`acoustics.grid_ism` launches it on CUDA only)."""
     _spread_tables(
+        packed, gain4pi, box, src, mic, S, M, order, mr, width, beta, scale, out, wp.tid()
+    )
+
+
+@wp.func_native(_FIXED_SNIPPET)
+def _spread_fixed(
+    packed: wp.array(dtype=int),
+    gain4pi: wp.array(dtype=wp.float32),
+    box: wp.array(dtype=wp.float64),
+    src: wp.array(dtype=wp.float64),
+    mic: wp.array(dtype=wp.float64),
+    S: int,
+    M: int,
+    order: int,
+    mr: int,
+    width: int,
+    beta: wp.float32,
+    scale: wp.float64,
+    out: wp.array(dtype=wp.float32),
+    tid: int,
+): ...
+
+
+@wp.kernel(enable_backward=False, module="unique")
+def _grid_fixed(
+    packed: wp.array(dtype=int),
+    gain4pi: wp.array(dtype=wp.float32),
+    box: wp.array(dtype=wp.float64),
+    src: wp.array(dtype=wp.float64),
+    mic: wp.array(dtype=wp.float64),
+    S: int,
+    M: int,
+    order: int,
+    mr: int,
+    width: int,
+    beta: wp.float32,
+    scale: wp.float64,
+    out: wp.array(dtype=wp.float32),
+):
+    """`_grid_tables` accumulating in int32 fixed point: shared-memory float atomics are a
+    compare-and-swap loop on NVIDIA GPUs, integer ones a single instruction, and integer
+    sums do not depend on the order the threads add in (the result is bit for bit the
+    same on every run and in every batch). A first pass over the images sums |a_i| (the
+    block's reduction); the quantum Σ|a_i|/2^30 keeps every cell, a sum of some of those
+    terms times kernel weights ≤ 1, inside int32 with a factor 2 to spare. Rounding error:
+    ~5e-7 of max|H| at order 26 in `room` (emulated in NumPy), beside the float32 taps'
+    ~1e-6."""
+    _spread_fixed(
         packed, gain4pi, box, src, mic, S, M, order, mr, width, beta, scale, out, wp.tid()
     )

@@ -231,21 +231,26 @@ class NeuralAcousticField(torch.nn.Module):
         """Frequencies [Hz] of bins: k·fs/period."""
         return np.asarray(bins, dtype=np.float64) * (self.fs / self.period)
 
-    def geometric(self, src: torch.Tensor, mic: torch.Tensor, bins) -> torch.Tensor:
+    def geometric(
+        self, src: torch.Tensor, mic: torch.Tensor, bins, grid_points: int | None = None
+    ) -> torch.Tensor:
         """ISM(geo_order) complex (..., S, M, K) for src (..., S, 3), mic (..., M, 3) (no
         leading axis or one batch axis), differentiable in src and mic (float64 in →
         complex128). On CUDA a shoebox room takes the gridded image sum (`acoustics.grid_ism`,
         within ~1e-6 of max|H| of the direct sum); elsewhere the ISM (on the CPU its NUFFT
-        path, ~1e-11, is faster than the gridded kernel there: docs/benchmarks.md)."""
+        path, ~1e-11, is faster than the gridded kernel there: docs/benchmarks.md).
+        `grid_points` fixes the gridded sum's grid (`grid_ism.transfer_bins_torch`) and
+        takes it on the CPU too (float64, ~3e-11): a bin's value then depends on the
+        positions alone, not on the other bins asked (the ISM's NUFFT grid follows them)."""
         from acoustics import grid_ism, ism
 
         bins = np.asarray(bins, dtype=np.int64)
-        if src.device.type == "cuda" and grid_ism.supports(
-            self.room, bins, self.period, self.geo_order
-        ):
+        on_grid = src.device.type == "cuda" or grid_points is not None
+        if on_grid and grid_ism.supports(self.room, bins, self.period, self.geo_order, grid_points):
             return grid_ism.transfer_bins_torch(
-                self.room, src, mic, bins, self.geo_order, c=self.c, fs=self.fs, period=self.period
-            )
+                self.room, src, mic, bins, self.geo_order, c=self.c, fs=self.fs,
+                period=self.period, grid_points=grid_points,
+            )  # fmt: skip
         freqs = self.freqs_of(bins)
         if src.ndim == 3:
             return torch.stack(
@@ -256,12 +261,14 @@ class NeuralAcousticField(torch.nn.Module):
             )
         return ism.transfer_functions_torch(self.room, src, mic, freqs, self.geo_order, c=self.c)
 
-    def forward(self, src: torch.Tensor, mic: torch.Tensor, bins=None) -> torch.Tensor:
+    def forward(
+        self, src: torch.Tensor, mic: torch.Tensor, bins=None, grid_points: int | None = None
+    ) -> torch.Tensor:
         """Transfer functions complex (S, M, K) [1/m] for src (S, 3), mic (M, 3) [m] at
         bins (K,) (default 0..kmax); with a batch axis, src (B, S, 3) and mic (B, M, 3) give
         (B, S, M, K). complex128 when src is float64 and the field is (`.double()`), else
         complex64 for the residual added to the ISM part (complex128 for float64 positions,
-        complex64 for float32 ones)."""
+        complex64 for float32 ones). `grid_points`: as `geometric`."""
         bins = np.arange(self.kmax + 1) if bins is None else np.asarray(bins, dtype=np.int64)
         src = torch.as_tensor(src)
         mic = torch.as_tensor(mic, dtype=src.dtype, device=src.device)
@@ -271,7 +278,7 @@ class NeuralAcousticField(torch.nn.Module):
                 f"src and mic must be (n, 3), or (B, n, 3) with one batch size, got "
                 f"{tuple(src.shape)} and {tuple(mic.shape)}"
             )
-        hg = self.geometric(src, mic, bins)
+        hg = self.geometric(src, mic, bins, grid_points)
         hr = self.residual(src, mic, bins)
         return hg + hr.to(hg.dtype)
 

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 import warp as wp
 
-from acoustics import propagate, synthesis
+from acoustics import grid_ism, propagate, synthesis
 from acoustics import propagate_kernels as _pk
 from acoustics import synthesis_kernels as _sk
 from acoustics.parallel import launch_blocks
@@ -405,6 +405,66 @@ def block_transfer(room, src: np.ndarray, mic: np.ndarray, bins: np.ndarray, ord
     return np.concatenate(out, axis=-1)
 
 
+TRANSFER_PATHS = ("auto", "ism", "shoebox", "grid", "field")
+"""MicSynth's transfer paths: "ism" per pose (`block_transfer`, any room); "shoebox" the
+direct image sum batched over poses (`propagate.ShoeboxTransfer`, float64); "grid" the
+gridded image sum batched (`acoustics.grid_ism`; float32 on CUDA, ~1e-6 of max|H|);
+"field" a neural field's room (`acoustics.naf.FieldRoom`) batched through the field;
+"auto" picks by `choose_transfer_path`."""
+
+SYNTH_GRID_POINTS = 8192
+"""The fixed grid of MicSynth's gridded paths (points per period): the CUDA kernel's
+largest, serving bins up to GRID_KMAX (4.28 kHz at 12 kHz; the drone's band ends near
+2.1 kHz). Fixed so that a bin's value does not depend on the largest bin asked with it."""
+
+GRID_KMAX = grid_ism.max_bin(SYNTH_GRID_POINTS)
+"""Largest bin the gridded paths compute (oversampling 2.8, `grid_ism.SIGMA_MIN`); bins
+above take the direct sum."""
+
+GRID_PAYS_BINS = 768
+"""Bins per pair assumed when `choose_transfer_path` weighs the gridded against the direct
+sum (three canonical blocks: the drone's band)."""
+
+
+def choose_transfer_path(room, order: int, device: torch.device, path: str = "auto") -> str:
+    """The transfer path of a MicSynth (TRANSFER_PATHS), checked against the room. "auto":
+    a neural field's room takes "field" where its room is a shoebox (on the CPU too:
+    1.9 against 2.2 s per pose of the `room` field by "ism", measured on the 2-core VM),
+    "ism" otherwise (one image tree per pose for all its blocks); on CUDA a shoebox takes "grid"
+    where the work count says the gridded sum pays at this order (`grid_ism.pays`: from
+    order 5 in `room`) and "shoebox" otherwise; everything else (shoeboxes on the CPU,
+    polygon rooms) "ism"."""
+    from acoustics.naf import is_field_room
+
+    field = is_field_room(room)
+    shoebox = room is None or (not field and propagate.is_shoebox(room))
+    if path in ("shoebox", "grid") and not shoebox:
+        name = getattr(room, "name", room)
+        raise ValueError(f"transfer_path {path!r} needs a rectangular ISM room, not {name!r}")
+    if path == "grid" and room is None:
+        raise ValueError("transfer_path 'grid' needs a room (the free field has no images)")
+    if path == "grid" and int(order) > grid_ism.AXIS_MAX:
+        raise ValueError(f"transfer_path 'grid' takes orders ≤ {grid_ism.AXIS_MAX}, got {order}")
+    if path == "field" and not field:
+        raise ValueError("transfer_path 'field' needs a neural field's room (naf:F.pt)")
+    if path != "auto":
+        return path
+    if field:
+        return "field" if propagate.is_shoebox(room.field.room) else "ism"
+    if torch.device(device).type != "cuda":
+        return "ism"
+    if not shoebox:
+        return "ism"
+    if room is not None and int(order) <= grid_ism.AXIS_MAX:
+        from acoustics.shoebox import shoebox_lattice
+
+        nimage = shoebox_lattice(room, order).nimage
+        w = grid_ism.CUDA_WIDTH
+        if grid_ism.pays(nimage, GRID_PAYS_BINS, w, SYNTH_GRID_POINTS):
+            return "grid"
+    return "shoebox"
+
+
 DEFAULT_CACHE_BYTES = 2 << 30
 """Default cap of MicSynth's per-pose transfer cache [bytes] (2 GiB); the environment
 variable DRONESIM_SYNTH_CACHE_GB overrides it (a training grid whose transfers fit in
@@ -455,9 +515,9 @@ class MicSynth(torch.nn.Module):
         transfer_path: str = "auto",
     ):
         super().__init__()
-        if transfer_path not in ("auto", "ism", "shoebox"):
+        if transfer_path not in TRANSFER_PATHS:
             raise ValueError(
-                f"transfer_path must be 'auto', 'ism' or 'shoebox', got {transfer_path!r}"
+                f"transfer_path must be one of {', '.join(TRANSFER_PATHS)}, got {transfer_path!r}"
             )
         synthesis.validate_source_model(source_model)
         if noise < 0:
@@ -470,13 +530,9 @@ class MicSynth(torch.nn.Module):
         self.window = window
         self.device = normalize_device(device)
         self._wp_device = str(wp.device_from_torch(self.device))
-        shoebox = room is None or propagate.is_shoebox(room)
-        if transfer_path == "shoebox" and not shoebox:
-            raise ValueError(f"transfer_path 'shoebox' needs a rectangular room, not {room.name!r}")
-        if transfer_path == "auto":
-            transfer_path = "shoebox" if shoebox and self.device.type == "cuda" else "ism"
-        self.transfer_path = transfer_path
+        self.transfer_path = choose_transfer_path(room, order, self.device, transfer_path)
         self._shoebox = None
+        self._grid = None
         self.height = height
         self.noise = noise
         self.energy_fraction = energy_fraction
@@ -611,10 +667,10 @@ class MicSynth(torch.nn.Module):
         # bin a value that depends on which other bins are computed with it, so a pose's
         # entry would depend on the history of the cache, and a training run resumed in a
         # fresh process (empty cache) would drift from an uninterrupted one.
-        if missing and self.transfer_path == "shoebox":
-            # One batched kernel launch on this device for every pose not cached.
+        if missing and self.transfer_path != "ism":
+            # One batched computation on this device for every pose not cached.
             full = canonical_bins(bins)
-            H = self._shoebox_transfer(src[missing].detach(), mic[missing].detach(), full)
+            H = self._batched_transfer(src[missing].detach(), mic[missing].detach(), full)
             for j, b in enumerate(missing):
                 entries[b] = (full, H[j])
                 self._remember(keys[b], entries[b])
@@ -644,7 +700,7 @@ class MicSynth(torch.nn.Module):
         for need, H in entries:
             cols = torch.as_tensor(np.searchsorted(need, bins), device=self.device)
             out.append(H[..., cols])
-        return torch.stack(out)
+        return torch.stack(out).to(torch.complex128)
 
     def _room_blocks(self, src: np.ndarray, mic: np.ndarray, bins: np.ndarray) -> np.ndarray:
         """H complex128 (S, NMIC, len(bins)) for src (S, 3), mic (NMIC, 3) [m] on `bins`, a
@@ -653,6 +709,38 @@ class MicSynth(torch.nn.Module):
         all its blocks (`propagate.room_transfer_blocks`)."""
         device = self._wp_device if self.room is not None else "cpu"
         return block_transfer(self.room, src, mic, bins, self.order, device)
+
+    def _batched_transfer(self, src: torch.Tensor, mic: torch.Tensor, bins: np.ndarray):
+        """H (n, S, NMIC, Kb) for src (n, S, 3), mic (n, NMIC, 3) [m] on `bins` (canonical),
+        batched on this device by the chosen path. "grid" and "field" compute the bins up
+        to GRID_KMAX on the fixed SYNTH_GRID_POINTS grid and the rest by the direct sum,
+        so a bin's value depends on the pose alone (as `canonical_bins` ensures for the
+        other paths); on CUDA their float32 values are kept as complex64."""
+        if self.transfer_path == "shoebox":
+            return self._shoebox_transfer(src, mic, bins)
+        low, high = bins[bins <= GRID_KMAX], bins[bins > GRID_KMAX]
+        parts = []
+        with torch.no_grad():
+            if self.transfer_path == "field":
+                field = self.room.field
+                if field.basis.device != self.device:
+                    field.to(self.device)
+                if propagate.is_shoebox(field.room):
+                    if low.size:
+                        parts.append(field(src, mic, low, grid_points=SYNTH_GRID_POINTS))
+                    blocks = [high] if high.size else []
+                else:  # the ISM's bins-dependent NUFFT: one call per canonical block
+                    blocks = np.split(bins, np.flatnonzero(np.diff(bins // TRANSFER_BLOCK)) + 1)
+                parts += [field(src, mic, blk) for blk in blocks]
+            else:
+                if self._grid is None:
+                    self._grid = grid_ism.GridTransfer(self.room, self.order)
+                if low.size:
+                    parts.append(self._grid(src, mic, low, grid_points=SYNTH_GRID_POINTS))
+                if high.size:
+                    parts.append(self._shoebox_transfer(src, mic, high))
+        dtype = torch.complex64 if self.device.type == "cuda" else torch.complex128
+        return torch.cat([h.to(dtype) for h in parts], dim=-1)
 
     def _shoebox_transfer(self, src: torch.Tensor, mic: torch.Tensor, bins: np.ndarray):
         """H complex128 (n, S, NMIC, Kb) of a shoebox (or the free field) for src (n, S, 3)

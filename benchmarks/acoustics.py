@@ -237,6 +237,13 @@ def main(argv=None) -> int:
         rows.append((name, d_grid.bins.size, time_dataset(d_grid, args.nbatch, args.device)))
         rows.append(("  of which the transfer stage alone", d_grid.bins.size,
                      transfer_stage(d_grid)))  # fmt: skip
+        for kern in grid_ism.CUDA_KERNELS if args.device.startswith("cuda") else ():
+            if kern == d_grid._grid.kernel:
+                continue
+            d_k = ds(amps, transfer="grid")
+            d_k._grid.kernel = kern  # the other CUDA kernel, side by side
+            rows.append((f"  the same with the {kern!r} CUDA kernel", d_k.bins.size,
+                         time_dataset(d_k, args.nbatch, args.device)))  # fmt: skip
     if not args.few_rows:
         d_fused = ds(amps)
         d_fused._shoebox.table = False

@@ -11,6 +11,12 @@
 #   PART=9 bash benchmarks/gpu_session.sh  # the ninth session's call: PGD front end, tf32
 #   PART=16 bash benchmarks/gpu_session.sh # the gridded image sum: CUDA tests, the field's
 #     throughput (64 x 8 x 710 bins, ISM order 26 + residual), synthesis room order 6 and 26
+#   PART=17 bash benchmarks/gpu_session.sh # integer-atomics grid kernel, MicSynth's batched
+#     grid/field paths: CUDA tests, field throughput (both kernels, W = 5 and 7), synthesis,
+#     then the paper-size `room` localizer trained on full-reverberation windows (the
+#     shipped field: ISM order 26 + residual); TRAIN_BUDGET; STEP=B skips the tests and
+#     benchmarks and resumes the training; when it has a model: evaluated on field and ISM
+#     order-2 windows, the beta = 1, gamma = 2 attack through the field and the fast defense
 #   bash benchmarks/gpu_session.sh         # all parts in one go (no per-call limit)
 # Results: $OUT/NAME.txt per run (+ JSON), $OUT/summary-partN.md. SKIP="a b" leaves runs out.
 # Dry run of every piece on the CPU with tiny sizes (minutes):
@@ -144,6 +150,45 @@ if part 3; then
       --split "$STUDY_SPLIT" --time-budget "$STUDY_BUDGET" --compare-paper "${GRID_ARGS[@]}" \
       --out "$RUNS/$STUDY_OUT"
     cp "$RUNS/$STUDY_OUT/"{grid.md,grid.csv,paper_compare.md,status.json,inputs.json} "$OUT/" 2>/dev/null
+  fi
+fi
+if part 17; then
+  if [ "${STEP:-A}" = A ]; then
+    run tests17 240 "$PY" -m pytest -q -p no:cacheprovider tests/acoustics/test_grid_ism.py \
+      tests/acoustics/test_synth_paths.py tests/acoustics/test_synth_cuda.py
+    run naf_throughput17 240 "$PY" -P -m benchmarks.naf throughput --field assets/naf/room.pt \
+      --device "$DEVICE" --batch "${FIELD_BATCH:-2048}" --chunk 128 --reps 2 --no-direct \
+      --ism-batch 1 --widths 5
+    run synth17 150 "$PY" -P benchmarks/acoustics.py --device "$DEVICE" --batch "$SYN_BATCH" \
+      --nbatch "$SYN_NBATCH" --order "$SYN_ORDER" --no-pra --few-rows
+  fi
+  FIELD=naf:assets/naf/room.pt
+  d="$RUNS/field_paper"
+  resume=(); [ -f "$d/checkpoint.pt" ] && resume=(--resume)
+  FIELD_TRAIN=(--size paper --spacing 0.1 --norient 16 --order 2 --epochs "${EPOCHS:-80}" \
+    --lr-decay cosine)
+  [ "$TINY" = 1 ] && FIELD_TRAIN=(--size small --spacing 1.2 --norient 2 --order 1 --epochs 2 \
+    --batch 8)
+  # every pose's transfers kept on the GPU (complex64: 3.1 MB a pose, 33 GB for 10 768)
+  DRONESIM_SYNTH_CACHE_GB=${FIELD_CACHE_GB:-40} run train_field $((${TRAIN_BUDGET:-280} + 120)) \
+    "$PY" -m dronesim train --room "$FIELD" "${FIELD_TRAIN[@]}" --device "$DEVICE" \
+    --time-budget $((${TRAIN_BUDGET:-280} * T)) --checkpoint-every 5 --out "$d" "${resume[@]}"
+  [ -f "$d/log.csv" ] && cp "$d/log.csv" "$OUT/train_field_log.csv"
+  cp "$d/report.json" "$OUT/train_field_report.json" 2>/dev/null
+  if [ -f "$d/model.pt" ] && [ "${STEP:-A}" = B ]; then
+    for acx in field ism; do
+      room=$FIELD; [ $acx = ism ] && room=room
+      run "eval_field_on_$acx" 120 "$PY" -m dronesim evaluate --model "$d/model.pt" --room "$room" \
+        --device "$DEVICE" --out "$d/eval_$acx" --force
+      cp "$d/eval_$acx/summary.json" "$OUT/eval_field_on_$acx.json" 2>/dev/null
+    done
+    run attack_field 240 "$PY" -m dronesim attack --model "$d/model.pt" --room "$FIELD" \
+      --beta 1 --gamma 2 --iterations "${ATTACK_IT:-50}" --max-samples "${ATTACK_N:-0}" \
+      --device "$DEVICE" --out "$d/attack" --force
+    run defend_field 240 "$PY" -m dronesim defend --attack "$d/attack" --method fast \
+      --device "$DEVICE" --out "$d/defend" --force
+    cp "$d/attack/summary.json" "$OUT/attack_field.json" 2>/dev/null
+    cp "$d/defend/summary.json" "$OUT/defend_field.json" 2>/dev/null
   fi
 fi
 echo "wrote $SUMMARY"

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from acoustics import ism, naf, naf_data
+from acoustics import grid_ism, ism, naf, naf_data
 from acoustics.naf_fit import band_errors, geo_pairs, predict_pairs, summarize
 from acoustics.rooms import load_room
 from dronesim.constants import C_SOUND, FS, P
@@ -253,6 +253,20 @@ def throughput(args) -> None:
         ("its geometric part alone (gridded, float64)", batched(field.geometric, src, mic)),
         ("its residual alone (batched, float64)", batched(field.residual, src, mic)),
     ]
+    if dev.type == "cuda" and grid_ism.supports(room, bins, order=g):
+        # each row's error against the CPU's float64 grid (W = 11) on two samples
+        ref = grid_ism.GridTransfer(room, g)(src[:2].cpu(), mic[:2].cpu(), bins)
+        for kern in grid_ism.CUDA_KERNELS:
+            for w in sorted({grid_ism.CUDA_WIDTH, *[int(x) for x in args.widths.split(",") if x]}):
+                gt = grid_ism.GridTransfer(room, g, width=w, kernel=kern)
+
+                def geo(s, m, b, gt=gt):
+                    return gt(s, m, b) + field.residual(s, m, b).to(torch.complex64)
+
+                h = gt(src[:2], mic[:2], bins).cpu().to(torch.complex128)
+                err = float((h - ref).abs().max() / ref.abs().max())
+                rows.append((f"field with the {kern!r} kernel, W = {w} (geometry's error "
+                             f"{err:.1e} of max abs H)", batched(geo, src, mic)))  # fmt: skip
     for name, fn in rows:
         print(f"| {name} | {timed(fn):.4g} |")
     if room.is_rectangle and not args.no_direct:
@@ -574,6 +588,7 @@ def main(argv=None) -> int:
     p.add_argument("--no-direct", action="store_true", help="skip the direct-sum row (slow)")
     p.add_argument("--direct-batch", type=int, default=4, help="samples of the direct-sum row")
     p.add_argument("--ism-batch", type=int, default=16, help="samples of the ISM rows")
+    p.add_argument("--widths", default="5", help="CUDA: more kernel widths to time, e.g. 5,6")
     p = sub.add_parser("diagnose")
     p.add_argument("--room", default="room")
     p.add_argument("--pairs", default="8,8", help="sources,mics")

@@ -113,6 +113,21 @@ def test_grid_size_keeps_the_oversampling_and_refuses_bins_past_nyquist():
     assert not grid_ism.supports(ROOM, np.arange(100), order=65)  # past the axis tables
     with pytest.raises(ValueError, match="batch sizes differ"):
         grid_ism.GridTransfer(ROOM, 1)(torch.zeros(2, 1, 3), torch.zeros(1, 1, 3), [1])
+    with pytest.raises(ValueError, match="kernel must be"):
+        grid_ism.GridTransfer(ROOM, 1, kernel="float")
+    # a fixed grid: period·2^j, fine enough for the largest bin
+    assert grid_ism.check_grid_points(8192, 1462) == 8192
+    assert grid_ism.max_bin(8192) == 1462 and grid_ism.max_bin(P) == 731
+    for mr, kmax, match in ((8192, 1463, "too coarse"), (6000, 10, "period"), (32, 1, "period")):
+        with pytest.raises(ValueError, match=match):
+            grid_ism.check_grid_points(mr, kmax)
+    assert grid_ism.supports(ROOM, np.arange(1464), grid_points=8192) is False
+    assert grid_ism.supports(ROOM, np.arange(1463), grid_points=8192)
+    src, mic = torch.tensor([[[1.0, 2.0, 1.5]]]), torch.tensor([[[3.0, 2.5, 1.0]]])
+    gt = grid_ism.GridTransfer(ROOM, 2)
+    fine = gt(src.double(), mic.double(), np.arange(5, 40), grid_points=8192)
+    torch.testing.assert_close(fine, gt(src.double(), mic.double(), np.arange(5, 40)),
+                               rtol=0, atol=1e-9 * fine.abs().max().item())  # fmt: skip
 
 
 def test_kernel_transform_matches_a_dense_quadrature():
@@ -148,18 +163,28 @@ def test_dataset_grid_equals_direct():
                     transfer="grid")  # fmt: skip
 
 
+def gt_points(bins):
+    return grid_ism.grid_size(int(np.max(bins)))
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_cuda_shared_memory_kernel_matches_the_cpu():
     rng = np.random.default_rng(5)
     src = torch.tensor(_points(ROOM, 64, rng)).reshape(2, 32, 3)
     mic = torch.tensor(_points(ROOM, 16, rng)).reshape(2, 8, 3)
-    for order, bins in ((6, np.arange(0, 710)), (26, np.arange(0, 710)), (3, np.arange(2, 90))):
-        gt = grid_ism.GridTransfer(ROOM, order)
-        cpu = gt(src, mic, bins)
-        gpu = gt(src.cuda(), mic.cuda(), bins)
-        assert gpu.dtype == torch.complex64
-        err = (gpu.cpu().to(torch.complex128) - cpu).abs().max() / cpu.abs().max()
-        assert err < 5e-6, (order, float(err))
+    cases = ((6, np.arange(0, 710)), (26, np.arange(0, 710)), (3, np.arange(2, 90)))
+    for kernel in grid_ism.CUDA_KERNELS:
+        for order, bins in cases:
+            gt = grid_ism.GridTransfer(ROOM, order, kernel=kernel)
+            cpu = gt(src, mic, bins)
+            gpu = gt(src.cuda(), mic.cuda(), bins)
+            assert gpu.dtype == torch.complex64
+            err = (gpu.cpu().to(torch.complex128) - cpu).abs().max() / cpu.abs().max()
+            assert err < 5e-6, (kernel, order, float(err))
+            if kernel == "fixed":  # integer sums: the same bits in another batch and call
+                one = gt(src[1:].cuda(), mic[1:].cuda(), bins, grid_points=gt_points(bins))
+                both = gt(src.cuda(), mic.cuda(), bins, grid_points=gt_points(bins))
+                assert torch.equal(one[0], both[1]), order
     # differentiable on CUDA: the exact gradient, on the device
     s = src[0, :2].cuda().requires_grad_()
     h = grid_ism.transfer_bins_torch(ROOM, s, mic[0].cuda(), np.arange(3, 200), 4)
@@ -184,7 +209,10 @@ def test_shipped_field_on_cuda_matches_the_cpu():
         got = gpu(src.cuda(), mic.cuda(), bins).cpu()
         batched = gpu(src.cuda()[None], mic.cuda()[None], bins)[0].cpu()
     assert (got - want).abs().max() / want.abs().max() < 5e-6
-    # float32 shared atomics add in a varying order: ~1e-7 of max|H| between calls
+    # the default kernel's integer sums do not depend on the batch (float32 shared
+    # atomics, the "tables" kernel, add in a varying order: 4.9e-7 of max|H| measured)
+    if grid_ism.CUDA_KERNEL == "fixed":
+        assert torch.equal(batched, got)
     assert (batched - got).abs().max() <= 5e-6 * got.abs().max()
 
 
