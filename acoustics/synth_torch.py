@@ -672,7 +672,9 @@ class MicSynth(torch.nn.Module):
             full = canonical_bins(bins)
             H = self._batched_transfer(src[missing].detach(), mic[missing].detach(), full)
             for j, b in enumerate(missing):
-                entries[b] = (full, H[j])
+                # a copy, not a view: an evicted pose must free its memory (views would
+                # keep their whole batch alive: an OOM on an H100 when the bins moved)
+                entries[b] = (full, H[j].clone())
                 self._remember(keys[b], entries[b])
         elif missing:
             for b in missing:

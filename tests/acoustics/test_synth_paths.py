@@ -122,4 +122,8 @@ def test_cuda_grid_and_field_paths_match_the_cpu():
     field_gpu = naf.field_room("assets/naf/room.pt", device="cuda")
     syn = st.MicSynth(field_gpu, m, 1, window=P, device="cuda")
     assert syn.transfer_path == "field"
-    assert _rel(syn(_poses()[:1].cuda(), amp.cuda()).cpu(), ref) < CUDA_TOL
+    h_ref = st.MicSynth(field, m, 1, window=P).transfer(_poses()[:1])
+    assert _rel(syn.transfer(_poses()[:1].cuda()).cpu(), h_ref) < CUDA_TOL
+    # the signals sum 64 sources' contributions that partly cancel: the transfers' error
+    # grows relative to max|y| (1.8e-5 measured on an H100)
+    assert _rel(syn(_poses()[:1].cuda(), amp.cuda()).cpu(), ref) < 10 * CUDA_TOL
