@@ -212,7 +212,9 @@ def load_room(name_or_path: str | Path) -> Room:
     """Load a built-in room by name ("room", "office", "apartment") or a user's JSON file.
 
     "naf:F.pt" gives the room of the neural acoustic field F.pt whose transfer functions
-    come from the field (`acoustics.naf.FieldRoom`)."""
+    come from the field (`acoustics.naf.FieldRoom`); "tail:R" (or "tail:R:EARLY:LAST") the
+    room R with a modelled reverberation tail (`acoustics.tail`: R's image sources to order
+    EARLY, default 6, then its equivalent shoebox's to order LAST, default 34)."""
     if isinstance(name_or_path, Room):
         return name_or_path
     s = str(name_or_path)
@@ -220,6 +222,15 @@ def load_room(name_or_path: str | Path) -> Room:
         from acoustics.naf import field_room
 
         return field_room(s[4:])
+    if s.startswith("tail:"):  # a modelled tail (acoustics/tail.py)
+        from acoustics.tail import EARLY_ORDER, TAIL_ORDER, tail_room
+
+        name, *orders = s[5:].split(":")
+        try:
+            early, last = (int(orders[0]), int(orders[1])) if orders else (EARLY_ORDER, TAIL_ORDER)
+        except (ValueError, IndexError):
+            raise ValueError(f"room {s!r}: expected tail:ROOM or tail:ROOM:EARLY:LAST") from None
+        return tail_room(name, early, last)
     path = ROOMS_DIR / f"{s}.json" if s in BUILTIN_ROOMS else Path(s)
     if not path.is_file():
         raise ValueError(

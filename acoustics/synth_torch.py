@@ -428,9 +428,11 @@ sum (three canonical blocks: the drone's band)."""
 
 def choose_transfer_path(room, order: int, device: torch.device, path: str = "auto") -> str:
     """The transfer path of a MicSynth (TRANSFER_PATHS), checked against the room. "auto":
-    a neural field's room takes "field" where its room is a shoebox (on the CPU too:
-    1.9 against 2.2 s per pose of the `room` field by "ism", measured on the 2-core VM),
-    "ism" otherwise (one image tree per pose for all its blocks); on CUDA a shoebox takes "grid"
+    a neural field's room takes "field" where its room is a shoebox or its residual is
+    computed bin by bin on a fixed grid (`residual_per_bin`: the modelled tail), on the
+    CPU too (1.9 against 2.2 s per pose of the `room` field by "ism" on the 2-core VM),
+    "ism" otherwise (a learned polygon field: per block, bit for bit as `block_transfer`);
+    on CUDA a shoebox takes "grid"
     where the work count says the gridded sum pays at this order (`grid_ism.pays`: from
     order 5 in `room`) and "shoebox" otherwise; everything else (shoeboxes on the CPU,
     polygon rooms) "ism"."""
@@ -447,10 +449,18 @@ def choose_transfer_path(room, order: int, device: torch.device, path: str = "au
         raise ValueError(f"transfer_path 'grid' takes orders ≤ {grid_ism.AXIS_MAX}, got {order}")
     if path == "field" and not field:
         raise ValueError("transfer_path 'field' needs a neural field's room (naf:F.pt)")
+    if path == "field" and not (
+        propagate.is_shoebox(room.field.room) or getattr(room.field, "residual_per_bin", False)
+    ):
+        raise ValueError(
+            "transfer_path 'field' needs a field in a shoebox room or one whose residual is "
+            "per bin (acoustics.tail); a learned polygon field takes 'ism'"
+        )
     if path != "auto":
         return path
     if field:
-        return "field" if propagate.is_shoebox(room.field.room) else "ism"
+        per_bin = getattr(room.field, "residual_per_bin", False)
+        return "field" if per_bin or propagate.is_shoebox(room.field.room) else "ism"
     if torch.device(device).type != "cuda":
         return "ism"
     if not shoebox:
@@ -731,9 +741,17 @@ class MicSynth(torch.nn.Module):
                     if low.size:
                         parts.append(field(src, mic, low, grid_points=SYNTH_GRID_POINTS))
                     blocks = [high] if high.size else []
-                else:  # the ISM's bins-dependent NUFFT: one call per canonical block
-                    blocks = np.split(bins, np.flatnonzero(np.diff(bins // TRANSFER_BLOCK)) + 1)
-                parts += [field(src, mic, blk) for blk in blocks]
+                    parts += [field(src, mic, blk) for blk in blocks]
+                else:  # a polygon's geometry per pose (`block_transfer`: its image tree
+                    # once, one canonical block a grid), the residual (per bin on a fixed
+                    # grid: `residual_per_bin`) once for every pose and bin
+                    hg = torch.stack([
+                        torch.as_tensor(block_transfer(
+                            field.room, s.cpu().numpy(), m.cpu().numpy(), bins, field.geo_order,
+                            self._wp_device), device=self.device)
+                        for s, m in zip(src, mic, strict=True)
+                    ])  # fmt: skip
+                    parts.append(hg + field.residual(src, mic, bins).to(hg.dtype))
             else:
                 if self._grid is None:
                     self._grid = grid_ism.GridTransfer(self.room, self.order)

@@ -291,6 +291,62 @@ BANDS = ((50.0, 150.0), (150.0, 300.0), (300.0, 600.0), (600.0, 1200.0), (1200.0
 """Frequency bands [Hz] of the `diagnose` tables."""
 
 
+def tail_check(args) -> None:
+    """The modelled tail (`acoustics.tail`) against the polygon's own high orders: energy per
+    band of the early part (order ≤ early) and of the tail (early+1 … high), polygon ISM vs
+    the equivalent box with the field's position map; then the box's convergence."""
+    from acoustics import grid_ism
+    from acoustics.rooms import pose_grid
+    from acoustics.tail import TailField
+
+    room = load_room(args.room)
+    field = TailField(room, args.early, args.tail).double()
+    box = field.box
+    rng = np.random.default_rng(args.seed)
+    g = pose_grid(room, 0.2, 1)[:, :2]
+    ns, nm = (int(x) for x in args.pairs.split(","))
+    pts = g[rng.choice(len(g), ns + nm, replace=False)]
+    src = np.c_[pts[:ns], rng.uniform(0.5, room.height - 0.5, ns)]
+    mic = np.c_[pts[ns:], rng.uniform(0.5, room.height - 0.5, nm)]
+    bins = naf.band_bins()
+    f = bins * FS / P
+    t0 = time.perf_counter()
+    h_e = ism.transfer_functions(room, src, mic, f, args.early)
+    h_h = ism.transfer_functions(room, src, mic, f, args.high)
+    t_poly = time.perf_counter() - t0
+    sb = field.to_box(torch.tensor(src))[None]
+    mb = field.to_box(torch.tensor(mic))[None]
+    b_e = grid_ism.transfer_bins_torch(box, sb, mb, bins, args.early)[0].numpy()
+    b_h = grid_ism.transfer_bins_torch(box, sb, mb, bins, args.high)[0].numpy()
+    a, b = box.bbox[1]
+    print(
+        f"## {room.name}: equivalent box {a:.3f} x {b:.3f} x {box.height:g} m, {ns} x {nm} "
+        f"pairs, polygon ISM orders {args.early} and {args.high} ({t_poly:.1f} s)"
+    )
+    print(
+        "| band [Hz] | early energy, polygon / box | tail energy (orders "
+        f"{args.early + 1}-{args.high}), polygon / box | tail share, polygon / box | "
+        "box/polygon tail |"
+    )
+    print("|---|---|---|---|---|")
+    for lo, hi in BANDS:
+        c = _band_mask(f, lo, hi)
+
+        def e(h, c=c):
+            return float(np.sum(np.abs(h[..., c]) ** 2))
+
+        tp, tb = e(h_h - h_e), e(b_h - b_e)
+        print(f"| {lo:g}-{hi:g} | {e(h_e):.4g} / {e(b_e):.4g} | {tp:.4g} / {tb:.4g} | "
+              f"{tp / e(h_h):.2f} / {tb / e(b_h):.2f} | {tb / tp:.2f} |")  # fmt: skip
+    orders = [int(o) for o in args.box_orders.split(",")]
+    hb = {o: grid_ism.transfer_bins_torch(box, sb, mb, bins, o)[0].numpy() for o in orders}
+    print("\n| box order o | change to o + 10 (median, max over pairs) |\n|---|---|")
+    for o in orders:
+        if o + 10 in hb:
+            d = np.linalg.norm(hb[o + 10] - hb[o], axis=-1) / np.linalg.norm(hb[o + 10], axis=-1)
+            print(f"| {o} | {np.median(d):.4f}, {d.max():.4f} |")
+
+
 def _band_mask(f: np.ndarray, lo: float, hi: float) -> np.ndarray:
     """Bins with lo <= f < hi (f <= hi for the band's top, 2000 Hz)."""
     return (f >= lo) & ((f < hi) if hi < naf.BAND[1] else (f <= hi))
@@ -613,6 +669,14 @@ def main(argv=None) -> int:
         help="allow models trained on another pose grid (evaluated on the first model's "
         "poses; the output says how many of them lie on each one's own grid and splits)",
     )
+    p = sub.add_parser("tail")
+    p.add_argument("--room", default="office")
+    p.add_argument("--early", type=int, default=6)
+    p.add_argument("--tail", type=int, default=44)
+    p.add_argument("--high", type=int, default=30, help="polygon ISM order of the reference")
+    p.add_argument("--pairs", default="4,4", help="sources,mics")
+    p.add_argument("--box-orders", default="24,34,44,54")
+    p.add_argument("--seed", type=int, default=0)
     p = sub.add_parser("subset")
     p.add_argument("--field", required=True)
     p.add_argument("--sources", type=int, default=4)
@@ -626,6 +690,7 @@ def main(argv=None) -> int:
         "subset": subset,
         "diagnose": diagnose,
         "crosseval": crosseval,
+        "tail": tail_check,
     }[args.cmd](args)
     return 0
 
