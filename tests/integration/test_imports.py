@@ -13,6 +13,7 @@ PACKAGES = ("assets", "dronesim", "acoustics", "attacks")
 
 LAZY_SEAMS = {
     ("acoustics.rooms", "acoustics.naf"): "load_room('naf:F.pt') opens a field's room",
+    ("acoustics.rooms", "acoustics.tail"): "load_room('tail:R') opens a room with a modelled tail",
 }
 """Function-level imports that close a circle on purpose, each with its reason (the circle
 exists only when the function runs, after both modules are loaded)."""
