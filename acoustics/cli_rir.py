@@ -106,26 +106,26 @@ def run(args: argparse.Namespace) -> int:
         "acoustics": args.acoustics,
     }
     if field is not None:
-        cfg["order"] = f"field (ISM order {field.geo_order} + learned residual)"
+        tail = getattr(field, "tail_order", None)
+        rest = "learned residual" if tail is None else f"equivalent shoebox to order {tail}"
+        cfg["order"] = f"field (ISM order {field.geo_order} + {rest})"
         cfg["periodic"] = f"folded modulo {field.period} samples"
     args.out.with_suffix(".json").write_text(json.dumps(cfg, indent=2))
-    print(f"wrote {args.out} ({h.shape[0]} samples at {args.fs:g} Hz, order {args.order})")
+    print(f"wrote {args.out} ({h.shape[0]} samples at {args.fs:g} Hz, order {cfg['order']})")
     return 0
 
 
 def _field(args: argparse.Namespace, room):
-    """The neural field of --acoustics naf:F.pt (checked against --room, --fs, --c), or None."""
-    if args.acoustics == "ism":
+    """The field behind --room (a FieldRoom: `naf:F.pt`, `tail:R`, or --room pointed at the
+    field by --acoustics naf:F.pt), checked against --fs, --c and --n; None for an ISM room."""
+    field = getattr(room, "field", None)
+    if field is None:
         return None
-    if not args.acoustics.startswith("naf:") or len(args.acoustics) == 4:
-        raise ValueError(f"--acoustics must be ism or naf:FIELD.pt, got {args.acoustics!r}")
-    from acoustics.naf import load_field
-
-    field = load_field(args.acoustics[4:], room=room).double()
+    name = getattr(room, "field_path", "the field")
     if abs(args.fs - field.fs) > 1e-9 or abs(args.c - field.c) > 1e-9:
         raise ValueError(
-            f"--acoustics {args.acoustics}: the field has fs = {field.fs:g} Hz and "
-            f"c = {field.c:g} m/s, asked for --fs {args.fs:g} --c {args.c:g}"
+            f"{name}: the field has fs = {field.fs:g} Hz and c = {field.c:g} m/s, asked for "
+            f"--fs {args.fs:g} --c {args.c:g}"
         )
     if args.n is not None:
         raise ValueError(f"--n: a field's RIR has its period's length ({field.period} samples)")

@@ -76,3 +76,28 @@ def test_tail_room_synthesis_paths_agree_and_refusals(random_source_model):
     assert st.choose_transfer_path(learned, 1, torch.device("cpu")) == "ism"
     with pytest.raises(ValueError, match="learned polygon field"):
         st.choose_transfer_path(learned, 1, torch.device("cpu"), "field")
+
+
+def test_cli_rir_takes_the_tail_and_a_field_given_as_the_room(tmp_path):
+    """`dronesim rir --room tail:R` (and `--room naf:F.pt`) write the field's periodic RIR,
+    not the bare room's image sources."""
+    from dronesim.cli import main
+
+    args = ["--src", "2,3,1.5", "--mic", "4,5,1.2"]
+    assert main(["rir", "--room", "tail:office:1:4", *args, "--out", str(tmp_path / "t.npy")]) == 0
+    assert (
+        main(["rir", "--room", "office", "--order", "1", *args, "--out", str(tmp_path / "i.npy")])
+        == 0
+    )
+    t, i = np.load(tmp_path / "t.npy"), np.load(tmp_path / "i.npy")
+    assert t.shape == (P,)  # folded modulo the period
+    r = load_room("tail:office:1:4")
+    np.testing.assert_allclose(t, r.field.rir(np.array([2, 3, 1.5]), np.array([4, 5, 1.2])))
+    assert not np.allclose(t[: i.size], i)  # the tail is in it
+    meta = (tmp_path / "t.json").read_text()
+    assert "equivalent shoebox to order 4" in meta
+    assert (
+        main(["rir", "--room", "naf:assets/naf/office.pt", *args, "--out", str(tmp_path / "n.npy")])
+        == 0
+    )
+    assert np.load(tmp_path / "n.npy").shape == (P,)
