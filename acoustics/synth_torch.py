@@ -432,10 +432,9 @@ def choose_transfer_path(room, order: int, device: torch.device, path: str = "au
     computed bin by bin on a fixed grid (`residual_per_bin`: the modelled tail), on the
     CPU too (1.9 against 2.2 s per pose of the `room` field by "ism" on the 2-core VM),
     "ism" otherwise (a learned polygon field: per block, bit for bit as `block_transfer`);
-    on CUDA a shoebox takes "grid"
-    where the work count says the gridded sum pays at this order (`grid_ism.pays`: from
-    order 5 in `room`) and "shoebox" otherwise; everything else (shoeboxes on the CPU,
-    polygon rooms) "ism"."""
+    on CUDA a shoebox takes "grid" where the work count says the gridded sum pays at this
+    order (`grid_ism.pays`: from order 5 in `room`) and "shoebox" otherwise; everything
+    else (shoeboxes on the CPU, polygon rooms) "ism"."""
     from acoustics.naf import is_field_room
 
     field = is_field_room(room)
