@@ -16,7 +16,9 @@
 #     then the paper-size `room` localizer trained on full-reverberation windows (the
 #     shipped field: ISM order 26 + residual); TRAIN_BUDGET; STEP=B skips the tests and
 #     benchmarks and resumes the training; when it has a model: evaluated on field and ISM
-#     order-2 windows, the beta = 1, gamma = 2 attack through the field and the fast defense
+#     order-2 windows, the beta = 1, gamma = 2 attack through the field and the fast defense;
+#     FIELD=tail:office EVAL_ROOM=office FIELD_SPACING=0.2 FIELD_RUN=tail_office: the same on
+#     a polygon room's modelled tail
 #   bash benchmarks/gpu_session.sh         # all parts in one go (no per-call limit)
 # Results: $OUT/NAME.txt per run (+ JSON), $OUT/summary-partN.md. SKIP="a b" leaves runs out.
 # Dry run of every piece on the CPU with tiny sizes (minutes):
@@ -162,11 +164,12 @@ if part 17; then
     run synth17 150 "$PY" -P benchmarks/acoustics.py --device "$DEVICE" --batch "$SYN_BATCH" \
       --nbatch "$SYN_NBATCH" --order "$SYN_ORDER" --no-pra --few-rows
   fi
-  FIELD=naf:assets/naf/room.pt
-  d="$RUNS/field_paper"
+  FIELD=${FIELD:-naf:assets/naf/room.pt}  # or tail:office, tail:apartment (acoustics/tail.py)
+  EVAL_ROOM=${EVAL_ROOM:-room}  # the plain room of its ISM evaluation
+  d="$RUNS/${FIELD_RUN:-field_paper}"
   resume=(); [ -f "$d/checkpoint.pt" ] && resume=(--resume)
-  FIELD_TRAIN=(--size paper --spacing 0.1 --norient 16 --order 2 --epochs "${EPOCHS:-80}" \
-    --lr-decay cosine)
+  FIELD_TRAIN=(--size paper --spacing "${FIELD_SPACING:-0.1}" --norient 16 --order 2 \
+    --epochs "${EPOCHS:-80}" --lr-decay cosine)
   [ "$TINY" = 1 ] && FIELD_TRAIN=(--size small --spacing 1.2 --norient 2 --order 1 --epochs 2 \
     --batch 8)
   # every pose's transfers kept on the GPU (complex64: 3.1 MB a pose, 33 GB for 10 768)
@@ -177,7 +180,7 @@ if part 17; then
   cp "$d/report.json" "$OUT/train_field_report.json" 2>/dev/null
   if [ -f "$d/model.pt" ] && [ "${STEP:-A}" = B ]; then
     for acx in field ism; do
-      room=$FIELD; [ $acx = ism ] && room=room
+      room=$FIELD; [ $acx = ism ] && room=$EVAL_ROOM
       run "eval_field_on_$acx" 120 "$PY" -m dronesim evaluate --model "$d/model.pt" --room "$room" \
         --device "$DEVICE" --out "$d/eval_$acx" --force
       cp "$d/eval_$acx/summary.json" "$OUT/eval_field_on_$acx.json" 2>/dev/null
