@@ -412,7 +412,7 @@ gridded image sum batched (`acoustics.grid_ism`; float32 on CUDA, ~1e-6 of max|H
 "field" a neural field's room (`acoustics.naf.FieldRoom`) batched through the field;
 "auto" picks by `choose_transfer_path`."""
 
-SYNTH_GRID_POINTS = 8192
+SYNTH_GRID_POINTS = grid_ism.GRID_MAX
 """The fixed grid of MicSynth's gridded paths (points per period): the CUDA kernel's
 largest, serving bins up to GRID_KMAX (4.28 kHz at 12 kHz; the drone's band ends near
 2.1 kHz). Fixed so that a bin's value does not depend on the largest bin asked with it."""

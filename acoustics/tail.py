@@ -33,6 +33,7 @@ import math
 import numpy as np
 import torch
 
+from acoustics import grid_ism
 from acoustics.naf import FieldRoom, NeuralAcousticField
 from acoustics.rooms import Room
 from dronesim.constants import C_SOUND, FS, P
@@ -45,7 +46,7 @@ TAIL_ORDER = 44
 1.2 % (office's box; max 1.5 %) and 0.4 % (apartment's; max 0.6 %) from order 44 to 54
 (median over 16 pairs; `benchmarks.naf tail`): under the 2 % of issue 15's criterion."""
 
-GRID_POINTS = 8192
+GRID_POINTS = grid_ism.GRID_MAX
 """The tail's fixed grid for bins up to `grid_ism.max_bin(8192)` (a bin's value depends on
 the positions alone); higher bins take the grid their largest bin needs."""
 
@@ -88,8 +89,8 @@ def equivalent_box(room: Room) -> Room:
 class TailField(NeuralAcousticField):
     """H = polygon ISM(early_order) + the equivalent shoebox's orders early_order+1 …
     tail_order (the module docstring), with the `NeuralAcousticField` query API: the
-    residual is the modelled tail; the learned part is absent (its parameters are unused
-    placeholders of the base class)."""
+    residual is the modelled tail. Nothing is learned: the base class's network is built at
+    its smallest size and never evaluated (its `basis` still marks the field's device)."""
 
     residual_per_bin = True
     """The tail's bins come from one fixed grid: a bin's value does not depend on the other
@@ -104,8 +105,6 @@ class TailField(NeuralAcousticField):
         period: int = P,
         c: float = C_SOUND,
     ):
-        from acoustics import grid_ism
-
         if not isinstance(tail_order, int) or not early_order < tail_order <= grid_ism.AXIS_MAX:
             raise ValueError(
                 f"tail_order must be an integer in ({early_order}, {grid_ism.AXIS_MAX}], "
@@ -130,8 +129,6 @@ class TailField(NeuralAcousticField):
     def residual(self, src: torch.Tensor, mic: torch.Tensor, bins=None) -> torch.Tensor:
         """The tail H (..., S, M, K) for every pair of src (..., S, 3) and mic (..., M, 3)
         (no leading axis or one batch axis), differentiable in the positions."""
-        from acoustics import grid_ism
-
         bins = np.arange(self.period // 2 + 1) if bins is None else np.asarray(bins, np.int64)
         single = src.ndim == 2
         s = self.to_box(src[None] if single else src)
