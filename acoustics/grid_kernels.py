@@ -93,12 +93,26 @@ AXIS_MAX = 64
 """Largest order `_grid_tables` takes (its per-axis tables hold 2·AXIS_MAX + 1 entries)."""
 
 
-def _snippet(fixed: bool) -> str:
+def _snippet(
+    fixed: bool,
+    bound: str | None = None,
+    weight: str | None = None,
+    add: str | None = None,
+    after: str = "",
+) -> str:
     """The CUDA body of `_grid_tables` (float32 shared atomics) or `_grid_fixed` (int32
     fixed-point shared atomics: a pass over the images first bounds every cell by
-    Σ|a_i|, which sets the quantum Σ|a_i|/2^30)."""
+    Σ|a_i|, which sets the quantum Σ|a_i|/2^30).
+
+    The other arguments replace one stage each (defaults: the kernels' own), for
+    `benchmarks/grid_ablate.py`, which times variants that leave a stage out: `bound` the
+    first pass (it must define `const float qs`; "{default}" in it stands for the
+    kernel's own), `weight` the tap weight (a float expression of q = 1 − u², the
+    kernel's argument), `add` the statement adding `v` (the
+    weighted value, already scaled by qs when `fixed`) at grid index n, `after` code run
+    by each thread after its images (before the block's barrier)."""
     grid_t = "int" if fixed else "float"
-    bound = (
+    default_bound = (
         f"""
     float asum = 0.0f;
     for (int i = t; i < nimage; i += {BLOCK}) {{
@@ -119,11 +133,12 @@ def _snippet(fixed: bool) -> str:
         if fixed
         else ""
     )
-    add = (
-        "atomicAdd(&grid[n], __float2int_rn(a * qs * __expf(beta * (sqrtf(q) - 1.0f))));"
-        if fixed
-        else "atomicAdd(&grid[n], a * __expf(beta * (sqrtf(q) - 1.0f)));"
-    )
+    bound = default_bound if bound is None else bound.replace("{default}", default_bound)
+    weight = "__expf(beta * (sqrtf(q) - 1.0f))" if weight is None else weight
+    value = f"__float2int_rn(a * qs * {weight})" if fixed else f"a * {weight}"
+    if add is None:
+        add = "atomicAdd(&grid[n], v);"
+    add = f"{{ const {grid_t} v = {value}; {add} }}"
     store = (
         "const float inv = qs > 0.0f ? 1.0f / qs : 0.0f;\n"
         f"    for (int n = t; n < mr; n += {BLOCK}) out[p * mr + n] = (float)grid[n] * inv;"
@@ -170,7 +185,7 @@ def _snippet(fixed: bool) -> str:
                 {add}
             }}
         }}
-    }}
+    }}{after}
     __syncthreads();
     {store}
 #endif

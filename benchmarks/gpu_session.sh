@@ -19,6 +19,12 @@
 #     order-2 windows, the beta = 1, gamma = 2 attack through the field and the fast defense;
 #     FIELD=tail:office EVAL_ROOM=office FIELD_SPACING=0.2 FIELD_RUN=tail_office: the same on
 #     a polygon room's modelled tail
+#   PART=18 STEP=1 bash benchmarks/gpu_session.sh; then PART=18 STEP=2 (a second call): the
+#     paper's noise table (Table 2) on 12 575 samples on a paper-size `room` model trained in
+#     call 1 (with the fixed-speaker cells of its three budgets), beside it on the same GPU
+#     the paper-size localizer on office's tailed windows (PART=17's run, FIELD=tail:office,
+#     TAIL_SPACING 0.25, TAIL_NORIENT 8), evaluated, attacked and defended in call 2;
+#     everything also as $OUT/part18.tgz (a call returns at most 8 files)
 #   bash benchmarks/gpu_session.sh         # all parts in one go (no per-call limit)
 # Results: $OUT/NAME.txt per run (+ JSON), $OUT/summary-partN.md. SKIP="a b" leaves runs out.
 # Dry run of every piece on the CPU with tiny sizes (minutes):
@@ -168,7 +174,7 @@ if part 17; then
   EVAL_ROOM=${EVAL_ROOM:-room}  # the plain room of its ISM evaluation
   d="$RUNS/${FIELD_RUN:-field_paper}"
   resume=(); [ -f "$d/checkpoint.pt" ] && resume=(--resume)
-  FIELD_TRAIN=(--size paper --spacing "${FIELD_SPACING:-0.1}" --norient 16 --order 2 \
+  FIELD_TRAIN=(--size paper --spacing "${FIELD_SPACING:-0.1}" --norient "${FIELD_NORIENT:-16}" --order 2 \
     --epochs "${EPOCHS:-80}" --lr-decay cosine)
   [ "$TINY" = 1 ] && FIELD_TRAIN=(--size small --spacing 1.2 --norient 2 --order 1 --epochs 2 \
     --batch 8)
@@ -193,5 +199,57 @@ if part 17; then
     cp "$d/attack/summary.json" "$OUT/attack_field.json" 2>/dev/null
     cp "$d/defend/summary.json" "$OUT/defend_field.json" 2>/dev/null
   fi
+fi
+if [ "$PART" = 18 ]; then
+  # two processes on the one GPU: the tailed office run in the background, the study here
+  CALL_S=${CALL_S:-560}  # this call's end, seconds after the script started
+  STEP18=${STEP:-1}
+  # the gridded image sum's stages, timed alone on the GPU before anything shares it
+  [ "$STEP18" = 1 ] && [ "$TINY" != 1 ] && run grid_ablate 150 "$PY" -P benchmarks/grid_ablate.py \
+    --device "$DEVICE" --batch 64 --order 26
+  tail_step=B0; [ "$STEP18" = 2 ] && tail_step=B
+  # call 1 trains (its window cache is in memory: a resumed run would synthesize every pose
+  # again), call 2 evaluates, attacks and defends the model call 1 left
+  tail_skip=; [ "$STEP18" = 2 ] && tail_skip=train_field
+  ( FIELD=tail:office EVAL_ROOM=office FIELD_SPACING=${TAIL_SPACING:-0.25} \
+    FIELD_NORIENT=${TAIL_NORIENT:-8} FIELD_RUN=tail_office EPOCHS=${TAIL_EPOCHS:-100} \
+    TRAIN_BUDGET=${TAIL_BUDGET:-430} ATTACK_N=${ATTACK_N:-256} PART=17 STEP=$tail_step \
+    SKIP="$tail_skip" OUT="$OUT/tail" bash "$0" >"$OUT/tail.log" 2>&1 ) &
+  tail_pid=$!
+  d="$RUNS/paper_alone"
+  if [ ! -f "$d/model.pt" ]; then
+    resume=(); [ -f "$d/checkpoint.pt" ] && resume=(--resume)
+    run train_paper $((${TRAIN_BUDGET:-280} + 120)) "$PY" -m dronesim train --room room \
+      "${TRAIN_ARGS[@]}" --device "$DEVICE" --time-budget $((${TRAIN_BUDGET:-280} * T)) \
+      --checkpoint-every ${CKPT_EVERY:-10} --out "$d" "${resume[@]}"
+    [ -f "$d/log.csv" ] && cp "$d/log.csv" "$OUT/train_paper_log.csv"
+    [ -f "$d/model.pt" ] && run eval_paper 60 "$PY" -m dronesim evaluate --model "$d/model.pt" \
+      --room room --device "$DEVICE" --out "$d/eval" --force
+  fi
+  budget=$((CALL_S * T - SECONDS))
+  if [ -f "$d/model.pt" ] && [ "$budget" -gt 30 ]; then
+    # Table 2's three budgets without noise (their warm starts), then its 15 noise cells
+    run study_noise $((budget + 60)) "$PY" -m dronesim attack-grid --model "$d/model.pt" \
+      --room room --device "$DEVICE" --defend --noise-table --precision bf16 \
+      --batch-size "$STUDY_BATCH" --split "$STUDY_SPLIT" --time-budget "$budget" \
+      --locations fixed --betas "${NOISE_BETAS:-0.1,0.5,1}" --gammas "${NOISE_GAMMAS:-0.25,0.5,2}" \
+      --compare-paper "${GRID_ARGS[@]}" --out "$RUNS/study_noise"
+  fi
+  wait "$tail_pid"
+  if [ "$STEP18" = 2 ] && [ "$TINY" != 1 ] && command -v ncu >/dev/null && [ $((CALL_S - SECONDS)) -gt 60 ]; then
+    # the shipped kernel's hardware counters (one launch), where the machine allows them
+    run grid_ncu 90 ncu --clock-control none -k regex:kern -c 1 --section SpeedOfLight \
+      --section WarpStateStats --section MemoryWorkloadAnalysis "$PY" -P benchmarks/grid_ablate.py \
+      --device "$DEVICE" --batch 16 --order 26 --reps 1 --only full
+  fi
+  mkdir -p "$OUT/pack"
+  cp "$OUT"/*.txt "$OUT/pack/" 2>/dev/null
+  cp -r "$RUNS/study_noise" "$OUT/pack/" 2>/dev/null
+  rm -rf "$OUT/pack/study_noise/runs"
+  cp "$d/log.csv" "$OUT/pack/train_paper_log.csv" 2>/dev/null
+  cp "$d/eval/summary.json" "$OUT/pack/eval_paper.json" 2>/dev/null
+  cp "$RUNS/tail_office/log.csv" "$OUT/pack/train_tail_log.csv" 2>/dev/null
+  cp "$RUNS/tail_office/report.json" "$OUT/pack/train_tail_report.json" 2>/dev/null
+  tar czf "$OUT/part18.tgz" -C "$OUT" --exclude=part18.tgz . 2>/dev/null
 fi
 echo "wrote $SUMMARY"
