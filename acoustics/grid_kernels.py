@@ -192,100 +192,64 @@ def _snippet(
 """
 
 
-_TABLES_SNIPPET = _snippet(fixed=False)
-_FIXED_SNIPPET = _snippet(fixed=True)
+def spread_kernel(snippet: str):
+    """A CUDA kernel of the gridded sum running `snippet` (a body from `_snippet`), one block
+    of `BLOCK` threads per pair (launch with dim = pairs·BLOCK and block_dim = BLOCK; mr ≤
+    GRID_MAX; order ≤ AXIS_MAX); out float32 (pairs·mr,), fully written. Inputs: the image
+    indices packed into one int ((nx + order) | (ny + order) << 8 | (nz + order) << 16),
+    gains float32 g/(4π), box, src (3BS,), mic (3BM,) float64 in box coordinates, scale as
+    `_grid_rows`'. The snippet is empty in a CPU build (`acoustics.grid_ism` launches these
+    on CUDA only)."""
+
+    @wp.func_native(snippet)
+    def spread(
+        packed: wp.array(dtype=int),
+        gain4pi: wp.array(dtype=wp.float32),
+        box: wp.array(dtype=wp.float64),
+        src: wp.array(dtype=wp.float64),
+        mic: wp.array(dtype=wp.float64),
+        S: int,
+        M: int,
+        order: int,
+        mr: int,
+        width: int,
+        beta: wp.float32,
+        scale: wp.float64,
+        out: wp.array(dtype=wp.float32),
+        tid: int,
+    ): ...
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def kernel(
+        packed: wp.array(dtype=int),
+        gain4pi: wp.array(dtype=wp.float32),
+        box: wp.array(dtype=wp.float64),
+        src: wp.array(dtype=wp.float64),
+        mic: wp.array(dtype=wp.float64),
+        S: int,
+        M: int,
+        order: int,
+        mr: int,
+        width: int,
+        beta: wp.float32,
+        scale: wp.float64,
+        out: wp.array(dtype=wp.float32),
+    ):
+        spread(packed, gain4pi, box, src, mic, S, M, order, mr, width, beta, scale, out, wp.tid())
+
+    return kernel
 
 
-@wp.func_native(_TABLES_SNIPPET)
-def _spread_tables(
-    packed: wp.array(dtype=int),
-    gain4pi: wp.array(dtype=wp.float32),
-    box: wp.array(dtype=wp.float64),
-    src: wp.array(dtype=wp.float64),
-    mic: wp.array(dtype=wp.float64),
-    S: int,
-    M: int,
-    order: int,
-    mr: int,
-    width: int,
-    beta: wp.float32,
-    scale: wp.float64,
-    out: wp.array(dtype=wp.float32),
-    tid: int,
-): ...
+_grid_tables = spread_kernel(_snippet(fixed=False))
+"""`_grid_rows` on CUDA, float32 shared atomics: the pair's squared per-axis distances are
+tabulated in shared memory first (d² = X²[nx] + Y²[ny] + Z²[nz]: two adds per image), no
+float64 division in the loop."""
 
-
-@wp.kernel(enable_backward=False, module="unique")
-def _grid_tables(
-    packed: wp.array(dtype=int),
-    gain4pi: wp.array(dtype=wp.float32),
-    box: wp.array(dtype=wp.float64),
-    src: wp.array(dtype=wp.float64),
-    mic: wp.array(dtype=wp.float64),
-    S: int,
-    M: int,
-    order: int,
-    mr: int,
-    width: int,
-    beta: wp.float32,
-    scale: wp.float64,
-    out: wp.array(dtype=wp.float32),
-):
-    """`_grid_rows` on CUDA with one block per pair (launch with dim = pairs·BLOCK and
-    block_dim = BLOCK; mr ≤ GRID_MAX; order ≤ AXIS_MAX); out float32 (pairs·mr,), fully
-    written. The pair's squared per-axis distances are tabulated in shared memory first
-    (d² = X²[nx] + Y²[ny] + Z²[nz]: two adds per image), the image indices packed into one
-    int ((nx + order) | (ny + order) << 8 | (nz + order) << 16), gains float32 g/(4π), no
-    float64 division in the loop. The snippet is empty in a CPU build
-    (`acoustics.grid_ism` launches it on CUDA only)."""
-    _spread_tables(
-        packed, gain4pi, box, src, mic, S, M, order, mr, width, beta, scale, out, wp.tid()
-    )
-
-
-@wp.func_native(_FIXED_SNIPPET)
-def _spread_fixed(
-    packed: wp.array(dtype=int),
-    gain4pi: wp.array(dtype=wp.float32),
-    box: wp.array(dtype=wp.float64),
-    src: wp.array(dtype=wp.float64),
-    mic: wp.array(dtype=wp.float64),
-    S: int,
-    M: int,
-    order: int,
-    mr: int,
-    width: int,
-    beta: wp.float32,
-    scale: wp.float64,
-    out: wp.array(dtype=wp.float32),
-    tid: int,
-): ...
-
-
-@wp.kernel(enable_backward=False, module="unique")
-def _grid_fixed(
-    packed: wp.array(dtype=int),
-    gain4pi: wp.array(dtype=wp.float32),
-    box: wp.array(dtype=wp.float64),
-    src: wp.array(dtype=wp.float64),
-    mic: wp.array(dtype=wp.float64),
-    S: int,
-    M: int,
-    order: int,
-    mr: int,
-    width: int,
-    beta: wp.float32,
-    scale: wp.float64,
-    out: wp.array(dtype=wp.float32),
-):
-    """`_grid_tables` accumulating in int32 fixed point: shared-memory float atomics are a
-    compare-and-swap loop on NVIDIA GPUs, integer ones a single instruction, and integer
-    sums do not depend on the order the threads add in (the result is bit for bit the
-    same on every run and in every batch). A first pass over the images sums |a_i| (the
-    block's reduction); the quantum Σ|a_i|/2^30 keeps every cell, a sum of some of those
-    terms times kernel weights ≤ 1, inside int32 with a factor 2 to spare. Rounding error:
-    ~5e-7 of max|H| at order 26 in `room` (emulated in NumPy), beside the float32 taps'
-    ~1e-6."""
-    _spread_fixed(
-        packed, gain4pi, box, src, mic, S, M, order, mr, width, beta, scale, out, wp.tid()
-    )
+_grid_fixed = spread_kernel(_snippet(fixed=True))
+"""`_grid_tables` accumulating in int32 fixed point: shared-memory float atomics are a
+compare-and-swap loop on NVIDIA GPUs, integer ones a single instruction, and integer sums
+do not depend on the order the threads add in (the result is bit for bit the same on every
+run and in every batch). A first pass over the images sums |a_i| (the block's reduction);
+the quantum Σ|a_i|/2^30 keeps every cell, a sum of some of those terms times kernel
+weights ≤ 1, inside int32 with a factor 2 to spare. Rounding error: ~5e-7 of max|H| at
+order 26 in `room` (emulated in NumPy), beside the float32 taps' ~1e-6."""

@@ -76,48 +76,6 @@ def variant_snippets() -> dict[str, str]:
     }
 
 
-def make_kernel(snippet: str):
-    """A Warp kernel with `_grid_fixed`'s signature running `snippet`."""
-
-    @wp.func_native(snippet)
-    def spread(
-        packed: wp.array(dtype=int),
-        gain4pi: wp.array(dtype=wp.float32),
-        box: wp.array(dtype=wp.float64),
-        src: wp.array(dtype=wp.float64),
-        mic: wp.array(dtype=wp.float64),
-        S: int,
-        M: int,
-        order: int,
-        mr: int,
-        width: int,
-        beta: wp.float32,
-        scale: wp.float64,
-        out: wp.array(dtype=wp.float32),
-        tid: int,
-    ): ...
-
-    @wp.kernel(enable_backward=False, module="unique")
-    def kern(
-        packed: wp.array(dtype=int),
-        gain4pi: wp.array(dtype=wp.float32),
-        box: wp.array(dtype=wp.float64),
-        src: wp.array(dtype=wp.float64),
-        mic: wp.array(dtype=wp.float64),
-        S: int,
-        M: int,
-        order: int,
-        mr: int,
-        width: int,
-        beta: wp.float32,
-        scale: wp.float64,
-        out: wp.array(dtype=wp.float32),
-    ):
-        spread(packed, gain4pi, box, src, mic, S, M, order, mr, width, beta, scale, out, wp.tid())
-
-    return kern
-
-
 def _inputs(room_name: str, order: int, batch: int, S: int, M: int, seed: int, device):
     room = load_room(room_name)
     lo, hi = (np.asarray(v, np.float64) for v in room.bbox)
@@ -190,7 +148,7 @@ def main(argv=None) -> int:
         if unknown:
             ap.error(f"--only: unknown variants {sorted(unknown)}; known: {sorted(snippets)}")
         snippets = {k: snippets[k] for k in keep}
-    kernels = {name: make_kernel(text) for name, text in snippets.items()}
+    kernels = {name: K.spread_kernel(text) for name, text in snippets.items()}
     if args.compile_only:
         for name, kern in kernels.items():
             with tempfile.TemporaryDirectory() as d:
@@ -211,7 +169,7 @@ def main(argv=None) -> int:
         f"({args.batch} samples of 64 x 8), grid {mr}, best of {args.reps}; "
         f"{torch.cuda.get_device_name(dev)}"
     )
-    full = kernels.get("full") or make_kernel(K._snippet(True))
+    full = kernels.get("full") or K.spread_kernel(K._snippet(True))
     ref = _launch(full, tr, src, mic, mr, w0)
     peak = float(ref.abs().max())
     rows = []

@@ -223,3 +223,39 @@ def test_cuda_float32_dataset_takes_the_grid_and_matches_the_cpu():
     assert _dataset("auto", order=6, device="cuda").transfer_method == "direct"  # float64
     (_, yg), (_, yc) = next(iter(gpu)), next(iter(_dataset("direct", order=6)))
     assert (yg.cpu().double() - yc).abs().max() < 2e-5 * yc.abs().max()
+
+
+def test_cuda_kernels_compile_to_ptx_on_any_machine(tmp_path):
+    """The shipped CUDA kernels' generated code compiles for sm_90 without a GPU (Warp's
+    NVRTC), and the two differ where they should (int32 vs float32 shared grid)."""
+    import warp as wp
+
+    from acoustics import grid_kernels as K
+
+    wp.init()
+    for kern, grid_decl in (
+        (K._grid_fixed, "__shared__ int grid"),
+        (K._grid_tables, "__shared__ float grid"),
+    ):
+        d = tmp_path / kern.module.name
+        wp.compile_aot_module(kern.module, arch=90, module_dir=str(d), use_ptx=True)
+        src = "".join(f.read_text() for f in d.rglob("*.cu"))
+        assert grid_decl in src
+        assert list(d.rglob("*.ptx")), "no PTX written"
+
+
+def test_ablation_variants_change_one_stage_each():
+    """benchmarks/grid_ablate.py's variants: each differs from the shipped body in the stage
+    it names, and `_snippet`'s defaults are the shipped kernels' bodies."""
+    from acoustics import grid_kernels as K
+    from benchmarks.grid_ablate import variant_snippets
+
+    v = variant_snippets()
+    assert v["full"] == K._snippet(True)
+    assert K._snippet(True, bound="{default}", weight=None, add=None) == v["full"]
+    assert "rsqrtf(d2)" in v["bound-rsqrt"] and "rsqrtf" not in v["full"]
+    assert "1073741824.0f" not in v["no-bound"] and "1073741824.0f" in v["full"]
+    assert "sqrtf((float)" in v["float-dist"]
+    assert "__expf" not in v["const-tap"] and "__expf" in v["full"]
+    assert "acc += v;" in v["no-atomic"] and "atomicAdd(&grid[t % mr], acc);" in v["no-atomic"]
+    assert len(set(v.values())) == len(v)
