@@ -345,7 +345,10 @@ def pgd_flown(room, runs, args):
     penalty (as `adaptive.adaptive_pgd`); each step the budget projection (β = 1, γ = 2 of
     the flights' own clean windows), fresh noise. The threshold is the direct-path variant's
     at FPR 1 % of `--cal-seeds` clean seeds per flight. Prints the optimized tracker's TPR
-    over `--att-seeds` seeds and its defended fix [m]."""
+    over `--att-seeds` seeds and its defended fix [m]. `--pgd-holdout I,J`: those loaded
+    flights (by index) are left out of the optimization, so the tracker never sees their
+    key (nor their pose): an attacker who knows the scheme, not the key (EOT over the
+    other flights' keys); TPR and fix are then printed for both sets."""
     from acoustics.mics import mic_positions
     from attacks import adaptive
     from attacks.closed_loop import load_attack
@@ -386,9 +389,16 @@ def pgd_flown(room, runs, args):
     opt = torch.optim.Adam([a], lr=0.1 * float(a0.abs().mean()))
     md = "prev" if mode == "realized" else mode
 
-    def cell(amp, seed, grad):
+    hold = {int(v) for v in args.pgd_holdout.split(",")} if args.pgd_holdout else set()
+    if hold and not hold < set(range(len(prep))):
+        raise SystemExit(f"--pgd-holdout {args.pgd_holdout}: flights are 0..{len(prep) - 1}, "
+                         "and at least one must stay in the optimization")  # fmt: skip
+    fit = [x for i, x in enumerate(prep) if i not in hold]
+    held = [x for i, x in enumerate(prep) if i in hold]
+
+    def cell(amp, seed, grad, flights=fit):
         errs, stats, fixes = [], [], []
-        for r, tr, H, ro in prep:
+        for r, tr, H, ro in flights:
             table = adaptive.revolution_table(mic_perturbation(amp, None, H, SAMPLES_PER_REV))
             sp = torch.stack([adaptive.tracker_signal(table, tr, np.arange(n0, n0 + P), tau, md)
                               for n0 in r["race"][1]])  # fmt: skip
@@ -419,17 +429,20 @@ def pgd_flown(room, runs, args):
             print(f"#  pgd {it}: scaled err {float(torch.sqrt(errs.mean())):.4f}, penalty "
                   f"{float(pen):.4f}, flagged {float((stats > thr).double().mean()):.2f} "
                   f"({time.perf_counter() - t0:.0f} s)", flush=True)  # fmt: skip
-    hits, fx = [], []
-    for s in range(args.att_seeds):
-        with torch.no_grad():
-            _, st, f = cell(a.detach(), 5000 + s, False)
-        hits += [float(v) > thr for v in st]
-        fx += f
     ratio = float(a.detach().norm() / a0.norm())
-    print(f"\n| optimized tracker ({args.pgd}, {args.pgd_variant}) | threshold {thr:.3f} | "
-          f"TPR {np.mean(hits):.2f} | "
-          f"defended fix RMS {np.sqrt(np.mean(np.square(fx))):.3f} m | amplitude vs start "
-          f"{ratio:.2f} |")  # fmt: skip
+    for label, flights in (("", fit), (", held-out flights", held)):
+        if not flights:
+            continue
+        hits, fx = [], []
+        for s in range(args.att_seeds):
+            with torch.no_grad():
+                _, st, f = cell(a.detach(), 5000 + s, False, flights)
+            hits += [float(v) > thr for v in st]
+            fx += f
+        print(f"\n| optimized tracker ({args.pgd}, {args.pgd_variant}{label}) | threshold "
+              f"{thr:.3f} | TPR {np.mean(hits):.2f} | "
+              f"defended fix RMS {np.sqrt(np.mean(np.square(fx))):.3f} m | amplitude vs start "
+              f"{ratio:.2f} |")  # fmt: skip
 
 
 class Locate:
@@ -495,6 +508,12 @@ def main() -> None:
         "delineation and detector (with --attack; MODE prev or realized)",
     )
     ap.add_argument("--pgd-iterations", type=int, default=30)
+    ap.add_argument(
+        "--pgd-holdout",
+        default=None,
+        help="loaded flights (indices) the optimization never sees: a tracker that knows "
+        "the scheme, not the key",
+    )
     ap.add_argument(
         "--pgd-variant",
         default="rotor",
