@@ -426,22 +426,24 @@ def pgd_flown(room, runs, args):
         with torch.no_grad():
             a.copy_(adaptive.project_budget(a, scale, 1.0, 2.0))
         if it % 5 == 0 or it == args.pgd_iterations - 1:
-            print(f"#  pgd {it}: scaled err {float(torch.sqrt(errs.mean())):.4f}, penalty "
-                  f"{float(pen):.4f}, flagged {float((stats > thr).double().mean()):.2f} "
+            print(f"#  pgd {it}: scaled err {float(torch.sqrt(errs.detach().mean())):.4f}, penalty "
+                  f"{float(pen.detach()):.4f}, flagged {float((stats > thr).double().mean()):.2f} "
                   f"({time.perf_counter() - t0:.0f} s)", flush=True)  # fmt: skip
     ratio = float(a.detach().norm() / a0.norm())
     for label, flights in (("", fit), (", held-out flights", held)):
         if not flights:
             continue
-        hits, fx = [], []
+        hits, fx, fx0 = [], [], []
         for s in range(args.att_seeds):
             with torch.no_grad():
                 _, st, f = cell(a.detach(), 5000 + s, False, flights)
+                fx0 += cell(torch.zeros_like(a), 5000 + s, False, flights)[2]
             hits += [float(v) > thr for v in st]
             fx += f
         print(f"\n| optimized tracker ({args.pgd}, {args.pgd_variant}{label}) | threshold "
               f"{thr:.3f} | TPR {np.mean(hits):.2f} | "
-              f"defended fix RMS {np.sqrt(np.mean(np.square(fx))):.3f} m | amplitude vs start "
+              f"defended fix RMS {np.sqrt(np.mean(np.square(fx))):.3f} m (clean, same seeds: "
+              f"{np.sqrt(np.mean(np.square(fx0))):.3f} m) | amplitude vs start "
               f"{ratio:.2f} |")  # fmt: skip
 
 
@@ -548,8 +550,6 @@ def main() -> None:
     steps = tuple(int(s) for s in args.steps.split(","))
     shifts = adaptive.keyed_shifts(args.key, args.nshift, steps)
     poses = [tuple(float(v) for v in p.split(",")) for p in args.poses.split(";")]
-    print(f"# room {args.room}, key {args.key}, shifts {shifts}, noise {args.noise}, "
-          f"{len(poses)} poses x {args.seeds} seeds", flush=True)  # fmt: skip
 
     def race_of(sh):
         return race_schedule(base, sh, settle_periods=args.settle_periods)
@@ -558,7 +558,12 @@ def main() -> None:
         runs = [r for f in args.load.split(",") for r in load_runs(f, race_of)]
         for r in runs:
             r["pose"] = r["pose"] if r["pose"] is not None else poses[0]
+        at = [tuple(round(float(v), 2) for v in r["pose"]) for r in runs]
+        print(f"# room {args.room}, {len(runs)} loaded flights ({len(runs[0]['shifts'])} "
+              f"shifts each) at poses {at}, noise {args.noise}", flush=True)  # fmt: skip
     else:
+        print(f"# room {args.room}, key {args.key}, shifts {shifts}, noise {args.noise}, "
+              f"{len(poses)} poses x {args.seeds} seeds", flush=True)  # fmt: skip
         t0 = time.perf_counter()
         race = race_of(shifts)  # every pose's
         print(f"# race schedule: {time.perf_counter() - t0:.0f} s", flush=True)
