@@ -214,7 +214,7 @@ def load_room(name_or_path: str | Path) -> Room:
     "naf:F.pt" gives the room of the neural acoustic field F.pt whose transfer functions
     come from the field (`acoustics.naf.FieldRoom`); "tail:R" (or "tail:R:EARLY:LAST") the
     room R with a modelled reverberation tail (`acoustics.tail`: R's image sources to order
-    EARLY, default 6, then its equivalent shoebox's to order LAST, default 34)."""
+    EARLY, default 6, then its equivalent shoebox's to order LAST, default 44)."""
     if isinstance(name_or_path, Room):
         return name_or_path
     s = str(name_or_path)

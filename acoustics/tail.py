@@ -52,12 +52,10 @@ the positions alone); higher bins take the grid their largest bin needs."""
 
 
 def floor_area_perimeter(room: Room) -> tuple[float, float]:
-    """Floor area [m²] (shoelace) and perimeter [m] of the room's polygon."""
+    """Floor area [m²] (`Room.area`) and perimeter [m] of the room's polygon."""
     fl = np.asarray(room.floor, dtype=np.float64)
-    x, y = fl[:, 0], fl[:, 1]
-    area = 0.5 * abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
-    perimeter = float(np.sum(np.hypot(np.roll(x, -1) - x, np.roll(y, -1) - y)))
-    return area, perimeter
+    perimeter = float(np.sum(np.linalg.norm(np.roll(fl, -1, axis=0) - fl, axis=1)))
+    return room.area, perimeter
 
 
 def equivalent_box(room: Room) -> Room:

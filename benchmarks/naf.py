@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from acoustics import grid_ism, ism, naf, naf_data
+from acoustics import grid_ism, ism, naf, naf_data, tail
 from acoustics.naf_fit import band_errors, geo_pairs, predict_pairs, summarize
 from acoustics.rooms import load_room
 from dronesim.constants import C_SOUND, FS, P
@@ -295,12 +295,10 @@ def tail_check(args) -> None:
     """The modelled tail (`acoustics.tail`) against the polygon's own high orders: energy per
     band of the early part (order ≤ early) and of the tail (early+1 … high), polygon ISM vs
     the equivalent box with the field's position map; then the box's convergence."""
-    from acoustics import grid_ism
     from acoustics.rooms import pose_grid
-    from acoustics.tail import TailField
 
     room = load_room(args.room)
-    field = TailField(room, args.early, args.tail).double()
+    field = tail.TailField(room, args.early, args.tail).double()
     box = field.box
     rng = np.random.default_rng(args.seed)
     g = pose_grid(room, 0.2, 1)[:, :2]
@@ -671,8 +669,8 @@ def main(argv=None) -> int:
     )
     p = sub.add_parser("tail")
     p.add_argument("--room", default="office")
-    p.add_argument("--early", type=int, default=6)
-    p.add_argument("--tail", type=int, default=44)
+    p.add_argument("--early", type=int, default=tail.EARLY_ORDER)
+    p.add_argument("--tail", type=int, default=tail.TAIL_ORDER)
     p.add_argument("--high", type=int, default=30, help="polygon ISM order of the reference")
     p.add_argument("--pairs", default="4,4", help="sources,mics")
     p.add_argument("--box-orders", default="24,34,44,54")
