@@ -201,6 +201,29 @@ class GridTransfer:
     def grid(self, src: torch.Tensor, mic: torch.Tensor, mr: int) -> torch.Tensor:
         """The spread grids (B·S·M, mr) for src (B, S, 3), mic (B, M, 3) [m] (room
         coordinates): float32 on CUDA, float64 elsewhere."""
+        width = self.width_on(src.device)
+        if src.device.type == "cuda":
+            if mr > _k.GRID_MAX:
+                raise ValueError(f"a grid of {mr} points exceeds the kernel's {_k.GRID_MAX}")
+            if self.order > _k.AXIS_MAX:
+                raise ValueError(f"order {self.order} exceeds the CUDA kernel's {_k.AXIS_MAX}")
+            kern = _k._grid_fixed if self.kernel == "fixed" else _k._grid_tables
+            return self.cuda_grid(kern, src, mic, mr, width)
+        pairs, head, tail, wdev = self._launch_args(src, mic, mr, width)
+        out = torch.zeros(pairs * mr, dtype=torch.float64)
+        wout = wp.from_torch(out)
+        args = head + tail  # `_grid_rows` takes no order
+
+        def block(a, b):  # pairs [a, b): disjoint rows, so the threads never collide
+            wp.launch(_k._grid_rows, dim=b - a, inputs=[*args, a], outputs=[wout], device=wdev)
+
+        launch_blocks(pairs, wdev, block)
+        return out.reshape(pairs, mr)
+
+    def _launch_args(self, src, mic, mr: int, width: int):
+        """(pairs, the kernels' inputs before the order: images, gains, box, src, mic, S, M;
+        after it: mr, width, beta, scale; the Warp device) for src (B, S, 3), mic (B, M, 3)
+        in room coordinates."""
         B, S, M = src.shape[0], src.shape[1], mic.shape[1]
         origin = torch.as_tensor(self.lattice.origin, dtype=torch.float64, device=src.device)
         s = (src.detach().to(torch.float64) - origin).contiguous().reshape(-1)
@@ -208,36 +231,20 @@ class GridTransfer:
         wdev = _wp_device(src)
         images, gains, box = self._arrays(wdev)
         scale = self.fs * mr / (self.c * self.period)
-        pairs = B * S * M
-        width = self.width_on(src.device)
         beta = float(BETA_PER_WIDTH * width)
-        ws, wm = wp.from_torch(s), wp.from_torch(m)
-        if src.device.type == "cuda":
-            if mr > _k.GRID_MAX:
-                raise ValueError(f"a grid of {mr} points exceeds the kernel's {_k.GRID_MAX}")
-            if self.order > _k.AXIS_MAX:
-                raise ValueError(f"order {self.order} exceeds the CUDA kernel's {_k.AXIS_MAX}")
-            out = torch.empty(pairs * mr, dtype=torch.float32, device=src.device)
-            args = [images, gains, box, ws, wm, S, M, self.order, mr, width, beta, float(scale)]
-            kern = _k._grid_fixed if self.kernel == "fixed" else _k._grid_tables
-            with wp.ScopedStream(wp.stream_from_torch(src.device)):
-                wp.launch(
-                    kern,
-                    dim=pairs * _k.BLOCK,
-                    block_dim=_k.BLOCK,
-                    inputs=args,
-                    outputs=[wp.from_torch(out)],
-                    device=wdev,
-                )
-        else:
-            out = torch.zeros(pairs * mr, dtype=torch.float64)
-            wout = wp.from_torch(out)
-            args = [images, gains, box, ws, wm, S, M, mr, width, beta, float(scale)]
+        head = [images, gains, box, wp.from_torch(s), wp.from_torch(m), S, M]
+        return B * S * M, head, [mr, width, beta, float(scale)], wdev
 
-            def block(a, b):  # pairs [a, b): disjoint rows, so the threads never collide
-                wp.launch(_k._grid_rows, dim=b - a, inputs=[*args, a], outputs=[wout], device=wdev)
-
-            launch_blocks(pairs, wdev, block)
+    def cuda_grid(self, kern, src, mic, mr: int, width: int) -> torch.Tensor:
+        """The float32 grids (B·S·M, mr) by the CUDA kernel `kern` (`grid_kernels.spread_kernel`'s
+        signature; `grid` passes the shipped one, `benchmarks/grid_ablate.py` its variants)
+        with `width` taps, unchecked."""
+        pairs, head, tail, wdev = self._launch_args(src, mic, mr, width)
+        args = [*head, self.order, *tail]
+        out = torch.empty(pairs * mr, dtype=torch.float32, device=src.device)
+        with wp.ScopedStream(wp.stream_from_torch(src.device)):
+            wp.launch(kern, dim=pairs * _k.BLOCK, block_dim=_k.BLOCK, inputs=args,
+                      outputs=[wp.from_torch(out)], device=wdev)  # fmt: skip
         return out.reshape(pairs, mr)
 
     def __call__(

@@ -92,27 +92,7 @@ def _inputs(room_name: str, order: int, batch: int, S: int, M: int, seed: int, d
 
 def _launch(kern, tr, src, mic, mr, width):
     """`GridTransfer.grid`'s CUDA launch with another kernel; returns the float32 grids."""
-    B, S, M = src.shape[0], src.shape[1], mic.shape[1]
-    origin = torch.as_tensor(tr.lattice.origin, dtype=torch.float64, device=src.device)
-    s = (src.to(torch.float64) - origin).contiguous().reshape(-1)
-    m = (mic.to(torch.float64) - origin).contiguous().reshape(-1)
-    wdev = grid_ism._wp_device(src)
-    images, gains, box = tr._arrays(wdev)
-    scale = tr.fs * mr / (tr.c * tr.period)
-    pairs = B * S * M
-    out = torch.empty(pairs * mr, dtype=torch.float32, device=src.device)
-    beta = float(grid_ism.BETA_PER_WIDTH * width)
-    args = [images, gains, box, wp.from_torch(s), wp.from_torch(m), S, M, tr.order, mr, width]
-    with wp.ScopedStream(wp.stream_from_torch(src.device)):
-        wp.launch(
-            kern,
-            dim=pairs * K.BLOCK,
-            block_dim=K.BLOCK,
-            inputs=[*args, beta, float(scale)],
-            outputs=[wp.from_torch(out)],
-            device=wdev,
-        )
-    return out.reshape(pairs, mr)
+    return tr.cuda_grid(kern, src, mic, mr, width)
 
 
 def _time(fn, reps: int) -> float:
