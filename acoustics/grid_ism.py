@@ -46,10 +46,12 @@ init_warp()
 CUDA_WIDTH = 7
 """Kernel taps per image on CUDA (float32 weights and grid: ~1e-6 is the floor there)."""
 
-CUDA_KERNELS = ("fixed", "tables")
+CUDA_KERNELS = ("fixed", "tables", "lean")
 """The CUDA spreading kernels (`acoustics.grid_kernels`): "fixed" accumulates in int32
 fixed point (single-instruction shared atomics, bit-for-bit deterministic), "tables" in
-float32 (compare-and-swap atomics; the sum depends on the threads' order at ~1e-7)."""
+float32 (compare-and-swap atomics; the sum depends on the threads' order at ~1e-7), "lean"
+is "fixed" with less work an image (`grid_kernels.lean_snippet`: polynomial taps, a
+refined float32 square root, a grid sized to mr; widths 5 and 7)."""
 
 CUDA_KERNEL = "fixed"
 """The default of `GridTransfer(kernel=...)`."""
@@ -149,6 +151,9 @@ class GridTransfer:
             raise ValueError(f"width must be an integer in [2, 16], got {width!r}")
         if kernel not in CUDA_KERNELS:
             raise ValueError(f"kernel must be one of {CUDA_KERNELS}, got {kernel!r}")
+        if kernel == "lean" and width is not None and width not in _k.HORNER_DEGREE:
+            widths = sorted(_k.HORNER_DEGREE)
+            raise ValueError(f"the 'lean' kernel takes widths {widths}, got {width}")
         self.kernel = kernel
         self.room = room
         self.lattice = shoebox_lattice(room, order)
@@ -207,7 +212,10 @@ class GridTransfer:
                 raise ValueError(f"a grid of {mr} points exceeds the kernel's {_k.GRID_MAX}")
             if self.order > _k.AXIS_MAX:
                 raise ValueError(f"order {self.order} exceeds the CUDA kernel's {_k.AXIS_MAX}")
-            kern = _k._grid_fixed if self.kernel == "fixed" else _k._grid_tables
+            if self.kernel == "lean":
+                kern = _k.lean_kernel(mr, width, BETA_PER_WIDTH * width)
+            else:
+                kern = _k._grid_fixed if self.kernel == "fixed" else _k._grid_tables
             return self.cuda_grid(kern, src, mic, mr, width)
         pairs, head, tail, wdev = self._launch_args(src, mic, mr, width)
         out = torch.zeros(pairs * mr, dtype=torch.float64)

@@ -253,3 +253,184 @@ run and in every batch). A first pass over the images sums |a_i| (the block's re
 the quantum Σ|a_i|/2^30 keeps every cell, a sum of some of those terms times kernel
 weights ≤ 1, inside int32 with a factor 2 to spare. Rounding error: ~5e-7 of max|H| at
 order 26 in `room` (emulated in NumPy), beside the float32 taps' ~1e-6."""
+
+
+HORNER_DEGREE = {5: 6, 7: 8}
+"""Degree of `lean_kernel`'s per-tap polynomials by width: the lowest whose float32 Horner
+value is within e^-β of φ (W = 5: 7.5e-6, W = 7: 7.6e-8; φ's own edge, e^-β, is the
+floor: a polynomial cannot follow the square root's infinite slope at |u| = 1)."""
+
+LEAN_GRIDS = (1024, 2048, 4096, GRID_MAX)
+"""Shared grid capacities `lean_kernel` is built for (the smallest that holds mr is used:
+a 4 096-point grid takes 16 KiB a block where GRID_MAX takes 32 KiB)."""
+
+
+def horner_coefficients(width: int, beta: float, degree: int | None = None):
+    """(width, degree + 1) float64 monomial coefficients, highest power first, of φ at the
+    taps: tap j of an image whose delay has fractional part e = frac(x − W/2) sits at
+    z_j = j + 1 − W/2 − e, and φ(2z_j/W) ≈ Σ_k c[j, k]·s^(degree − k) with s = 2e − 1 in
+    [−1, 1) (a Chebyshev fit on 4 001 points, converted to monomials)."""
+    import numpy as np
+
+    degree = HORNER_DEGREE[width] if degree is None else int(degree)
+    e = np.linspace(0.0, 1.0, 4001)
+    s = 2.0 * e - 1.0
+    out = np.empty((width, degree + 1))
+    for j in range(width):
+        u = 2.0 * (j + 1 - width / 2 - e) / width
+        q = np.clip(1.0 - u * u, 0.0, None)
+        phi = np.where(q > 0.0, np.exp(beta * (np.sqrt(q) - 1.0)), 0.0)
+        c = np.polynomial.chebyshev.chebfit(s, phi, degree)
+        out[j] = np.polynomial.chebyshev.cheb2poly(c)[::-1]
+    return out
+
+
+def horner_weights(coef, e):
+    """The float32 tap weights (..., W) that `lean_kernel` computes for fractional parts
+    e (...,): Horner in float32 on s = 2e − 1 with `horner_coefficients`' float32 values
+    (the NumPy twin of the CUDA code, for tests)."""
+    import numpy as np
+
+    c = np.asarray(coef, np.float32)
+    s = (np.float32(2.0) * np.asarray(e, np.float32) - np.float32(1.0))[..., None]
+    acc = np.broadcast_to(c[:, 0], s.shape[:-1] + (c.shape[0],)).astype(np.float32)
+    for k in range(1, c.shape[1]):
+        acc = (acc * s + c[:, k]).astype(np.float32)
+    return acc
+
+
+def lean_snippet(grid_cap: int, width: int, pow2: bool, beta: float, taps: str = "horner"):
+    """The CUDA body of `lean_kernel`: `_grid_fixed`'s int32 fixed-point sum with the
+    per-image work cut down, each cut checked against `_grid_fixed` on the GPU
+    (`benchmarks/grid_ablate.py`):
+
+    - the shared grid holds `grid_cap` + W − 1 points (not GRID_MAX): a tap never wraps (the
+      W − 1 points past mr fold back onto the first when the grid is stored), and smaller
+      blocks fit more of them on an SM;
+    - the bound pass: float32 squared distances and `rsqrtf` (it only sets the quantum,
+      with a factor 2 to spare);
+    - the distance: float32 `rsqrtf` refined by one float64 Newton step (relative error
+      ~1e-13 against float64 `sqrt`'s ~1e-16: 1e-11 m at 100 m), the amplitude g·r in float32;
+    - the delay's cell and fraction with one float64 floor; mr a power of two (`pow2`):
+      the cell by a mask;
+    - the taps (W and β fixed when the kernel is built, the loop unrolled): `taps="horner"`
+      a degree-HORNER_DEGREE[W] polynomial each, float32 FMAs with literal coefficients
+      (`horner_coefficients`); `taps="mufu"` φ itself with the fast intrinsics (`rsqrtf`,
+      `__expf`), for the ablation."""
+    if taps not in ("horner", "mufu"):
+        raise ValueError(f"taps must be 'horner' or 'mufu', got {taps!r}")
+    W = int(width)
+    cells = grid_cap + W - 1
+    if taps == "horner":
+        coef = horner_coefficients(W, beta)
+        lines = []
+        for j in range(W):
+            expr = f"{float(coef[j, 0]):.9e}f"
+            for c in coef[j, 1:]:
+                expr = f"fmaf({expr}, s, {float(c):.9e}f)"
+            lines.append(f"w[{j}] = {expr};")
+        tapw = "\n            ".join(lines)
+    else:
+        tapw = (
+            f"for (int j = 0; j < {W}; ++j) {{\n"
+            f"                const float u = ((float)(j + 1) - {W / 2!r}f - e) * {2.0 / W!r}f;\n"
+            "                const float q = 1.0f - u * u;\n"
+            f"                w[j] = q > 0.0f ? __expf({beta!r}f * (q * rsqrtf(q) - 1.0f))"
+            " : 0.0f;\n"
+            "            }"
+        )
+    cell = (
+        "n0 & (mr - 1)"
+        if pow2  # else a float quotient, off by one at most: corrected
+        else "n0 - mr * (int)floorf((float)n0 * inv_mr);\n"
+        "        c0 += c0 < 0 ? mr : 0;\n        c0 -= c0 >= mr ? mr : 0"
+    )
+    return f"""
+#if defined(__CUDA_ARCH__)
+    __shared__ int grid[{cells}];
+    __shared__ double ax[3][{2 * AXIS_MAX + 1}];
+    __shared__ float axf[3][{2 * AXIS_MAX + 1}];
+    __shared__ float part[{BLOCK // 32}];
+    const int t = tid % {BLOCK};
+    const long long p = tid / {BLOCK};
+    const int m = (int)(p % M);
+    const int s0 = (int)((p / M) % S);
+    const long long b = p / ((long long)S * M);
+    const int ncell = mr + {W - 1};
+    for (int n = t; n < ncell; n += {BLOCK}) grid[n] = 0;
+    const int na = 2 * order + 1;
+    for (int k = t; k < 3 * na; k += {BLOCK}) {{
+        const int axis = k / na, n = k % na - order;
+        const double L = box[axis], x = src[3 * (b * S + s0) + axis];
+        const double c = (n % 2 != 0) ? (n + 1) * L - x : n * L + x;
+        const double d = c - mic[3 * (b * M + m) + axis];
+        ax[axis][k % na] = d * d;
+        axf[axis][k % na] = (float)(d * d);
+    }}
+    const int nimage = packed.shape[0];
+    __syncthreads();
+    float asum = 0.0f;
+    for (int i = t; i < nimage; i += {BLOCK}) {{
+        const int q3 = packed[i];
+        const float d2 = axf[0][q3 & 255] + axf[1][(q3 >> 8) & 255] + axf[2][(q3 >> 16) & 255];
+        asum += fabsf(gain4pi[i]) * rsqrtf(d2);
+    }}
+    for (int o = 16; o > 0; o >>= 1) asum += __shfl_down_sync(0xffffffffu, asum, o);
+    if ((t & 31) == 0) part[t >> 5] = asum;
+    __syncthreads();
+    if (t == 0) {{
+        float total = 0.0f;
+        for (int k = 0; k < {BLOCK // 32}; ++k) total += part[k];
+        part[0] = total > 0.0f ? 1073741824.0f / total : 0.0f;
+    }}
+    __syncthreads();
+    const float qs = part[0];
+    const double half = {W / 2!r};
+    const float inv_mr = 1.0f / (float)mr;
+    float w[{W}];
+    for (int i = t; i < nimage; i += {BLOCK}) {{
+        const int q3 = packed[i];
+        const double d2 = ax[0][q3 & 255] + ax[1][(q3 >> 8) & 255] + ax[2][(q3 >> 16) & 255];
+        const float r = rsqrtf((float)d2);
+        const double d0 = d2 * (double)r;
+        const double d = fma(fma(-d0, d0, d2), 0.5 * (double)r, d0);
+        const float aq = gain4pi[i] * r * qs;
+        const double xm = d * scale - half;
+        const double fl = floor(xm);
+        const float e = (float)(xm - fl);
+        const int n0 = (int)fl + 1;
+        int c0 = {cell};
+        {{
+            const float s = 2.0f * e - 1.0f;
+            {tapw}
+        }}
+#pragma unroll
+        for (int j = 0; j < {W}; ++j) atomicAdd(&grid[c0 + j], __float2int_rn(aq * w[j]));
+    }}
+    __syncthreads();
+    const float inv = qs > 0.0f ? 1.0f / qs : 0.0f;
+    for (int n = t; n < mr; n += {BLOCK}) {{
+        const int v = grid[n] + (n < {W - 1} ? grid[n + mr] : 0);
+        out[p * mr + n] = (float)v * inv;
+    }}
+#endif
+"""
+
+
+_LEAN: dict = {}
+
+
+def lean_kernel(mr: int, width: int, beta: float, taps: str = "horner"):
+    """`lean_snippet`'s kernel for grids of `mr` points (the smallest of LEAN_GRIDS that
+    holds it; mr ≤ GRID_MAX) and `width` taps of shape β, built once per key; the launch
+    is `spread_kernel`'s (its width and beta arguments are ignored: they are built in)."""
+    if mr > GRID_MAX:
+        raise ValueError(f"a grid of {mr} points exceeds the kernel's {GRID_MAX}")
+    if taps == "horner" and width not in HORNER_DEGREE:
+        raise ValueError(f"the Horner taps exist for widths {sorted(HORNER_DEGREE)}, got {width}")
+    cap = next(g for g in LEAN_GRIDS if g >= mr)
+    pow2 = mr & (mr - 1) == 0
+    key = (cap, int(width), bool(pow2), float(beta), taps)
+    if key not in _LEAN:
+        _LEAN[key] = spread_kernel(lean_snippet(cap, width, pow2, beta, taps))
+    return _LEAN[key]

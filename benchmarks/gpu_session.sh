@@ -25,6 +25,9 @@
 #     the paper-size localizer on office's tailed windows (PART=17's run, FIELD=tail:office,
 #     TAIL_SPACING 0.25, TAIL_NORIENT 8), evaluated, attacked and defended in call 2;
 #     everything also as $OUT/part18.tgz (a call returns at most 8 files)
+#   PART=22 bash benchmarks/gpu_session.sh # the 'lean' gridded kernel (grid_kernels.lean_kernel):
+#     the gridded sum's CUDA tests (every kernel), its ablation beside the shipped kernel's,
+#     the field's throughput with each kernel at W = 5 and 7 (before PART=18 in one call)
 #   bash benchmarks/gpu_session.sh         # all parts in one go (no per-call limit)
 # Results: $OUT/NAME.txt per run (+ JSON), $OUT/summary-partN.md. SKIP="a b" leaves runs out.
 # Dry run of every piece on the CPU with tiny sizes (minutes):
@@ -110,6 +113,14 @@ if part 16; then
     --nbatch "$SYN_NBATCH" --order "$SYN_ORDER" --no-pra --out "$OUT/synth_room.json"
   run synth_room26 90 "$PY" -P benchmarks/acoustics.py --device "$DEVICE" --batch "$SYN_BATCH" \
     --nbatch 2 --order 26 --no-pra --few-rows --out "$OUT/synth_room26.json"
+fi
+if part 22; then
+  run tests22 200 "$PY" -m pytest -q -p no:cacheprovider tests/acoustics/test_grid_ism.py \
+    tests/acoustics/test_synth_paths.py -k "cuda or CUDA or lean"
+  run grid_ablate22 150 "$PY" -P benchmarks/grid_ablate.py --device "$DEVICE" --batch 64 --order 26
+  run naf_throughput22 200 "$PY" -P -m benchmarks.naf throughput --field assets/naf/room.pt \
+    --device "$DEVICE" --batch "${FIELD_BATCH:-2048}" --chunk 128 --reps 2 --no-direct \
+    --ism-batch 1 --widths 5
 fi
 if part 1; then
   # dataset synthesis: room (shoebox kernel) at order 6, apartment (polygon: CPU image trees)

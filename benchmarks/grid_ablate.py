@@ -16,8 +16,17 @@ cheaper, on the same inputs, in one process, and take differences:
 - `no-atomic`: each thread sums its taps in a register and adds once at the end, instead of
   one shared atomic per tap (timing only).
 
-"timing only" variants compute wrong grids on purpose; `bound-rsqrt` must agree with `full`
-to the fixed-point quantum. CUDA only (`--device cuda`); on the CPU `--compile-only` builds
+and the candidate that replaces it, `grid_kernels.lean_kernel` (every cut at once), with
+variants that take one cut back:
+
+- `lean`: polynomial taps, float32 bound pass, refined float32 square root, a grid sized to
+  mr (W = CUDA_WIDTH); `lean W=5` the same with five taps (compared with `full` at W = 5);
+- `lean-mufu`: `lean` with φ itself as the taps (fast `rsqrtf` and `__expf`);
+- `lean-8192`: `lean` with the GRID_MAX-point shared grid (fewer blocks an SM).
+
+"timing only" variants compute wrong grids on purpose; `bound-rsqrt` and the `lean` rows
+must agree with `full` (the `lean` ones to the polynomial's ~1e-7 of the largest cell).
+CUDA only (`--device cuda`); on the CPU `--compile-only` builds
 every variant's PTX for sm_90 (a check that the generated code compiles).
 
     PYTHONPATH=. python -P benchmarks/grid_ablate.py --device cuda --batch 64 --order 26
@@ -122,13 +131,33 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     wp.init()
     snippets = variant_snippets()
-    if args.only:
-        keep = [v.strip() for v in args.only.split(",")]
-        unknown = set(keep) - set(snippets)
+    lean_names = ("lean", "lean-mufu", "lean-8192", "lean W=5")
+    keep = [v.strip() for v in args.only.split(",")] if args.only else None
+    if keep:
+        unknown = set(keep) - set(snippets) - set(lean_names)
         if unknown:
-            ap.error(f"--only: unknown variants {sorted(unknown)}; known: {sorted(snippets)}")
-        snippets = {k: snippets[k] for k in keep}
+            known = sorted([*snippets, *lean_names])
+            ap.error(f"--only: unknown variants {sorted(unknown)}; known: {known}")
+        snippets = {k: snippets[k] for k in keep if k in snippets}
     kernels = {name: K.spread_kernel(text) for name, text in snippets.items()}
+    room = load_room(args.room)
+    tr = grid_ism.GridTransfer(room, args.order)
+    mr = grid_ism.grid_size(args.kmax, tr.period)
+    w0 = grid_ism.CUDA_WIDTH
+    beta = grid_ism.BETA_PER_WIDTH * w0
+    widths = {name: w0 for name in kernels}
+    lean = {
+        "lean": (K.lean_kernel(mr, w0, beta), w0),
+        "lean-mufu": (K.lean_kernel(mr, w0, beta, taps="mufu"), w0),
+        "lean-8192": (
+            K.spread_kernel(K.lean_snippet(K.GRID_MAX, w0, mr & (mr - 1) == 0, beta)),
+            w0,
+        ),
+        "lean W=5": (K.lean_kernel(mr, 5, grid_ism.BETA_PER_WIDTH * 5), 5),
+    }
+    for name, (kern, w) in lean.items():
+        if keep is None or name in keep:
+            kernels[name], widths[name] = kern, w
     if args.compile_only:
         for name, kern in kernels.items():
             with tempfile.TemporaryDirectory() as d:
@@ -139,10 +168,7 @@ def main(argv=None) -> int:
         print("grid_ablate: needs --device cuda on a machine with a GPU (or --compile-only)")
         return 2
     dev = torch.device(args.device)
-    room, src, mic = _inputs(args.room, args.order, args.batch, 64, 8, args.seed, dev)
-    tr = grid_ism.GridTransfer(room, args.order)
-    mr = grid_ism.grid_size(args.kmax, tr.period)
-    w0 = grid_ism.CUDA_WIDTH
+    _, src, mic = _inputs(args.room, args.order, args.batch, 64, 8, args.seed, dev)
     pairs = args.batch * 64 * 8
     print(
         f"room {args.room}, order {args.order} ({tr.nimage} images a pair), {pairs} pairs "
@@ -150,16 +176,18 @@ def main(argv=None) -> int:
         f"{torch.cuda.get_device_name(dev)}"
     )
     full = kernels.get("full") or K.spread_kernel(K._snippet(True))
-    ref = _launch(full, tr, src, mic, mr, w0)
-    peak = float(ref.abs().max())
+    refs = {}
     rows = []
     for name, kern in kernels.items():
-        t = _time(lambda k=kern: _launch(k, tr, src, mic, mr, w0), args.reps)
+        w = widths[name]
+        t = _time(lambda k=kern, w=w: _launch(k, tr, src, mic, mr, w), args.reps)
         dev_err = ""
-        if name in ("full", "bound-rsqrt"):
-            got = _launch(kern, tr, src, mic, mr, w0)
-            dev_err = f"{float((got - ref).abs().max()) / peak:.1e}"
-        rows.append((name, w0, t, dev_err))
+        if name in ("full", "bound-rsqrt") or name.startswith("lean"):
+            if w not in refs:
+                refs[w] = _launch(full, tr, src, mic, mr, w)
+            got = _launch(kern, tr, src, mic, mr, w)
+            dev_err = f"{float((got - refs[w]).abs().max() / refs[w].abs().max()):.1e}"
+        rows.append((name, w, t, dev_err))
     for w in (int(v) for v in args.widths.split(",")):
         if args.only:
             break

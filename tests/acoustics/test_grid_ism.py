@@ -181,7 +181,7 @@ def test_cuda_shared_memory_kernel_matches_the_cpu():
             assert gpu.dtype == torch.complex64
             err = (gpu.cpu().to(torch.complex128) - cpu).abs().max() / cpu.abs().max()
             assert err < 5e-6, (kernel, order, float(err))
-            if kernel == "fixed":  # integer sums: the same bits in another batch and call
+            if kernel in ("fixed", "lean"):  # integer sums: the same bits in another batch
                 one = gt(src[1:].cuda(), mic[1:].cuda(), bins, grid_points=gt_points(bins))
                 both = gt(src.cuda(), mic.cuda(), bins, grid_points=gt_points(bins))
                 assert torch.equal(one[0], both[1]), order
@@ -236,6 +236,8 @@ def test_cuda_kernels_compile_to_ptx_on_any_machine(tmp_path):
     for kern, grid_decl in (
         (K._grid_fixed, "__shared__ int grid"),
         (K._grid_tables, "__shared__ float grid"),
+        (K.lean_kernel(4096, 7, 16.8), "__shared__ int grid[4102]"),
+        (K.lean_kernel(3 * 512, 5, 12.0), "__shared__ int grid[2052]"),
     ):
         d = tmp_path / kern.module.name
         wp.compile_aot_module(kern.module, arch=90, module_dir=str(d), use_ptx=True)
@@ -259,3 +261,64 @@ def test_ablation_variants_change_one_stage_each():
     assert "__expf" not in v["const-tap"] and "__expf" in v["full"]
     assert "acc += v;" in v["no-atomic"] and "atomicAdd(&grid[t % mr], acc);" in v["no-atomic"]
     assert len(set(v.values())) == len(v)
+
+
+def _phi(u, beta):
+    q = np.clip(1.0 - u * u, 0.0, None)
+    return np.where(q > 0.0, np.exp(beta * (np.sqrt(q) - 1.0)), 0.0)
+
+
+@pytest.mark.parametrize("width", [5, 7])
+def test_lean_kernel_polynomial_taps_follow_the_kernel(width):
+    """`lean_kernel`'s float32 Horner taps against φ itself at the taps' offsets. The bound:
+    2e^-β (a polynomial cannot follow φ's infinite slope at |u| = 1, where φ = e^-β) plus
+    float32 rounding of a sum of magnitude ≤ 1 (1e-7)."""
+    from acoustics import grid_kernels as K
+
+    beta = grid_ism.BETA_PER_WIDTH * width
+    e = np.random.default_rng(3).random(20000)
+    got = K.horner_weights(K.horner_coefficients(width, beta), e)
+    z = np.arange(width)[None, :] + 1 - width / 2 - e[:, None]
+    err = np.abs(got - _phi(2.0 * z / width, beta)).max()
+    assert err < 2.0 * np.exp(-beta) + 1e-7, err
+    # one degree less is measurably worse: the degree is the lowest that reaches the floor
+    worse = K.horner_weights(K.horner_coefficients(width, beta, K.HORNER_DEGREE[width] - 1), e)
+    assert np.abs(worse - _phi(2.0 * z / width, beta)).max() > 1.3 * err
+
+
+@pytest.mark.parametrize("mr", [4096, 3 * 512])
+def test_lean_kernel_cells_fold_where_the_row_kernel_wraps(mr):
+    """The NumPy twin of `lean_snippet`'s index arithmetic (one float64 floor, a mask or a
+    corrected float32 quotient, a grid W − 1 points longer folded at the store) spreads
+    images to the same cells with the same weights as `_grid_rows` (x mod mr first, every
+    tap wrapped), delays over five periods and on cell edges included."""
+    from acoustics import grid_kernels as K
+
+    W = 7
+    beta = grid_ism.BETA_PER_WIDTH * W
+    rng = np.random.default_rng(mr)
+    x = np.concatenate([rng.random(3000) * 5 * mr, np.arange(0, 5 * mr, mr / 8) + W / 2])
+    a = rng.normal(size=x.size)
+    # the row kernel
+    want = np.zeros(mr)
+    xr = x - mr * np.floor(x / mr)
+    n0 = np.floor(xr - W / 2).astype(int) + 1
+    for j in range(W):
+        np.add.at(want, (n0 + j) % mr, a * _phi(2.0 * (n0 + j - xr) / W, beta))
+    # the lean kernel's arithmetic
+    xm = x - W / 2
+    fl = np.floor(xm)
+    n0 = fl.astype(int) + 1
+    if mr & (mr - 1) == 0:
+        c0 = n0 & (mr - 1)
+    else:
+        c0 = n0 - mr * np.floor(n0.astype(np.float32) * np.float32(1.0 / mr)).astype(int)
+        c0 = np.where(c0 < 0, c0 + mr, c0)
+        c0 = np.where(c0 >= mr, c0 - mr, c0)
+    w = K.horner_weights(K.horner_coefficients(W, beta), (xm - fl).astype(np.float32))
+    grid = np.zeros(mr + W - 1)
+    for j in range(W):
+        np.add.at(grid, c0 + j, a * w[:, j])
+    got = grid[:mr].copy()
+    got[: W - 1] += grid[mr:]
+    assert np.abs(got - want).max() < (2.0 * np.exp(-beta) + 1e-7) * np.abs(a).sum()
