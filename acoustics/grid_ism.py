@@ -53,8 +53,9 @@ float32 (compare-and-swap atomics; the sum depends on the threads' order at ~1e-
 is "fixed" with less work an image (`grid_kernels.lean_snippet`: polynomial taps, a
 refined float32 square root, a grid sized to mr; widths 5 and 7)."""
 
-CUDA_KERNEL = "fixed"
-"""The default of `GridTransfer(kernel=...)`."""
+CUDA_KERNEL = "lean"
+"""The default of `GridTransfer(kernel=...)`: "lean", 2.5× "fixed" on an H200 at the same
+error (docs/benchmarks.md, twenty-second session)."""
 
 CPU_WIDTH = 11
 """Kernel taps per image on the CPU (float64 throughout: 2e-11 at σ = 2.8, so finite
@@ -279,7 +280,9 @@ class GridTransfer:
         cuda = src.device.type == "cuda"
         cdt = torch.complex64 if cuda else torch.complex128
         out = torch.empty((B, S, M, bins.size), dtype=cdt, device=src.device)
-        idx = torch.as_tensor(bins, device=src.device)
+        b0 = int(bins[0])  # contiguous bins (the synthesis's): a slice, not a gather
+        idx = (slice(b0, b0 + bins.size) if np.array_equal(bins, np.arange(b0, b0 + bins.size))
+               else torch.as_tensor(bins, device=src.device))  # fmt: skip
         inv = self._inv_hat(mr, bins, src.device, torch.float32 if cuda else torch.float64)
         per = max(1, CHUNK_BYTES // ((4 if cuda else 8) * mr * S * M))  # samples per launch
         for lo in range(0, B, per):

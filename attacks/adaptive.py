@@ -431,6 +431,24 @@ def threshold_at(clean_stat, fpr: float = 0.01) -> float:
     return float(c[c.size - 1 - k]) if k < c.size else float(c[0])
 
 
+def pooled_stats(stats_by_race, n: int, draws: int = 20000, seed: int = 0) -> np.ndarray:
+    """The detector statistic pooled over `n` races flown with distinct keys: the geometric
+    mean of their statistics (log-statistics add: a per-race shift of the mean adds up n
+    times, the noise only √n times). `stats_by_race[k]` holds race k's statistics over noise
+    seeds; each of `draws` pools takes n distinct races and one random seed of each."""
+    races = [np.asarray(v, dtype=np.float64).ravel() for v in stats_by_race]
+    if not 1 <= n <= len(races):
+        raise ValueError(f"a pool of {n} races needs 1..{len(races)} races with statistics")
+    if any(v.size == 0 or not np.all(v > 0) for v in races):
+        raise ValueError("every race needs positive statistics (the detector's are > 0)")
+    rng = np.random.default_rng(seed)
+    out = np.empty(draws)
+    for k in range(draws):
+        pick = rng.choice(len(races), size=n, replace=False)
+        out[k] = np.mean([np.log(races[j][rng.integers(races[j].size)]) for j in pick])
+    return np.exp(out)
+
+
 @dataclass
 class Harness:
     """The localizer and synthesis of a checkpoint's test split under one attack.

@@ -348,7 +348,12 @@ def pgd_flown(room, runs, args):
     over `--att-seeds` seeds and its defended fix [m]. `--pgd-holdout I,J`: those loaded
     flights (by index) are left out of the optimization, so the tracker never sees their
     key (nor their pose): an attacker who knows the scheme, not the key (EOT over the
-    other flights' keys); TPR and fix are then printed for both sets."""
+    other flights' keys); TPR and fix are then printed for both sets. `--pool N,..`: also
+    the detector pooled over N races with distinct keys (`adaptive.pooled_stats`: the
+    geometric mean of their statistics, its threshold at FPR 1 % of clean pools of the
+    calibration seeds, the FPR checked on the evaluation's clean seeds); `--pgd-pool N`:
+    the attacker's penalty is against that pooled detector (the geometric mean of the
+    optimized flights' statistics over N races' threshold) instead of each race's."""
     from acoustics.mics import mic_positions
     from attacks import adaptive
     from attacks.closed_loop import load_attack
@@ -364,13 +369,19 @@ def pgd_flown(room, runs, args):
     key = "model" if model else "rcomp_direct"
     for r in runs:
         r["model"] = np.stack([np.roll(r["c0"], -int(j), axis=-1) for j in r["shifts"]])
-    clean = []
+    clean_by = []  # per flight: its calibration seeds' statistics
     for r in runs:
         ro = None if model else r["offsets"].mean(axis=-1)
+        clean_by.append([])
         for s in range(args.cal_seeds):
             recs = noisy(r[key], args.noise, 1000 + s)
-            clean.append(float(adaptive.detector_stat(recs, r["shifts"], "both", ro)[0]))
-    thr = adaptive.threshold_at(clean, 0.01)
+            clean_by[-1].append(float(adaptive.detector_stat(recs, r["shifts"], "both", ro)[0]))
+    thr = adaptive.threshold_at(np.concatenate(clean_by), 0.01)
+    pools = sorted({int(v) for v in args.pool.split(",")} | {args.pgd_pool})
+    if pools[0] < 1 or pools[-1] > len(runs):
+        raise SystemExit(f"--pool/--pgd-pool: pools of 1..{len(runs)} races (the loaded flights)")
+    thr_pool = {n: adaptive.threshold_at(adaptive.pooled_stats(clean_by, n, seed=n), 0.01)
+                for n in pools}  # fmt: skip
     prep = []
     for r in runs:
         _, rec, durs = r["race"]
@@ -418,7 +429,11 @@ def pgd_flown(room, runs, args):
     t0 = time.perf_counter()
     for it in range(args.pgd_iterations):
         errs, stats, _ = cell(a, 7000 + it, True)
-        pen = torch.log(torch.clamp(stats / thr, min=1.0)).mean()
+        if args.pgd_pool > 1:  # against the pooled detector: the flights' geometric mean
+            pen = torch.log(torch.clamp(torch.log(stats).mean().exp() / thr_pool[args.pgd_pool],
+                                        min=1.0))  # fmt: skip
+        else:
+            pen = torch.log(torch.clamp(stats / thr, min=1.0)).mean()
         loss = -torch.sqrt(errs.mean()) + weight * pen
         opt.zero_grad()
         loss.backward()
@@ -434,17 +449,30 @@ def pgd_flown(room, runs, args):
         if not flights:
             continue
         hits, fx, fx0 = [], [], []
+        st_by = [[] for _ in flights]  # per flight: the attacked and clean statistics
+        cl_by = [[] for _ in flights]
         for s in range(args.att_seeds):
             with torch.no_grad():
                 _, st, f = cell(a.detach(), 5000 + s, False, flights)
-                fx0 += cell(torch.zeros_like(a), 5000 + s, False, flights)[2]
+                _, st0, f0 = cell(torch.zeros_like(a), 5000 + s, False, flights)
+            fx0 += f0
             hits += [float(v) > thr for v in st]
             fx += f
+            for k in range(len(flights)):
+                st_by[k].append(float(st[k]))
+                cl_by[k].append(float(st0[k]))
         print(f"\n| optimized tracker ({args.pgd}, {args.pgd_variant}{label}) | threshold "
               f"{thr:.3f} | TPR {np.mean(hits):.2f} | "
               f"defended fix RMS {np.sqrt(np.mean(np.square(fx))):.3f} m (clean, same seeds: "
               f"{np.sqrt(np.mean(np.square(fx0))):.3f} m) | amplitude vs start "
               f"{ratio:.2f} |")  # fmt: skip
+        for n in pools:
+            if n == 1 or n > len(flights):
+                continue
+            tp = np.mean(adaptive.pooled_stats(st_by, n, seed=100 + n) > thr_pool[n])
+            fp = np.mean(adaptive.pooled_stats(cl_by, n, seed=200 + n) > thr_pool[n])
+            print(f"| pooled over {n} races{label} | threshold {thr_pool[n]:.3f} | TPR {tp:.2f} "
+                  f"| FPR on the evaluation's clean seeds {fp:.3f} |")  # fmt: skip
 
 
 class Locate:
@@ -510,6 +538,17 @@ def main() -> None:
         "delineation and detector (with --attack; MODE prev or realized)",
     )
     ap.add_argument("--pgd-iterations", type=int, default=30)
+    ap.add_argument(
+        "--pool",
+        default="1",
+        help="N,..: also report the detector pooled over N races with distinct keys",
+    )
+    ap.add_argument(
+        "--pgd-pool",
+        type=int,
+        default=1,
+        help="the optimized tracker's penalty against the detector pooled over N races",
+    )
     ap.add_argument(
         "--pgd-holdout",
         default=None,

@@ -24,7 +24,8 @@
 #     call 1 (with the fixed-speaker cells of its three budgets), beside it on the same GPU
 #     the paper-size localizer on office's tailed windows (PART=17's run, FIELD=tail:office,
 #     TAIL_SPACING 0.25, TAIL_NORIENT 8), evaluated, attacked and defended in call 2;
-#     everything also as $OUT/part18.tgz (a call returns at most 8 files)
+#     everything also as $OUT/part18.tgz (a call returns at most 8 files); NO_TAIL=1 leaves
+#     the tailed office out (STUDY_SPLIT=uniform:12575 for the paper's sample count)
 #   PART=22 bash benchmarks/gpu_session.sh # the 'lean' gridded kernel (grid_kernels.lean_kernel):
 #     the gridded sum's CUDA tests (every kernel), its ablation beside the shipped kernel's,
 #     the field's throughput with each kernel at W = 5 and 7 (before PART=18 in one call)
@@ -222,7 +223,7 @@ if [ "$PART" = 18 ]; then
   # call 1 trains (its window cache is in memory: a resumed run would synthesize every pose
   # again), call 2 evaluates, attacks and defends the model call 1 left
   tail_skip=; [ "$STEP18" = 2 ] && tail_skip=train_field
-  ( FIELD=tail:office EVAL_ROOM=office FIELD_SPACING=${TAIL_SPACING:-0.25} \
+  [ "${NO_TAIL:-0}" = 1 ] || ( FIELD=tail:office EVAL_ROOM=office FIELD_SPACING=${TAIL_SPACING:-0.25} \
     FIELD_NORIENT=${TAIL_NORIENT:-8} FIELD_RUN=tail_office EPOCHS=${TAIL_EPOCHS:-100} \
     TRAIN_BUDGET=${TAIL_BUDGET:-430} ATTACK_N=${ATTACK_N:-256} PART=17 STEP=$tail_step \
     SKIP="$tail_skip" OUT="$OUT/tail" bash "$0" >"$OUT/tail.log" 2>&1 ) &
@@ -246,7 +247,7 @@ if [ "$PART" = 18 ]; then
       --locations fixed --betas "${NOISE_BETAS:-0.1,0.5,1}" --gammas "${NOISE_GAMMAS:-0.25,0.5,2}" \
       --compare-paper "${GRID_ARGS[@]}" --out "$RUNS/study_noise"
   fi
-  wait "$tail_pid"
+  [ "${NO_TAIL:-0}" = 1 ] || wait "$tail_pid"
   if [ "$STEP18" = 2 ] && [ "$TINY" != 1 ] && command -v ncu >/dev/null && [ $((CALL_S - SECONDS)) -gt 60 ]; then
     # the shipped kernel's hardware counters (one launch), where the machine allows them
     run grid_ncu 90 ncu --clock-control none -k regex:kern -c 1 --section SpeedOfLight \

@@ -211,7 +211,7 @@ def test_shipped_field_on_cuda_matches_the_cpu():
     assert (got - want).abs().max() / want.abs().max() < 5e-6
     # the default kernel's integer sums do not depend on the batch (float32 shared
     # atomics, the "tables" kernel, add in a varying order: 4.9e-7 of max|H| measured)
-    if grid_ism.CUDA_KERNEL == "fixed":
+    if grid_ism.CUDA_KERNEL in ("fixed", "lean"):
         assert torch.equal(batched, got)
     assert (batched - got).abs().max() <= 5e-6 * got.abs().max()
 

@@ -365,3 +365,29 @@ def test_defend_steps_option():
     for bad, what in (("a,b", "integers"), ("0,4", "1..64"), ("8,100", "1..64")):
         with pytest.raises(UserError, match=what):
             parse_steps(bad)
+
+
+def test_pooled_detector_threshold_matches_the_lognormal_closed_form():
+    """Pools of n races (distinct keys) of log-normal statistics: the geometric mean is
+    log-normal with σ/√n, so the FPR-1 % threshold is exp(μ + z₀.₉₉ σ/√n). 16 races × 400
+    seeds, 40 000 pools: the 99th percentile's standard error is ~0.01 σ/√n in the log."""
+    from scipy.stats import norm
+
+    rng = np.random.default_rng(1)
+    mu, sigma = 0.2, 0.3
+    races = [np.exp(mu + sigma * rng.normal(size=400)) for _ in range(16)]
+    for n in (1, 4, 9):
+        pooled = adaptive.pooled_stats(races, n, draws=40000, seed=n)
+        want = mu + norm.ppf(0.99) * sigma / np.sqrt(n)
+        assert abs(np.log(adaptive.threshold_at(pooled, 0.01)) - want) < 0.06 * sigma / np.sqrt(n)
+    # a shift of the log-mean by σ in every race moves the pooled log-mean by σ, n times its
+    # noise's σ/√n: TPR 1 − Φ(z₀.₉₉ − √n) (9 % of single races, 75 % of 9-race pools)
+    shifted = [r * np.exp(sigma) for r in races]
+    for n in (1, 9):
+        thr = adaptive.threshold_at(adaptive.pooled_stats(races, n, 20000, 8), 0.01)
+        tpr = np.mean(adaptive.pooled_stats(shifted, n, 20000, 7) > thr)
+        assert abs(tpr - norm.sf(norm.ppf(0.99) - np.sqrt(n))) < 0.04, (n, tpr)
+    with pytest.raises(ValueError, match="pool of 17"):
+        adaptive.pooled_stats(races, 17)
+    with pytest.raises(ValueError, match="positive"):
+        adaptive.pooled_stats([np.array([1.0, -1.0])], 1)
