@@ -13,7 +13,9 @@ tabulated in shared memory first, delays in float64, weights in float32; the ima
 split over the block's threads, which add into the pair's grid in shared memory with shared
 atomics, then copy it out as float32). A CUDA twin computing each image's geometry as
 `_grid_rows` does was measured 5 % slower on an H200 (docs/benchmarks.md, sixteenth
-session) and removed.
+session) and removed. `_grid_fixed` accumulates in int32 fixed point instead; `lean_kernel`
+(the default since the twenty-second session) is `_grid_fixed` with less work an image:
+2.5× on an H200 at the same error (docs/benchmarks.md).
 """
 
 import warp as wp

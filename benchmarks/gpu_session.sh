@@ -250,7 +250,7 @@ if [ "$PART" = 18 ]; then
   [ "${NO_TAIL:-0}" = 1 ] || wait "$tail_pid"
   if [ "$STEP18" = 2 ] && [ "$TINY" != 1 ] && command -v ncu >/dev/null && [ $((CALL_S - SECONDS)) -gt 60 ]; then
     # the shipped kernel's hardware counters (one launch), where the machine allows them
-    run grid_ncu 90 ncu --clock-control none -k regex:kern -c 1 --section SpeedOfLight \
+    run grid_ncu 90 ncu --clock-control none -k regex:cuda_kernel_forward -c 1 --section SpeedOfLight \
       --section WarpStateStats --section MemoryWorkloadAnalysis "$PY" -P benchmarks/grid_ablate.py \
       --device "$DEVICE" --batch 16 --order 26 --reps 1 --only full
   fi
