@@ -353,7 +353,11 @@ def pgd_flown(room, runs, args):
     geometric mean of their statistics, its threshold at FPR 1 % of clean pools of the
     calibration seeds, the FPR checked on the evaluation's clean seeds); `--pgd-pool N`:
     the attacker's penalty is against that pooled detector (the geometric mean of the
-    optimized flights' statistics over N races' threshold) instead of each race's."""
+    optimized flights' statistics over N races' threshold) instead of each race's.
+    `--cal per-flight`: each flight's statistic is divided by its own threshold at FPR 1 %
+    of its calibration seeds (the defender knows its key and pose, so it can simulate its
+    own clean race), and the detector flags a ratio > 1; the pools then pool the ratios and
+    the attacker's penalty is against the ratios."""
     from acoustics.mics import mic_positions
     from attacks import adaptive
     from attacks.closed_loop import load_attack
@@ -377,6 +381,14 @@ def pgd_flown(room, runs, args):
             recs = noisy(r[key], args.noise, 1000 + s)
             clean_by[-1].append(float(adaptive.detector_stat(recs, r["shifts"], "both", ro)[0]))
     thr = adaptive.threshold_at(np.concatenate(clean_by), 0.01)
+    if args.cal == "per-flight":  # statistics in units of each flight's own threshold
+        unit = [adaptive.threshold_at(c, 0.01) for c in clean_by]
+        clean_by = [list(np.asarray(c) / u) for c, u in zip(clean_by, unit)]
+        thr = 1.0
+    else:
+        unit = [1.0] * len(runs)
+    for r, u in zip(runs, unit):
+        r["stat_unit"] = u
     pools = sorted({int(v) for v in args.pool.split(",")} | {args.pgd_pool})
     if pools[0] < 1 or pools[-1] > len(runs):
         raise SystemExit(f"--pool/--pgd-pool: pools of 1..{len(runs)} races (the loaded flights)")
@@ -421,7 +433,7 @@ def pgd_flown(room, runs, args):
             x0, y0, x1, y1 = loc.loc.meta.bbox
             t = torch.tensor([(r["pose"][0] - x0) / (x1 - x0), (r["pose"][1] - y0) / (y1 - y0)])
             errs.append(((u - t) ** 2).mean())
-            stats.append(adaptive.detector_stat(recs, r["shifts"], "both", ro)[0])
+            stats.append(adaptive.detector_stat(recs, r["shifts"], "both", ro)[0] / r["stat_unit"])
             box = torch.tensor([x1 - x0, y1 - y0], dtype=torch.float64)
             fixes.append(float((((u - t) * box) ** 2).sum().detach().sqrt()))
         return torch.stack(errs), torch.stack(stats), fixes
@@ -542,6 +554,13 @@ def main() -> None:
         "--pool",
         default="1",
         help="N,..: also report the detector pooled over N races with distinct keys",
+    )
+    ap.add_argument(
+        "--cal",
+        default="pooled",
+        choices=("pooled", "per-flight"),
+        help="the detector's threshold: one over every flight's clean seeds, or each "
+        "flight's own (statistics in units of it)",
     )
     ap.add_argument(
         "--pgd-pool",
