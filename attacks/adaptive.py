@@ -579,27 +579,70 @@ def parse_adversary(spec: str) -> tuple:
     return tau, mode
 
 
-def calibrate(h: Harness, tl: Timeline, nseed: int = 5, fpr: float = 0.01, seed0: int = 100):
+def pooled_race_stat(stats) -> np.ndarray:
+    """Per pose, the geometric mean of the races' detector statistics (races × poses): the
+    statistic of a defender that flies several races with distinct keys and decides once."""
+    s = np.asarray(stats, dtype=np.float64)
+    if s.ndim != 2 or not np.all(s > 0):
+        raise ValueError("pooled_race_stat takes positive statistics, races × poses")
+    return np.exp(np.log(s).mean(axis=0))
+
+
+def _races(tl) -> list:
+    """A timeline or a list of timelines (one per race, each with its own key)."""
+    tls = list(tl) if isinstance(tl, list) else [tl]
+    if not tls or not all(isinstance(t, Timeline) for t in tls):
+        raise ValueError("expected a Timeline or a non-empty list of them (one per race)")
+    return tls
+
+
+def calibrate(
+    h: Harness, tl, nseed: int = 5, fpr: float = 0.01, seed0: int = 100, per_pose: bool = False
+):
     """The detector's clean-flight statistics (no attacker, the same noise, nseed seeds ×
-    N poses) and the threshold at `fpr`; also the defended clean error (noise only)."""
+    N poses) and the threshold at `fpr`; also the defended clean error (noise only, the
+    first race's).
+
+    `tl` a list of timelines: the defender flies them all (races with distinct keys) and
+    pools each pose's statistic over them (`pooled_race_stat`); race i of seed s uses noise
+    seed seed0 + s·races + i. `per_pose`: each pose's statistic in units of that pose's own
+    threshold at `fpr` over its nseed clean draws (the defender knows its key and, roughly,
+    its pose, so it can simulate its own clean flight; use nseed ≥ 1/fpr), and the detector
+    flags a ratio > 1 (`threshold` 1, the units in `unit`)."""
+    tls = _races(tl)
     stats, rms = [], []
     for s in range(nseed):
-        r = h.run(tl, seed=seed0 + s, attacker=False)
-        stats.append(r["stat"])
-        rms.append(r["recovered_rms"])
-    c = np.concatenate(stats)
-    return {"clean_stats": c, "threshold": threshold_at(c, fpr), "fpr": fpr,
-            "defended_clean_rms": float(np.mean(rms))}  # fmt: skip
+        runs = [h.run(t, seed=seed0 + s * len(tls) + i, attacker=False) for i, t in enumerate(tls)]
+        stats.append(pooled_race_stat([r["stat"] for r in runs]))
+        rms.append(runs[0]["recovered_rms"])
+    C = np.stack(stats)  # (nseed, poses)
+    unit = np.ones(C.shape[1])
+    if per_pose:
+        unit = np.array([threshold_at(C[:, k], fpr) for k in range(C.shape[1])])
+    c = (C / unit).ravel()
+    return {"clean_stats": c, "threshold": 1.0 if per_pose else threshold_at(c, fpr),
+            "fpr": fpr, "defended_clean_rms": float(np.mean(rms)), "unit": unit,
+            "races": len(tls), "per_pose": bool(per_pose)}  # fmt: skip
 
 
-def attack_cell(h: Harness, tl: Timeline, cal: dict, tau_ms, mode: str, seed: int = 7) -> dict:
-    """One attacker against one timeline: recovered error, detection rate at the calibrated
-    threshold, the ROC's TPR at that FPR, and the statistic's median."""
-    r = h.run(tl, tau_ms, mode, seed=seed)
-    det = float((r["stat"] > cal["threshold"]).mean())
+def attack_races(h: Harness, tl, cal: dict, tau_ms, mode: str, seed: int = 7):
+    """One attacker against the defender's timeline or races (a list, as `calibrate`'s):
+    (the first race's `Harness.run`, each pose's statistic pooled over the races in `cal`'s
+    units); race i uses noise seed seed + i."""
+    tls = _races(tl)
+    runs = [h.run(t, tau_ms, mode, seed=seed + i) for i, t in enumerate(tls)]
+    return runs[0], pooled_race_stat([r["stat"] for r in runs]) / cal.get("unit", 1.0)
+
+
+def attack_cell(h: Harness, tl, cal: dict, tau_ms, mode: str, seed: int = 7) -> dict:
+    """One attacker against the defender's timeline or races (`attack_races`): recovered
+    error (the first race's), detection rate at the calibrated threshold, and the
+    statistic's median."""
+    r, stat = attack_races(h, tl, cal, tau_ms, mode, seed)
+    det = float((stat > cal["threshold"]).mean())
     return {"tau_ms": tau_ms, "mode": mode if tau_ms is not None else "steady",
             "recovered_rms": r["recovered_rms"], "undefended_rms": r["undefended_rms"],
-            "detection_rate": det, "stat_median": float(np.median(r["stat"]))}  # fmt: skip
+            "detection_rate": det, "stat_median": float(np.median(stat))}  # fmt: skip
 
 
 def quietest_undetected(h, tl, cal, tau_ms, mode, seed: int = 7, steps: int = 6, rate=0.01):
@@ -703,7 +746,7 @@ def project_budget(a: torch.Tensor, scale, beta: float, gamma: float) -> torch.T
 
 def adaptive_pgd(
     h: Harness,
-    tl: Timeline,
+    tl,
     cal: dict,
     adv: PGDAdversary,
     sampler=None,
@@ -716,12 +759,13 @@ def adaptive_pgd(
 ) -> dict:
     """PGD on the attack amplitudes through the defense and its detector (`PGDAdversary`).
 
-    h: the harness (its attack the start); tl: the defender's timeline; cal: `calibrate`'s
-    (the threshold); sampler: `KeyedTimelines` for EOT (None: tl every step, as with a
-    fixed-shift baseline or knowledge "key"). Adam steps of lr × the start's mean |a|, each
-    followed by the budget projection; one timeline and one noise seed per step. Returns the
-    optimized amplitudes' `attack_cell` on tl (fresh noise) plus the weight, knowledge and
-    the objective's trace."""
+    h: the harness (its attack the start); tl: the defender's timeline, or its races (a list:
+    each step then judges the first race alone, in `cal`'s units, and the result pools all
+    of them); cal: `calibrate`'s (the threshold); sampler: `KeyedTimelines` for EOT
+    (None: tl every step, as with a fixed-shift baseline or knowledge "key"). Adam steps of
+    lr × the start's mean |a|, each followed by the budget projection; one timeline and one
+    noise seed per step. Returns the optimized amplitudes' `attack_cell` on tl (fresh
+    noise) plus the weight, knowledge and the objective's trace."""
     from attacks.defense import delineate_fast_recordings
     from attacks.perturbation import budget_scale
 
@@ -731,6 +775,9 @@ def adaptive_pgd(
     opt = torch.optim.Adam([a], lr=lr * float(a0.abs().mean()))
     rng = np.random.default_rng(seed)
     thr = float(cal["threshold"])
+    unit = torch.as_tensor(np.asarray(cal.get("unit", 1.0)), dtype=torch.float64)
+    races = _races(tl)
+    tl = races[0]  # the attacker's step judges one race (it does not know the others' keys)
     trace = []
     for it in range(iterations):
         t = tl if (sampler is None or adv.knowledge == "key") else sampler(rng, adv.knowledge)
@@ -738,7 +785,7 @@ def adaptive_pgd(
         recs = recordings(h.clean, table, t, adv.tau_ms, adv.mode, h.noise, seed=1000 + it)
         d = delineate_fast_recordings(recs, t.shifts)
         err = h.locate_rms(h.tile(d.recovered), grad=True)
-        stat = detector_stat(recs, t.shifts, h.detector)
+        stat = detector_stat(recs, t.shifts, h.detector) / unit
         pen = torch.log(torch.clamp(stat / thr, min=1.0)).mean()
         loss = -err + adv.weight * pen
         opt.zero_grad()
@@ -751,7 +798,7 @@ def adaptive_pgd(
                       "detected": float((stat.detach() > thr).double().mean())})  # fmt: skip
         if log is not None:
             log(f"  pgd {it}: err {e:.4f} penalty {p_:.4f}")
-    cell = attack_cell(h.with_amplitudes(a.detach()), tl, cal, adv.tau_ms, adv.mode)
+    cell = attack_cell(h.with_amplitudes(a.detach()), races, cal, adv.tau_ms, adv.mode)
     cell.update({"mode": f"pgd:{adv.weight:g}:{adv.knowledge}", "weight": adv.weight,
                  "knowledge": adv.knowledge, "trace": trace,
                  "amplitudes": a.detach().clone()})  # fmt: skip

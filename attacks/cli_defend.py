@@ -4,7 +4,7 @@
         [--nshift 4] [--attacker steady|synchronized] [--verify 1]
         [--adversary steady|synchronized|tracker:TAU_MS[:prev|keep|mute]
                      |adaptive-pgd:WEIGHT[:TAU_MS[:key|set|none]]] [--key K]
-        [--transition late|quintic]
+        [--transition late|quintic] [--races N] [--calibration pooled|per-pose]
 
 With `--adversary` or `--method keyed` the attack is played by an attacker who listens
 (`attacks.adaptive`): the shifts on the flight core's timeline (transition times included),
@@ -16,6 +16,9 @@ retreats, each the fastest feasible (`dronesim.feasibility.fast_shift`, along th
 recording starts. `adaptive-pgd`: a `prev` tracker of latency TAU_MS (default 20) whose signal
 is optimized (`--iterations` steps) through the delineation, the localizer and the detector
 (penalty WEIGHT), by expectation over the keys it does not know (`attacks.adaptive.PGD_KNOWLEDGE`).
+`--races N` (keyed): N races with the keys --key … --key + N − 1, each pose's statistic
+pooled over them (`attacks.adaptive.pooled_race_stat`); `--calibration per-pose`: each
+pose's own threshold (docs/attacks.md, twenty-second session).
 
 Rebuilds the attack's test split (DIR/inputs.json), plays its perturbation from its speaker
 position, delineates and localizes. Writes OUT/summary.json (recovered_rms, clean_rms,
@@ -88,6 +91,20 @@ def add_arguments(p) -> None:
     p.add_argument("--mic-noise", type=float, default=0.01, help="noise std / clean std")
     p.add_argument("--fpr", type=float, default=0.01, help="detector false-positive rate")
     p.add_argument("--detector-seeds", type=int, default=3, help="clean flights per pose")
+    p.add_argument(
+        "--races",
+        type=int,
+        default=1,
+        help="keyed: fly N races with distinct keys (--key, --key + 1, ...) and detect on "
+        "each pose's statistic pooled over them (their geometric mean)",
+    )
+    p.add_argument(
+        "--calibration",
+        choices=("pooled", "per-pose"),
+        default="pooled",
+        help="the detector's threshold: one over every pose's clean flights, or each pose's "
+        "own (its statistic in units of it; needs --detector-seeds >= 1/--fpr)",
+    )
     p.add_argument(
         "--attacker",
         choices=("steady", "synchronized"),
@@ -169,6 +186,16 @@ def run(args) -> int:
             raise UserError(f"--mic-noise must be in [0, 1), got {args.mic_noise}")
         if args.detector_seeds < 1:
             raise UserError("--detector-seeds must be >= 1")
+        races = getattr(args, "races", 1)
+        if races < 1 or (races > 1 and args.method != "keyed"):
+            raise UserError(f"--races N (>= 1; > 1 with --method keyed only), got {races}")
+        per_pose = getattr(args, "calibration", "pooled") == "per-pose"
+        if per_pose and args.detector_seeds * args.fpr < 1:
+            raise UserError(
+                f"--calibration per-pose sets each pose's threshold from its own "
+                f"{args.detector_seeds} clean flights: at --fpr {args.fpr} that needs "
+                f"--detector-seeds >= {int(np.ceil(1 / args.fpr))}"
+            )
     steps = parse_steps(args.steps)
     nshift = args.nshift if args.nshift is not None else (16 if args.method == "keyed" else 4)
     if nshift < (3 if adaptive_run else 2):
@@ -255,17 +282,24 @@ def run_adaptive(args, inputs, a, b, speaker, meta, tau, mode, nshift, steps=Non
         )  # fmt: skip
     else:
         tl = adaptive.flown_timeline(choose_shifts(nshift, P, args.seed))
-    cal = adaptive.calibrate(h, tl, nseed=args.detector_seeds, fpr=args.fpr)
+    tls = [tl]
+    for i in range(1, getattr(args, "races", 1)):  # the other races' keys (keyed only)
+        tls.append(adaptive.flown_timeline(
+            adaptive.keyed_shifts(args.key + i, nshift, steps), durations=sampler.durations,
+            align_end=True, profile=prof,
+        ))  # fmt: skip
+    per_pose = getattr(args, "calibration", "pooled") == "per-pose"
+    cal = adaptive.calibrate(h, tls, nseed=args.detector_seeds, fpr=args.fpr, per_pose=per_pose)
     pgd = None
     if mode == "pgd":
         # the optimized tracker: its signal replaces the stored attack's
         pgd = adaptive.adaptive_pgd(
-            h, tl, cal, tau, sampler=sampler, iterations=args.iterations, seed=args.seed
+            h, tls, cal, tau, sampler=sampler, iterations=args.iterations, seed=args.seed
         )
         h = h.with_amplitudes(pgd["amplitudes"])
         tau, mode = tau.tau_ms, tau.mode
-    r = h.run(tl, tau, mode, seed=args.seed + 7)
-    fpr, tpr = adaptive.roc(cal["clean_stats"], r["stat"])
+    r, stat = adaptive.attack_races(h, tls, cal, tau, mode, seed=args.seed + 7)
+    fpr, tpr = adaptive.roc(cal["clean_stats"], stat)
     s = {
         "method": args.method,
         "adversary": args.adversary or "steady",
@@ -274,13 +308,17 @@ def run_adaptive(args, inputs, a, b, speaker, meta, tau, mode, nshift, steps=Non
         "undefended_rms": r["undefended_rms"],
         "recovered_rms": r["recovered_rms"],
         "defended_clean_rms": cal["defended_clean_rms"],
-        "detection_rate": float((r["stat"] > cal["threshold"]).mean()),
+        "detection_rate": float((stat > cal["threshold"]).mean()),
         "threshold": cal["threshold"],
         "fpr": args.fpr,
         "roc": {"fpr": fpr.tolist(), "tpr": tpr.tolist()},
+        "races": len(tls),
+        "calibration": "per-pose" if per_pose else "pooled",
+        "pose_thresholds": cal["unit"].tolist() if per_pose else None,
         "shifts": list(tl.shifts),
-        "latency_cycles": tl.latency_samples / P,
-        "latency_s": tl.latency_samples / FS,
+        "race_shifts": [list(t.shifts) for t in tls],
+        "latency_cycles": sum(t.latency_samples for t in tls) / P,
+        "latency_s": sum(t.latency_samples for t in tls) / FS,
         "longest_transition_s": max((e - s_) / FS for s_, e in tl.trans),
         "ls_condition": adaptive.ls_condition(tl.shifts),
         "mic_noise": args.mic_noise,

@@ -391,3 +391,80 @@ def test_pooled_detector_threshold_matches_the_lognormal_closed_form():
         adaptive.pooled_stats(races, 17)
     with pytest.raises(ValueError, match="positive"):
         adaptive.pooled_stats([np.array([1.0, -1.0])], 1)
+
+
+def test_calibration_per_pose_and_over_races_on_the_real_localizer(harness):
+    """`calibrate` with a list of one race is `calibrate` with its timeline; per pose, each
+    pose's unit is its own threshold over the same clean draws (so at most fpr of its
+    calibration ratios exceed 1); over two races a draw's statistic is the geometric mean
+    of the two races' (seeds seed0 + 2s and seed0 + 2s + 1), as in `attack_races`."""
+    h = adaptive.Harness(harness.inputs, harness.a, noise=0.01)
+    tl = adaptive.flown_timeline((0, 17, 86, 2899))
+    tl2 = adaptive.flown_timeline((0, 5, 40, 300))
+    one = adaptive.calibrate(h, tl, nseed=20, fpr=0.1)
+    assert np.array_equal(adaptive.calibrate(h, [tl], nseed=20, fpr=0.1)["clean_stats"],
+                          one["clean_stats"])  # fmt: skip
+    pp = adaptive.calibrate(h, tl, nseed=20, fpr=0.1, per_pose=True)
+    raw = one["clean_stats"].reshape(20, -1)
+    want = [adaptive.threshold_at(raw[:, k], 0.1) for k in range(raw.shape[1])]
+    assert pp["threshold"] == 1.0 and np.allclose(pp["unit"], want)
+    assert np.all((pp["clean_stats"].reshape(20, -1) > 1.0).mean(axis=0) <= 0.1)
+    assert np.ptp(pp["unit"]) > 0  # the poses' floors differ: one threshold would not fit
+    two = adaptive.calibrate(h, [tl, tl2], nseed=2, fpr=0.1)
+    s1 = h.run(tl, seed=102, attacker=False)["stat"]
+    s2 = h.run(tl2, seed=103, attacker=False)["stat"]
+    assert np.allclose(two["clean_stats"].reshape(2, -1)[1], np.sqrt(s1 * s2))
+    r, stat = adaptive.attack_races(h, [tl, tl2], pp | {"unit": np.ones(raw.shape[1])},
+                                    20.0, "prev", seed=7)  # fmt: skip
+    a1 = h.run(tl, 20.0, "prev", seed=7)["stat"]
+    a2 = h.run(tl2, 20.0, "prev", seed=8)["stat"]
+    assert np.allclose(stat, np.sqrt(a1 * a2)) and r["recovered_rms"] > 0
+    with pytest.raises(ValueError, match="positive"):
+        adaptive.pooled_race_stat([[1.0, 0.0]])
+
+
+def test_defend_cli_keyed_races_with_per_pose_thresholds(harness, tmp_path, capsys):
+    """`--method keyed --races 2 --calibration per-pose` through run_adaptive: two races
+    with distinct keys, each pose's threshold, the latency of both races; and the options'
+    bad values end with one line (exit 2)."""
+    import argparse
+    import json
+
+    from attacks.cli_defend import run_adaptive
+
+    args = argparse.Namespace(
+        method="keyed", adversary="tracker:20:prev", key=3, mic_noise=0.01, fpr=0.1,
+        detector_seeds=10, batch_size=32, seed=0, out=str(tmp_path / "k"), races=2,
+        calibration="per-pose", transition="late", detector="both",
+    )  # fmt: skip
+    tau, mode = adaptive.parse_adversary(args.adversary)
+    spk = np.asarray(harness.inputs.speaker)
+    meta = {"model": "assets/models/room_small.pt", "room": "room"}
+    s = run_adaptive(args, harness.inputs, harness.a, None, spk, meta, tau, mode, 16)
+    disk = json.loads((tmp_path / "k" / "summary.json").read_text())
+    assert disk["races"] == 2 and disk["calibration"] == "per-pose" and disk["threshold"] == 1.0
+    assert len(disk["pose_thresholds"]) == s["n_samples"]
+    assert disk["race_shifts"][0] != disk["race_shifts"][1]
+    assert disk["race_shifts"][0] == list(adaptive.keyed_shifts(3, 16, adaptive.KEYED_STEPS))
+    one = adaptive.flown_timeline(adaptive.keyed_shifts(3, 16, adaptive.KEYED_STEPS))
+    assert disk["latency_s"] > one.latency_samples / FS  # both races flown
+    assert s["detection_rate"] == disk["detection_rate"] and 0 <= s["detection_rate"] <= 1
+    att = tmp_path / "att"
+    att.mkdir()
+    meta = {"model": "m.pt", "room": "room", "order": 1, "spacing": 0.5, "norient": 4,
+            "split": "test", "max_samples": 4, "speaker_height": 0.3}  # fmt: skip
+    (att / "inputs.json").write_text(json.dumps(meta))
+    (att / "amplitudes.json").write_text(json.dumps({"a": [0.1] * 83, "b": None}))
+    (att / "summary.json").write_text(json.dumps({"speaker": [2.5, 2.5, 0.3]}))
+    from dronesim.cli import main
+
+    bads = (
+        (["--method", "fast", "--races", "2"], "keyed only"),
+        (["--method", "keyed", "--calibration", "per-pose"], "detector-seeds >= 100"),
+    )
+    for extra, what in bads:
+        argv = ["defend", "--attack", str(att), "--adversary", "steady", *extra,
+                "--out", str(tmp_path / "o")]  # fmt: skip
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert what in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
