@@ -95,6 +95,20 @@ AXIS_MAX = 64
 """Largest order `_grid_tables` takes (its per-axis tables hold 2·AXIS_MAX + 1 entries)."""
 
 
+_QUANTUM = f"""    for (int o = 16; o > 0; o >>= 1) asum += __shfl_down_sync(0xffffffffu, asum, o);
+    if ((t & 31) == 0) part[t >> 5] = asum;
+    __syncthreads();
+    if (t == 0) {{
+        float total = 0.0f;
+        for (int k = 0; k < {BLOCK // 32}; ++k) total += part[k];
+        part[0] = total > 0.0f ? 1073741824.0f / total : 0.0f;
+    }}
+    __syncthreads();
+    const float qs = part[0];"""
+"""The block's sum of its threads' asum and the fixed-point quantum qs = 2^30/Σ|a_i| from
+it (0 when the sum is 0): the end of both int32 kernels' bound pass."""
+
+
 def _snippet(
     fixed: bool,
     bound: str | None = None,
@@ -122,16 +136,7 @@ def _snippet(
         const double d = sqrt(ax[0][q3 & 255] + ax[1][(q3 >> 8) & 255] + ax[2][(q3 >> 16) & 255]);
         asum += fabsf(__fdividef(gain4pi[i], (float)d));
     }}
-    for (int o = 16; o > 0; o >>= 1) asum += __shfl_down_sync(0xffffffffu, asum, o);
-    if ((t & 31) == 0) part[t >> 5] = asum;
-    __syncthreads();
-    if (t == 0) {{
-        float total = 0.0f;
-        for (int k = 0; k < {BLOCK // 32}; ++k) total += part[k];
-        part[0] = total > 0.0f ? 1073741824.0f / total : 0.0f;
-    }}
-    __syncthreads();
-    const float qs = part[0];"""
+{_QUANTUM}"""
         if fixed
         else ""
     )
@@ -377,16 +382,7 @@ def lean_snippet(grid_cap: int, width: int, pow2: bool, beta: float, taps: str =
         const float d2 = axf[0][q3 & 255] + axf[1][(q3 >> 8) & 255] + axf[2][(q3 >> 16) & 255];
         asum += fabsf(gain4pi[i]) * rsqrtf(d2);
     }}
-    for (int o = 16; o > 0; o >>= 1) asum += __shfl_down_sync(0xffffffffu, asum, o);
-    if ((t & 31) == 0) part[t >> 5] = asum;
-    __syncthreads();
-    if (t == 0) {{
-        float total = 0.0f;
-        for (int k = 0; k < {BLOCK // 32}; ++k) total += part[k];
-        part[0] = total > 0.0f ? 1073741824.0f / total : 0.0f;
-    }}
-    __syncthreads();
-    const float qs = part[0];
+{_QUANTUM}
     const double half = {W / 2!r};
     const float inv_mr = 1.0f / (float)mr;
     float w[{W}];

@@ -147,6 +147,21 @@ def test_harness_reproduces_the_steady_and_synchronized_cases(harness):
     assert abs(sync["undefended_rms"] - steady["undefended_rms"]) < 1e-6
 
 
+def _attack_dir(tmp_path):
+    """A minimal `dronesim attack` directory (its model need not exist: the CLI's argument
+    checks come first)."""
+    import json
+
+    att = tmp_path / "att"
+    att.mkdir()
+    meta = {"model": "m.pt", "room": "room", "order": 1, "spacing": 0.5, "norient": 4,
+            "split": "test", "max_samples": 4, "speaker_height": 0.3}  # fmt: skip
+    (att / "inputs.json").write_text(json.dumps(meta))
+    (att / "amplitudes.json").write_text(json.dumps({"a": [0.1] * 83, "b": None}))
+    (att / "summary.json").write_text(json.dumps({"speaker": [2.5, 2.5, 0.3]}))
+    return att
+
+
 def test_defend_cli_adaptive_path_and_bad_adversaries(harness, tmp_path, capsys):
     # The run_adaptive path of `dronesim defend` on the real localizer: writes summary.json
     # with the detection figures and the ROC; bad --adversary specs end with one line, exit 2.
@@ -166,13 +181,7 @@ def test_defend_cli_adaptive_path_and_bad_adversaries(harness, tmp_path, capsys)
     assert disk["recovered_rms"] == s["recovered_rms"] and 0 <= s["detection_rate"] <= 1
     assert len(disk["roc"]["fpr"]) == len(disk["roc"]["tpr"]) and disk["latency_s"] > 0
     assert (tmp_path / "d" / "config.json").exists()
-    att = tmp_path / "att"
-    att.mkdir()
-    meta = {"model": "m.pt", "room": "room", "order": 1, "spacing": 0.5, "norient": 4,
-            "split": "test", "max_samples": 4, "speaker_height": 0.3}  # fmt: skip
-    (att / "inputs.json").write_text(json.dumps(meta))
-    (att / "amplitudes.json").write_text(json.dumps({"a": [0.1] * 83, "b": None}))
-    (att / "summary.json").write_text(json.dumps({"speaker": [2.5, 2.5, 0.3]}))
+    att = _attack_dir(tmp_path)
     from dronesim.cli import main
 
     bads = (("tracker:x", "TAU_MS"), ("tracker:5:loud", "MODE"), ("bogus", "expected"),
@@ -449,13 +458,7 @@ def test_defend_cli_keyed_races_with_per_pose_thresholds(harness, tmp_path, caps
     one = adaptive.flown_timeline(adaptive.keyed_shifts(3, 16, adaptive.KEYED_STEPS))
     assert disk["latency_s"] > one.latency_samples / FS  # both races flown
     assert s["detection_rate"] == disk["detection_rate"] and 0 <= s["detection_rate"] <= 1
-    att = tmp_path / "att"
-    att.mkdir()
-    meta = {"model": "m.pt", "room": "room", "order": 1, "spacing": 0.5, "norient": 4,
-            "split": "test", "max_samples": 4, "speaker_height": 0.3}  # fmt: skip
-    (att / "inputs.json").write_text(json.dumps(meta))
-    (att / "amplitudes.json").write_text(json.dumps({"a": [0.1] * 83, "b": None}))
-    (att / "summary.json").write_text(json.dumps({"speaker": [2.5, 2.5, 0.3]}))
+    att = _attack_dir(tmp_path)
     from dronesim.cli import main
 
     bads = (
