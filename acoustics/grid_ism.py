@@ -128,6 +128,25 @@ def _wp_device(t: torch.Tensor) -> str:
     return "cpu" if t.device.type == "cpu" else f"cuda:{t.device.index or 0}"
 
 
+def far_bound(lattice) -> tuple[np.ndarray, int, float]:
+    """A pair-independent bound on the far images' Σ|a_i| for sources and mics inside the
+    box: (the images' order with the near ones first, how many are near, the bound).
+
+    Along an axis an image of index n lies in [nL, (n+1)L] and the mic in [0, L], so they are
+    at least L·max(0, |n| − 1) apart. The 27 images with every |n| ≤ 1 (the source and its
+    first reflections) can be as close as the pair itself: "near", summed exactly per pair.
+    Every other image is at least its d_min away: Σ_far |g_i|/(4π d_min,i) bounds their sum
+    for every pair in the box, so a kernel need not make a pass over all images to set its
+    fixed-point quantum (`grid_kernels.lean_snippet`'s `far`)."""
+    n = np.asarray(lattice.index)
+    near = np.all(np.abs(n) <= 1, axis=1)
+    order = np.concatenate([np.flatnonzero(near), np.flatnonzero(~near)])
+    gap = np.clip(np.abs(n[~near]) - 1, 0, None) * np.asarray(lattice.size)[None, :]
+    dmin = np.sqrt((gap**2).sum(axis=1))
+    bound = float(np.sum(np.abs(lattice.gains[~near]) / (4 * np.pi * dmin)))
+    return order, int(near.sum()), bound
+
+
 class GridTransfer:
     """Transfer functions of one shoebox room at one order on a period's bins, gridded.
 
@@ -167,28 +186,31 @@ class GridTransfer:
     def nimage(self) -> int:
         return self.lattice.nimage
 
-    def _arrays(self, wdev: str) -> tuple:
+    def _arrays(self, wdev: str, near_first: bool = False) -> tuple:
         """The lattice as the device's kernel reads it: (packed indices, float32 g/(4π),
-        box) for `_grid_tables` on CUDA, (indices, gains, box) for `_grid_rows`."""
-        if wdev not in self._tables:
+        box) for `_grid_tables` on CUDA, (indices, gains, box) for `_grid_rows`.
+        `near_first` (CUDA): the images in `far_bound`'s order, its near ones first."""
+        key = (wdev, near_first)
+        if key not in self._tables:
             lat = self.lattice
             box = wp.array(lat.size.astype(np.float64), dtype=wp.float64, device=wdev)
             if wdev.startswith("cuda"):
-                n = lat.index + self.order  # 0..2·order per axis
+                order = far_bound(lat)[0] if near_first else slice(None)
+                n = lat.index[order] + self.order  # 0..2·order per axis
                 packed = (n[:, 0] | (n[:, 1] << 8) | (n[:, 2] << 16)).astype(np.int32)
-                g = (lat.gains / (4 * np.pi)).astype(np.float32)
-                self._tables[wdev] = (
+                g = (lat.gains[order] / (4 * np.pi)).astype(np.float32)
+                self._tables[key] = (
                     wp.array(packed, dtype=int, device=wdev),
                     wp.array(g, dtype=wp.float32, device=wdev),
                     box,
                 )
             else:
-                self._tables[wdev] = (
+                self._tables[key] = (
                     wp.array(lat.index.astype(np.int32).ravel(), dtype=int, device=wdev),
                     wp.array(lat.gains.astype(np.float64), dtype=wp.float64, device=wdev),
                     box,
                 )
-        return self._tables[wdev]
+        return self._tables[key]
 
     def width_on(self, device) -> int:
         """Kernel taps per image on a torch device."""
@@ -229,7 +251,7 @@ class GridTransfer:
         launch_blocks(pairs, wdev, block)
         return out.reshape(pairs, mr)
 
-    def _launch_args(self, src, mic, mr: int, width: int):
+    def _launch_args(self, src, mic, mr: int, width: int, near_first: bool = False):
         """(pairs, the kernels' inputs before the order: images, gains, box, src, mic, S, M;
         after it: mr, width, beta, scale; the Warp device) for src (B, S, 3), mic (B, M, 3)
         in room coordinates."""
@@ -238,17 +260,18 @@ class GridTransfer:
         s = (src.detach().to(torch.float64) - origin).contiguous().reshape(-1)
         m = (mic.detach().to(torch.float64) - origin).contiguous().reshape(-1)
         wdev = _wp_device(src)
-        images, gains, box = self._arrays(wdev)
+        images, gains, box = self._arrays(wdev, near_first)
         scale = self.fs * mr / (self.c * self.period)
         beta = float(BETA_PER_WIDTH * width)
         head = [images, gains, box, wp.from_torch(s), wp.from_torch(m), S, M]
         return B * S * M, head, [mr, width, beta, float(scale)], wdev
 
-    def cuda_grid(self, kern, src, mic, mr: int, width: int) -> torch.Tensor:
+    def cuda_grid(self, kern, src, mic, mr: int, width: int, near_first: bool = False):
         """The float32 grids (B·S·M, mr) by the CUDA kernel `kern` (`grid_kernels.spread_kernel`'s
         signature; `grid` passes the shipped one, `benchmarks/grid_ablate.py` its variants)
-        with `width` taps, unchecked."""
-        pairs, head, tail, wdev = self._launch_args(src, mic, mr, width)
+        with `width` taps, unchecked; `near_first`: the lattice in `far_bound`'s order (for a
+        kernel built with its bound)."""
+        pairs, head, tail, wdev = self._launch_args(src, mic, mr, width, near_first)
         args = [*head, self.order, *tail]
         out = torch.empty(pairs * mr, dtype=torch.float32, device=src.device)
         with wp.ScopedStream(wp.stream_from_torch(src.device)):

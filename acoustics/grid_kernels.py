@@ -95,18 +95,21 @@ AXIS_MAX = 64
 """Largest order `_grid_tables` takes (its per-axis tables hold 2·AXIS_MAX + 1 entries)."""
 
 
-_QUANTUM = f"""    for (int o = 16; o > 0; o >>= 1) asum += __shfl_down_sync(0xffffffffu, asum, o);
+def _quantum(far: float | None = None) -> str:
+    """The block's sum of its threads' asum (plus `far`, a bound on the images they did not
+    sum) and the fixed-point quantum qs = 2^30/Σ|a_i| from it (0 when the sum is 0): the end
+    of the int32 kernels' bound pass."""
+    start = "float total = 0.0f;" if far is None else f"float total = {float(far):.9e}f;"
+    return f"""    for (int o = 16; o > 0; o >>= 1) asum += __shfl_down_sync(0xffffffffu, asum, o);
     if ((t & 31) == 0) part[t >> 5] = asum;
     __syncthreads();
     if (t == 0) {{
-        float total = 0.0f;
+        {start}
         for (int k = 0; k < {BLOCK // 32}; ++k) total += part[k];
         part[0] = total > 0.0f ? 1073741824.0f / total : 0.0f;
     }}
     __syncthreads();
     const float qs = part[0];"""
-"""The block's sum of its threads' asum and the fixed-point quantum qs = 2^30/Σ|a_i| from
-it (0 when the sum is 0): the end of both int32 kernels' bound pass."""
 
 
 def _snippet(
@@ -136,7 +139,7 @@ def _snippet(
         const double d = sqrt(ax[0][q3 & 255] + ax[1][(q3 >> 8) & 255] + ax[2][(q3 >> 16) & 255]);
         asum += fabsf(__fdividef(gain4pi[i], (float)d));
     }}
-{_QUANTUM}"""
+{_quantum()}"""
         if fixed
         else ""
     )
@@ -306,7 +309,9 @@ def horner_weights(coef, e):
     return acc
 
 
-def lean_snippet(grid_cap: int, width: int, pow2: bool, beta: float, taps: str = "horner"):
+def lean_snippet(
+    grid_cap: int, width: int, pow2: bool, beta: float, taps: str = "horner", far=None
+):
     """The CUDA body of `lean_kernel`: `_grid_fixed`'s int32 fixed-point sum with the
     per-image work cut down, each cut checked against `_grid_fixed` on the GPU
     (`benchmarks/grid_ablate.py`):
@@ -323,7 +328,10 @@ def lean_snippet(grid_cap: int, width: int, pow2: bool, beta: float, taps: str =
     - the taps (W and β fixed when the kernel is built, the loop unrolled): `taps="horner"`
       a degree-HORNER_DEGREE[W] polynomial each, float32 FMAs with literal coefficients
       (`horner_coefficients`); `taps="mufu"` φ itself with the fast intrinsics (`rsqrtf`,
-      `__expf`), for the ablation."""
+      `__expf`), for the ablation;
+    - `far` = (nnear, bound) (`grid_ism.far_bound`, the images in its order): the bound pass
+      sums the nnear near images only and adds the far ones' pair-independent bound (a
+      candidate, for the ablation: valid for sources and mics inside the box)."""
     if taps not in ("horner", "mufu"):
         raise ValueError(f"taps must be 'horner' or 'mufu', got {taps!r}")
     W = int(width)
@@ -346,6 +354,7 @@ def lean_snippet(grid_cap: int, width: int, pow2: bool, beta: float, taps: str =
             " : 0.0f;\n"
             "            }"
         )
+    nimage_bound = "nimage" if far is None else f"min(nimage, {int(far[0])})"
     cell = (
         "n0 & (mr - 1)"
         if pow2  # else a float quotient, off by one at most: corrected
@@ -377,12 +386,12 @@ def lean_snippet(grid_cap: int, width: int, pow2: bool, beta: float, taps: str =
     const int nimage = packed.shape[0];
     __syncthreads();
     float asum = 0.0f;
-    for (int i = t; i < nimage; i += {BLOCK}) {{
+    for (int i = t; i < {nimage_bound}; i += {BLOCK}) {{
         const int q3 = packed[i];
         const float d2 = axf[0][q3 & 255] + axf[1][(q3 >> 8) & 255] + axf[2][(q3 >> 16) & 255];
         asum += fabsf(gain4pi[i]) * rsqrtf(d2);
     }}
-{_QUANTUM}
+{_quantum(None if far is None else 1.0001 * far[1])}
     const double half = {W / 2!r};
     const float inv_mr = 1.0f / (float)mr;
     float w[{W}];
@@ -418,17 +427,19 @@ def lean_snippet(grid_cap: int, width: int, pow2: bool, beta: float, taps: str =
 _LEAN: dict = {}
 
 
-def lean_kernel(mr: int, width: int, beta: float, taps: str = "horner"):
+def lean_kernel(mr: int, width: int, beta: float, taps: str = "horner", far=None):
     """`lean_snippet`'s kernel for grids of `mr` points (the smallest of LEAN_GRIDS that
     holds it; mr ≤ GRID_MAX) and `width` taps of shape β, built once per key; the launch
-    is `spread_kernel`'s (its width and beta arguments are ignored: they are built in)."""
+    is `spread_kernel`'s (its width and beta arguments are ignored: they are built in).
+    `far`: `lean_snippet`'s (launch on the lattice in `grid_ism.far_bound`'s order)."""
     if mr > GRID_MAX:
         raise ValueError(f"a grid of {mr} points exceeds the kernel's {GRID_MAX}")
     if taps == "horner" and width not in HORNER_DEGREE:
         raise ValueError(f"the Horner taps exist for widths {sorted(HORNER_DEGREE)}, got {width}")
     cap = next(g for g in LEAN_GRIDS if g >= mr)
     pow2 = mr & (mr - 1) == 0
-    key = (cap, int(width), bool(pow2), float(beta), taps)
+    far = None if far is None else (int(far[0]), float(far[1]))
+    key = (cap, int(width), bool(pow2), float(beta), taps, far)
     if key not in _LEAN:
-        _LEAN[key] = spread_kernel(lean_snippet(cap, width, pow2, beta, taps))
+        _LEAN[key] = spread_kernel(lean_snippet(cap, width, pow2, beta, taps, far))
     return _LEAN[key]

@@ -252,7 +252,7 @@ if [ "$PART" = 18 ]; then
     # the shipped kernel's hardware counters (one launch), where the machine allows them
     run grid_ncu 90 ncu --clock-control none -k regex:cuda_kernel_forward -c 1 --section SpeedOfLight \
       --section WarpStateStats --section MemoryWorkloadAnalysis "$PY" -P benchmarks/grid_ablate.py \
-      --device "$DEVICE" --batch 16 --order 26 --reps 1 --only full
+      --device "$DEVICE" --batch 16 --order 26 --reps 1 --only lean
   fi
   mkdir -p "$OUT/pack"
   cp "$OUT"/*.txt "$OUT/pack/" 2>/dev/null

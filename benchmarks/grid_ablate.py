@@ -22,7 +22,9 @@ variants that take one cut back:
 - `lean`: polynomial taps, float32 bound pass, refined float32 square root, a grid sized to
   mr (W = CUDA_WIDTH); `lean W=5` the same with five taps (compared with `full` at W = 5);
 - `lean-mufu`: `lean` with φ itself as the taps (fast `rsqrtf` and `__expf`);
-- `lean-8192`: `lean` with the GRID_MAX-point shared grid (fewer blocks an SM).
+- `lean-8192`: `lean` with the GRID_MAX-point shared grid (fewer blocks an SM);
+- `lean-farbound`: `lean` whose bound pass sums only the 27 near images and adds
+  `grid_ism.far_bound`'s pair-independent bound on the rest (a candidate).
 
 "timing only" variants compute wrong grids on purpose; `bound-rsqrt` and the `lean` rows
 must agree with `full` (the `lean` ones to the polynomial's ~1e-7 of the largest cell).
@@ -99,9 +101,9 @@ def _inputs(room_name: str, order: int, batch: int, S: int, M: int, seed: int, d
     return room, draw(S), draw(M)
 
 
-def _launch(kern, tr, src, mic, mr, width):
+def _launch(kern, tr, src, mic, mr, width, near_first=False):
     """`GridTransfer.grid`'s CUDA launch with another kernel; returns the float32 grids."""
-    return tr.cuda_grid(kern, src, mic, mr, width)
+    return tr.cuda_grid(kern, src, mic, mr, width, near_first)
 
 
 def _time(fn, reps: int) -> float:
@@ -131,7 +133,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     wp.init()
     snippets = variant_snippets()
-    lean_names = ("lean", "lean-mufu", "lean-8192", "lean W=5")
+    lean_names = ("lean", "lean-mufu", "lean-8192", "lean W=5", "lean-farbound")
     keep = [v.strip() for v in args.only.split(",")] if args.only else None
     if keep:
         unknown = set(keep) - set(snippets) - set(lean_names)
@@ -154,6 +156,7 @@ def main(argv=None) -> int:
             w0,
         ),
         "lean W=5": (K.lean_kernel(mr, 5, grid_ism.BETA_PER_WIDTH * 5), 5),
+        "lean-farbound": (K.lean_kernel(mr, w0, beta, far=grid_ism.far_bound(tr.lattice)[1:]), w0),
     }
     for name, (kern, w) in lean.items():
         if keep is None or name in keep:
@@ -180,12 +183,13 @@ def main(argv=None) -> int:
     rows = []
     for name, kern in kernels.items():
         w = widths[name]
-        t = _time(lambda k=kern, w=w: _launch(k, tr, src, mic, mr, w), args.reps)
+        nf = name == "lean-farbound"  # (its lattice near images first)
+        t = _time(lambda k=kern, w=w, nf=nf: _launch(k, tr, src, mic, mr, w, nf), args.reps)
         dev_err = ""
         if name in ("full", "bound-rsqrt") or name.startswith("lean"):
             if w not in refs:
                 refs[w] = _launch(full, tr, src, mic, mr, w)
-            got = _launch(kern, tr, src, mic, mr, w)
+            got = _launch(kern, tr, src, mic, mr, w, nf)
             dev_err = f"{float((got - refs[w]).abs().max() / refs[w].abs().max()):.1e}"
         rows.append((name, w, t, dev_err))
     for w in (int(v) for v in args.widths.split(",")):

@@ -322,3 +322,28 @@ def test_lean_kernel_cells_fold_where_the_row_kernel_wraps(mr):
     got = grid[:mr].copy()
     got[: W - 1] += grid[mr:]
     assert np.abs(got - want).max() < (2.0 * np.exp(-beta) + 1e-7) * np.abs(a).sum()
+
+
+def test_far_bound_holds_for_every_pair_in_the_box():
+    """`grid_ism.far_bound` (the lean-farbound kernel's quantum): its order puts the 27 near
+    images first and is a permutation; over random pairs in the box and at its corners the
+    exact far sum Σ|g_i|/(4π d_i) never exceeds the bound, which is within 1.5× of the worst
+    (1.33× measured at order 26: the quantum ~0.4 bit coarser than the exact pass's)."""
+    from acoustics.shoebox import shoebox_lattice
+
+    lat = shoebox_lattice(ROOM, 26)
+    order, nnear, bound = grid_ism.far_bound(lat)
+    n, L = lat.index[order], lat.size
+    assert nnear == 27 and np.all(np.abs(n[:27]) <= 1)
+    assert not np.any(np.all(np.abs(n[27:]) <= 1, axis=1))
+    assert np.array_equal(np.sort(order), np.arange(lat.nimage))
+    rng = np.random.default_rng(4)
+    corners = np.array([[0, 0, 0], [1, 1, 1], [0, 1, 0], [1, 0, 1]]) * L
+    src = np.concatenate([rng.random((300, 3)) * L, corners])
+    mic = np.concatenate([rng.random((300, 3)) * L, corners[::-1]])
+    g, far = lat.gains[order][27:], n[27:]
+    worst = 0.0
+    for x, y in zip(src, mic):
+        c = np.where(far % 2 != 0, (far + 1) * L - x, far * L + x)
+        worst = max(worst, float(np.sum(np.abs(g) / (4 * np.pi * np.linalg.norm(c - y, axis=1)))))
+    assert worst <= bound < 1.5 * worst, (worst, bound)
