@@ -606,23 +606,27 @@ def calibrate(
     `tl` a list of timelines: the defender flies them all (races with distinct keys) and
     pools each pose's statistic over them (`pooled_race_stat`); race i of seed s uses noise
     seed seed0 + s·races + i. `per_pose`: each pose's statistic in units of that pose's own
-    threshold at `fpr` over its nseed clean draws (the defender knows its key and, roughly,
-    its pose, so it can simulate its own clean flight; use nseed ≥ 1/fpr), and the detector
-    flags a ratio > 1 (`threshold` 1, the units in `unit`)."""
+    clean median over nseed further draws (seeds from seed0 + 100 000: the defender knows its
+    key and, roughly, its pose, so it can simulate its own clean flight), the threshold set
+    on those ratios. Units fitted to the same draws as the threshold bias it low: 2.2 %
+    false positives at a nominal 1 % measured on flown races (docs/attacks.md)."""
     tls = _races(tl)
-    stats, rms = [], []
-    for s in range(nseed):
-        runs = [h.run(t, seed=seed0 + s * len(tls) + i, attacker=False) for i, t in enumerate(tls)]
-        stats.append(pooled_race_stat([r["stat"] for r in runs]))
-        rms.append(runs[0]["recovered_rms"])
-    C = np.stack(stats)  # (nseed, poses)
-    unit = np.ones(C.shape[1])
-    if per_pose:
-        unit = np.array([threshold_at(C[:, k], fpr) for k in range(C.shape[1])])
+
+    def draws(first):
+        stats, rms = [], []
+        for s in range(nseed):
+            seeds = [first + s * len(tls) + i for i in range(len(tls))]
+            runs = [h.run(t, seed=x, attacker=False) for t, x in zip(tls, seeds)]
+            stats.append(pooled_race_stat([r["stat"] for r in runs]))
+            rms.append(runs[0]["recovered_rms"])
+        return np.stack(stats), rms  # (nseed, poses)
+
+    C, rms = draws(seed0)
+    unit = np.median(draws(seed0 + 100_000)[0], axis=0) if per_pose else np.ones(C.shape[1])
     c = (C / unit).ravel()
-    return {"clean_stats": c, "threshold": 1.0 if per_pose else threshold_at(c, fpr),
-            "fpr": fpr, "defended_clean_rms": float(np.mean(rms)), "unit": unit,
-            "races": len(tls), "per_pose": bool(per_pose)}  # fmt: skip
+    return {"clean_stats": c, "threshold": threshold_at(c, fpr), "fpr": fpr,
+            "defended_clean_rms": float(np.mean(rms)), "unit": unit, "races": len(tls),
+            "per_pose": bool(per_pose)}  # fmt: skip
 
 
 def attack_races(h: Harness, tl, cal: dict, tau_ms, mode: str, seed: int = 7):

@@ -18,7 +18,7 @@ is optimized (`--iterations` steps) through the delineation, the localizer and t
 (penalty WEIGHT), by expectation over the keys it does not know (`attacks.adaptive.PGD_KNOWLEDGE`).
 `--races N` (keyed): N races with the keys --key … --key + N − 1, each pose's statistic
 pooled over them (`attacks.adaptive.pooled_race_stat`); `--calibration per-pose`: each
-pose's own threshold (docs/attacks.md, twenty-second session).
+pose's statistic in units of its own clean median (docs/attacks.md, twenty-second session).
 
 Rebuilds the attack's test split (DIR/inputs.json), plays its perturbation from its speaker
 position, delineates and localizes. Writes OUT/summary.json (recovered_rms, clean_rms,
@@ -102,8 +102,8 @@ def add_arguments(p) -> None:
         "--calibration",
         choices=("pooled", "per-pose"),
         default="pooled",
-        help="the detector's threshold: one over every pose's clean flights, or each pose's "
-        "own (its statistic in units of it; needs --detector-seeds >= 1/--fpr)",
+        help="the detector's statistic as it is, or in units of each pose's own clean median "
+        "(over --detector-seeds further clean flights, >= 5), thresholded at --fpr",
     )
     p.add_argument(
         "--attacker",
@@ -190,11 +190,10 @@ def run(args) -> int:
         if races < 1 or (races > 1 and args.method != "keyed"):
             raise UserError(f"--races N (>= 1; > 1 with --method keyed only), got {races}")
         per_pose = getattr(args, "calibration", "pooled") == "per-pose"
-        if per_pose and args.detector_seeds * args.fpr < 1:
+        if per_pose and args.detector_seeds < 5:
             raise UserError(
-                f"--calibration per-pose sets each pose's threshold from its own "
-                f"{args.detector_seeds} clean flights: at --fpr {args.fpr} that needs "
-                f"--detector-seeds >= {int(np.ceil(1 / args.fpr))}"
+                f"--calibration per-pose takes each pose's clean median over "
+                f"--detector-seeds flights: needs --detector-seeds >= 5, got {args.detector_seeds}"
             )
     steps = parse_steps(args.steps)
     nshift = args.nshift if args.nshift is not None else (16 if args.method == "keyed" else 4)
@@ -314,7 +313,7 @@ def run_adaptive(args, inputs, a, b, speaker, meta, tau, mode, nshift, steps=Non
         "roc": {"fpr": fpr.tolist(), "tpr": tpr.tolist()},
         "races": len(tls),
         "calibration": "per-pose" if per_pose else "pooled",
-        "pose_thresholds": cal["unit"].tolist() if per_pose else None,
+        "pose_units": cal["unit"].tolist() if per_pose else None,
         "shifts": list(tl.shifts),
         "race_shifts": [list(t.shifts) for t in tls],
         "latency_cycles": sum(t.latency_samples for t in tls) / P,

@@ -354,10 +354,10 @@ def pgd_flown(room, runs, args):
     calibration seeds, the FPR checked on the evaluation's clean seeds); `--pgd-pool N`:
     the attacker's penalty is against that pooled detector (the geometric mean of the
     optimized flights' statistics over N races' threshold) instead of each race's.
-    `--cal per-flight`: each flight's statistic is divided by its own threshold at FPR 1 %
-    of its calibration seeds (the defender knows its key and pose, so it can simulate its
-    own clean race), and the detector flags a ratio > 1; the pools then pool the ratios and
-    the attacker's penalty is against the ratios."""
+    `--cal per-flight`: each flight's statistic is divided by its own clean median (over
+    `--cal-seeds` other seeds: the defender knows its key and pose, so it can simulate its
+    own clean race), and the thresholds, pooled or not, are set on those ratios; the
+    attacker's penalty is against the ratios."""
     from acoustics.mics import mic_positions
     from attacks import adaptive
     from attacks.closed_loop import load_attack
@@ -380,12 +380,19 @@ def pgd_flown(room, runs, args):
         for s in range(args.cal_seeds):
             recs = noisy(r[key], args.noise, 1000 + s)
             clean_by[-1].append(float(adaptive.detector_stat(recs, r["shifts"], "both", ro)[0]))
-    thr = adaptive.threshold_at(np.concatenate(clean_by), 0.01)
-    if args.cal == "per-flight":  # statistics in units of each flight's own threshold
-        unit = [adaptive.threshold_at(c, 0.01) for c in clean_by]
+    if args.cal == "per-flight":  # statistics in units of each flight's own clean median
+        # (from other seeds than the thresholds': units fitted to the same draws biased the
+        # thresholds low, a measured FPR of 2.2 % at a nominal 1 %)
+        unit = []
+        for r in runs:
+            ro = None if model else r["offsets"].mean(axis=-1)
+            unit.append(float(np.median([float(adaptive.detector_stat(
+                noisy(r[key], args.noise, 500000 + s), r["shifts"], "both", ro)[0])
+                for s in range(args.cal_seeds)])))  # fmt: skip
         clean_by = [list(np.asarray(c) / u) for c, u in zip(clean_by, unit)]
-        thr = 1.0
+        thr = adaptive.threshold_at(np.concatenate(clean_by), 0.01)
     else:
+        thr = adaptive.threshold_at(np.concatenate(clean_by), 0.01)
         unit = [1.0] * len(runs)
     for r, u in zip(runs, unit):
         r["stat_unit"] = u
@@ -394,6 +401,25 @@ def pgd_flown(room, runs, args):
         raise SystemExit(f"--pool/--pgd-pool: pools of 1..{len(runs)} races (the loaded flights)")
     thr_pool = {n: adaptive.threshold_at(adaptive.pooled_stats(clean_by, n, seed=n), 0.01)
                 for n in pools}  # fmt: skip
+    if args.fpr_seeds:  # the thresholds' false-positive rate on fresh clean seeds, no attacker
+        fresh = []
+        for r, u in zip(runs, unit):
+            ro = None if model else r["offsets"].mean(axis=-1)
+            fresh.append([float(adaptive.detector_stat(noisy(r[key], args.noise, 20000 + s),
+                                                       r["shifts"], "both", ro)[0]) / u
+                          for s in range(args.fpr_seeds)])  # fmt: skip
+        print(
+            f"\n| races pooled | threshold | FPR on {args.fpr_seeds} fresh clean seeds a flight "
+            f"({len(runs)} flights; calibrated on {args.cal_seeds}, `--cal {args.cal}`) |"
+        )
+        print("|---|---|---|")
+        print(f"| 1 | {thr:.3f} | {np.mean(np.asarray(fresh) > thr):.4f} |")
+        for n in pools:
+            if n > 1:
+                pooled = adaptive.pooled_stats(fresh, n, draws=40000, seed=300 + n)
+                fp = np.mean(pooled > thr_pool[n])
+                print(f"| {n} | {thr_pool[n]:.3f} | {fp:.4f} |")
+        return
     prep = []
     for r in runs:
         _, rec, durs = r["race"]
@@ -554,6 +580,12 @@ def main() -> None:
         "--pool",
         default="1",
         help="N,..: also report the detector pooled over N races with distinct keys",
+    )
+    ap.add_argument(
+        "--fpr-seeds",
+        type=int,
+        default=0,
+        help="with --pgd: only check the thresholds' FPR on N fresh clean seeds a flight",
     )
     ap.add_argument(
         "--cal",

@@ -404,8 +404,8 @@ def test_pooled_detector_threshold_matches_the_lognormal_closed_form():
 
 def test_calibration_per_pose_and_over_races_on_the_real_localizer(harness):
     """`calibrate` with a list of one race is `calibrate` with its timeline; per pose, each
-    pose's unit is its own threshold over the same clean draws (so at most fpr of its
-    calibration ratios exceed 1); over two races a draw's statistic is the geometric mean
+    pose's unit is its clean median over other draws (seeds from seed0 + 100 000) and the
+    threshold is set on the ratios; over two races a draw's statistic is the geometric mean
     of the two races' (seeds seed0 + 2s and seed0 + 2s + 1), as in `attack_races`."""
     h = adaptive.Harness(harness.inputs, harness.a, noise=0.01)
     tl = adaptive.flown_timeline((0, 17, 86, 2899))
@@ -415,9 +415,11 @@ def test_calibration_per_pose_and_over_races_on_the_real_localizer(harness):
                           one["clean_stats"])  # fmt: skip
     pp = adaptive.calibrate(h, tl, nseed=20, fpr=0.1, per_pose=True)
     raw = one["clean_stats"].reshape(20, -1)
-    want = [adaptive.threshold_at(raw[:, k], 0.1) for k in range(raw.shape[1])]
-    assert pp["threshold"] == 1.0 and np.allclose(pp["unit"], want)
-    assert np.all((pp["clean_stats"].reshape(20, -1) > 1.0).mean(axis=0) <= 0.1)
+    other = adaptive.calibrate(h, tl, nseed=20, fpr=0.1, seed0=100_100)["clean_stats"]
+    unit = np.median(other.reshape(20, -1), axis=0)
+    assert np.allclose(pp["unit"], unit) and np.allclose(pp["clean_stats"], (raw / unit).ravel())
+    assert pp["threshold"] == adaptive.threshold_at((raw / unit).ravel(), 0.1)
+    assert (pp["clean_stats"] > pp["threshold"]).mean() <= 0.1
     assert np.ptp(pp["unit"]) > 0  # the poses' floors differ: one threshold would not fit
     two = adaptive.calibrate(h, [tl, tl2], nseed=2, fpr=0.1)
     s1 = h.run(tl, seed=102, attacker=False)["stat"]
@@ -434,8 +436,8 @@ def test_calibration_per_pose_and_over_races_on_the_real_localizer(harness):
 
 def test_defend_cli_keyed_races_with_per_pose_thresholds(harness, tmp_path, capsys):
     """`--method keyed --races 2 --calibration per-pose` through run_adaptive: two races
-    with distinct keys, each pose's threshold, the latency of both races; and the options'
-    bad values end with one line (exit 2)."""
+    with distinct keys, each pose's unit, the latency of both races; and the options' bad
+    values end with one line (exit 2)."""
     import argparse
     import json
 
@@ -451,8 +453,8 @@ def test_defend_cli_keyed_races_with_per_pose_thresholds(harness, tmp_path, caps
     meta = {"model": "assets/models/room_small.pt", "room": "room"}
     s = run_adaptive(args, harness.inputs, harness.a, None, spk, meta, tau, mode, 16)
     disk = json.loads((tmp_path / "k" / "summary.json").read_text())
-    assert disk["races"] == 2 and disk["calibration"] == "per-pose" and disk["threshold"] == 1.0
-    assert len(disk["pose_thresholds"]) == s["n_samples"]
+    assert disk["races"] == 2 and disk["calibration"] == "per-pose"
+    assert len(disk["pose_units"]) == s["n_samples"] and min(disk["pose_units"]) > 0
     assert disk["race_shifts"][0] != disk["race_shifts"][1]
     assert disk["race_shifts"][0] == list(adaptive.keyed_shifts(3, 16, adaptive.KEYED_STEPS))
     one = adaptive.flown_timeline(adaptive.keyed_shifts(3, 16, adaptive.KEYED_STEPS))
@@ -463,7 +465,7 @@ def test_defend_cli_keyed_races_with_per_pose_thresholds(harness, tmp_path, caps
 
     bads = (
         (["--method", "fast", "--races", "2"], "keyed only"),
-        (["--method", "keyed", "--calibration", "per-pose"], "detector-seeds >= 100"),
+        (["--method", "keyed", "--calibration", "per-pose"], "detector-seeds >= 5"),
     )
     for extra, what in bads:
         argv = ["defend", "--attack", str(att), "--adversary", "steady", *extra,
