@@ -344,8 +344,8 @@ def pgd_flown(room, runs, args):
     over the loaded flights, with WEIGHT × log(max(stat/threshold, 1)) as the detector's
     penalty (as `adaptive.adaptive_pgd`); each step the budget projection (β = 1, γ = 2 of
     the flights' own clean windows), fresh noise. The threshold is the direct-path variant's
-    at FPR 1 % of `--cal-seeds` clean seeds per flight. Prints the optimized tracker's TPR
-    over `--att-seeds` seeds and its defended fix [m]. `--pgd-holdout I,J`: those loaded
+    at FPR `--cal-fpr` (1 %) of `--cal-seeds` clean seeds per flight. Prints the optimized
+    tracker's TPR over `--att-seeds` seeds and its defended fix [m]. `--pgd-holdout I,J`: those loaded
     flights (by index) are left out of the optimization, so the tracker never sees their
     key (nor their pose): an attacker who knows the scheme, not the key (EOT over the
     other flights' keys); TPR and fix are then printed for both sets. `--pool N,..`: also
@@ -390,16 +390,16 @@ def pgd_flown(room, runs, args):
                 noisy(r[key], args.noise, 500000 + s), r["shifts"], "both", ro)[0])
                 for s in range(args.cal_seeds)])))  # fmt: skip
         clean_by = [list(np.asarray(c) / u) for c, u in zip(clean_by, unit)]
-        thr = adaptive.threshold_at(np.concatenate(clean_by), 0.01)
+        thr = adaptive.threshold_at(np.concatenate(clean_by), args.cal_fpr)
     else:
-        thr = adaptive.threshold_at(np.concatenate(clean_by), 0.01)
+        thr = adaptive.threshold_at(np.concatenate(clean_by), args.cal_fpr)
         unit = [1.0] * len(runs)
     for r, u in zip(runs, unit):
         r["stat_unit"] = u
     pools = sorted({int(v) for v in args.pool.split(",")} | {args.pgd_pool})
     if pools[0] < 1 or pools[-1] > len(runs):
         raise SystemExit(f"--pool/--pgd-pool: pools of 1..{len(runs)} races (the loaded flights)")
-    thr_pool = {n: adaptive.threshold_at(adaptive.pooled_stats(clean_by, n, seed=n), 0.01)
+    thr_pool = {n: adaptive.threshold_at(adaptive.pooled_stats(clean_by, n, seed=n), args.cal_fpr)
                 for n in pools}  # fmt: skip
     if args.fpr_seeds:  # the thresholds' false-positive rate on fresh clean seeds, no attacker
         fresh = []
@@ -580,6 +580,12 @@ def main() -> None:
         "--pool",
         default="1",
         help="N,..: also report the detector pooled over N races with distinct keys",
+    )
+    ap.add_argument(
+        "--cal-fpr",
+        type=float,
+        default=0.01,
+        help="with --pgd: the nominal false-positive rate the thresholds are set at",
     )
     ap.add_argument(
         "--fpr-seeds",
