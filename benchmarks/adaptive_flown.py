@@ -345,8 +345,8 @@ def pgd_flown(room, runs, args):
     penalty (as `adaptive.adaptive_pgd`); each step the budget projection (β = 1, γ = 2 of
     the flights' own clean windows), fresh noise. The threshold is the direct-path variant's
     at FPR `--cal-fpr` (1 %) of `--cal-seeds` clean seeds per flight. Prints the optimized
-    tracker's TPR over `--att-seeds` seeds and its defended fix [m]. `--pgd-holdout I,J`: those loaded
-    flights (by index) are left out of the optimization, so the tracker never sees their
+    tracker's TPR over `--att-seeds` seeds and its defended fix [m]. `--pgd-holdout I,J`:
+    those loaded flights (by index) are left out of the optimization, so the tracker never sees their
     key (nor their pose): an attacker who knows the scheme, not the key (EOT over the
     other flights' keys); TPR and fix are then printed for both sets. `--pool N,..`: also
     the detector pooled over N races with distinct keys (`adaptive.pooled_stats`: the
