@@ -346,8 +346,8 @@ def pgd_flown(room, runs, args):
     the flights' own clean windows), fresh noise. The threshold is the direct-path variant's
     at FPR `--cal-fpr` (1 %) of `--cal-seeds` clean seeds per flight. Prints the optimized
     tracker's TPR over `--att-seeds` seeds and its defended fix [m]. `--pgd-holdout I,J`:
-    those loaded flights (by index) are left out of the optimization, so the tracker never sees their
-    key (nor their pose): an attacker who knows the scheme, not the key (EOT over the
+    those loaded flights (by index) are left out of the optimization, so the tracker never
+    sees their key (nor their pose): an attacker who knows the scheme, not the key (EOT over the
     other flights' keys); TPR and fix are then printed for both sets. `--pool N,..`: also
     the detector pooled over N races with distinct keys (`adaptive.pooled_stats`: the
     geometric mean of their statistics, its threshold at FPR 1 % of clean pools of the
