@@ -18,6 +18,7 @@ session) and removed. `_grid_fixed` accumulates in int32 fixed point instead; `l
 2.5× on an H200 at the same error (docs/benchmarks.md).
 """
 
+import numpy as np
 import warp as wp
 
 BLOCK = 256
@@ -280,8 +281,6 @@ def horner_coefficients(width: int, beta: float, degree: int | None = None):
     taps: tap j of an image whose delay has fractional part e = frac(x − W/2) sits at
     z_j = j + 1 − W/2 − e, and φ(2z_j/W) ≈ Σ_k c[j, k]·s^(degree − k) with s = 2e − 1 in
     [−1, 1) (a Chebyshev fit on 4 001 points, converted to monomials)."""
-    import numpy as np
-
     degree = HORNER_DEGREE[width] if degree is None else int(degree)
     e = np.linspace(0.0, 1.0, 4001)
     s = 2.0 * e - 1.0
@@ -299,8 +298,6 @@ def horner_weights(coef, e):
     """The float32 tap weights (..., W) that `lean_kernel` computes for fractional parts
     e (...,): Horner in float32 on s = 2e − 1 with `horner_coefficients`' float32 values
     (the NumPy twin of the CUDA code, for tests)."""
-    import numpy as np
-
     c = np.asarray(coef, np.float32)
     s = (np.float32(2.0) * np.asarray(e, np.float32) - np.float32(1.0))[..., None]
     acc = np.broadcast_to(c[:, 0], s.shape[:-1] + (c.shape[0],)).astype(np.float32)

@@ -275,18 +275,13 @@ def run_adaptive(args, inputs, a, b, speaker, meta, tau, mode, nshift, steps=Non
         base = load_localizer(meta["model"], room=meta["room"]).modulation_schedule()
         steps = adaptive.KEYED_STEPS if steps is None else steps
         sampler = adaptive.KeyedTimelines(base, nshift, steps, profile=prof)
-        tl = adaptive.flown_timeline(
-            adaptive.keyed_shifts(args.key, nshift, steps), durations=sampler.durations,
-            align_end=True, profile=prof,
-        )  # fmt: skip
-    else:
-        tl = adaptive.flown_timeline(choose_shifts(nshift, P, args.seed))
-    tls = [tl]
-    for i in range(1, getattr(args, "races", 1)):  # the other races' keys (keyed only)
-        tls.append(adaptive.flown_timeline(
+        tls = [adaptive.flown_timeline(  # one race a key: --key, --key + 1, ...
             adaptive.keyed_shifts(args.key + i, nshift, steps), durations=sampler.durations,
             align_end=True, profile=prof,
-        ))  # fmt: skip
+        ) for i in range(getattr(args, "races", 1))]  # fmt: skip
+    else:
+        tls = [adaptive.flown_timeline(choose_shifts(nshift, P, args.seed))]
+    tl = tls[0]
     per_pose = getattr(args, "calibration", "pooled") == "per-pose"
     cal = adaptive.calibrate(h, tls, nseed=args.detector_seeds, fpr=args.fpr, per_pose=per_pose)
     pgd = None

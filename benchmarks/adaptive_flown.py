@@ -373,27 +373,21 @@ def pgd_flown(room, runs, args):
     key = "model" if model else "rcomp_direct"
     for r in runs:
         r["model"] = np.stack([np.roll(r["c0"], -int(j), axis=-1) for j in r["shifts"]])
-    clean_by = []  # per flight: its calibration seeds' statistics
-    for r in runs:
+
+    def clean_stats(r, first, n):  # a flight's clean statistics on noise seeds first..first+n-1
         ro = None if model else r["offsets"].mean(axis=-1)
-        clean_by.append([])
-        for s in range(args.cal_seeds):
-            recs = noisy(r[key], args.noise, 1000 + s)
-            clean_by[-1].append(float(adaptive.detector_stat(recs, r["shifts"], "both", ro)[0]))
+        return np.array([float(adaptive.detector_stat(noisy(r[key], args.noise, first + s),
+                                                      r["shifts"], "both", ro)[0])
+                         for s in range(n)])  # fmt: skip
+
+    clean_by = [clean_stats(r, 1000, args.cal_seeds) for r in runs]  # per flight
+    unit = [1.0] * len(runs)
     if args.cal == "per-flight":  # statistics in units of each flight's own clean median
         # (from other seeds than the thresholds': units fitted to the same draws biased the
         # thresholds low, a measured FPR of 2.2 % at a nominal 1 %)
-        unit = []
-        for r in runs:
-            ro = None if model else r["offsets"].mean(axis=-1)
-            unit.append(float(np.median([float(adaptive.detector_stat(
-                noisy(r[key], args.noise, 500000 + s), r["shifts"], "both", ro)[0])
-                for s in range(args.cal_seeds)])))  # fmt: skip
-        clean_by = [list(np.asarray(c) / u) for c, u in zip(clean_by, unit)]
-        thr = adaptive.threshold_at(np.concatenate(clean_by), args.cal_fpr)
-    else:
-        thr = adaptive.threshold_at(np.concatenate(clean_by), args.cal_fpr)
-        unit = [1.0] * len(runs)
+        unit = [float(np.median(clean_stats(r, 500000, args.cal_seeds))) for r in runs]
+        clean_by = [c / u for c, u in zip(clean_by, unit)]
+    thr = adaptive.threshold_at(np.concatenate(clean_by), args.cal_fpr)
     for r, u in zip(runs, unit):
         r["stat_unit"] = u
     pools = sorted({int(v) for v in args.pool.split(",")} | {args.pgd_pool})
@@ -402,12 +396,7 @@ def pgd_flown(room, runs, args):
     thr_pool = {n: adaptive.threshold_at(adaptive.pooled_stats(clean_by, n, seed=n), args.cal_fpr)
                 for n in pools}  # fmt: skip
     if args.fpr_seeds:  # the thresholds' false-positive rate on fresh clean seeds, no attacker
-        fresh = []
-        for r, u in zip(runs, unit):
-            ro = None if model else r["offsets"].mean(axis=-1)
-            fresh.append([float(adaptive.detector_stat(noisy(r[key], args.noise, 20000 + s),
-                                                       r["shifts"], "both", ro)[0]) / u
-                          for s in range(args.fpr_seeds)])  # fmt: skip
+        fresh = [clean_stats(r, 20000, args.fpr_seeds) / u for r, u in zip(runs, unit)]
         print(
             f"\n| races pooled | threshold | FPR on {args.fpr_seeds} fresh clean seeds a flight "
             f"({len(runs)} flights; calibrated on {args.cal_seeds}, `--cal {args.cal}`) |"
@@ -597,8 +586,8 @@ def main() -> None:
         "--cal",
         default="pooled",
         choices=("pooled", "per-flight"),
-        help="the detector's threshold: one over every flight's clean seeds, or each "
-        "flight's own (statistics in units of it)",
+        help="the detector's statistic as it is, or in units of each flight's own clean "
+        "median (over --cal-seeds further seeds); thresholds over every flight's ratios",
     )
     ap.add_argument(
         "--pgd-pool",
